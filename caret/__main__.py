@@ -1,0 +1,3 @@
+from caret.cli import main
+
+raise SystemExit(main())

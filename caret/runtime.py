@@ -1,0 +1,104 @@
+"""Run-time settings shared by the library, the notebooks and the CLI.
+
+Everything that depends on the machine or the environment is decided here and nowhere else:
+
+* ``SMOKE``: ``True`` when the environment variable ``CARET_SMOKE`` is set to a true value
+  (``1``, ``true``, ``yes``). Notebooks and presets shrink to a few seconds of work under it; the
+  test session sets it for every notebook kernel.
+* :func:`device`: the one place that picks CUDA when present, else the CPU.
+* :func:`torch_generator` / :func:`numpy_generator`: explicit random generators from a seed; the
+  library never touches global RNG state.
+* :func:`repo_root`, :func:`data_dir`, :func:`runs_dir`: absolute paths, so that a notebook (which
+  nbmake runs with its own folder as the working directory) finds the same files as the CLI.
+  ``CARET_DATA_DIR`` and ``CARET_RUNS_DIR`` override the defaults.
+"""
+
+from __future__ import annotations
+
+import os
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+
+_TRUE = {"1", "true", "yes", "on"}
+
+
+def _env_flag(name: str) -> bool:
+    return os.environ.get(name, "").strip().lower() in _TRUE
+
+
+SMOKE: bool = _env_flag("CARET_SMOKE")
+"""Smoke mode: tiny sizes everywhere (read once, at import, from ``CARET_SMOKE``)."""
+
+
+def device(prefer: str | None = None) -> torch.device:
+    """The device every model and batch goes to.
+
+    Args:
+        prefer: ``"cpu"`` or ``"cuda"`` to force one; ``None`` reads ``CARET_DEVICE`` and otherwise
+            picks CUDA when available.
+
+    Returns:
+        A ``torch.device``.
+
+    Raises:
+        RuntimeError: if CUDA is asked for and not available.
+    """
+    choice = (prefer or os.environ.get("CARET_DEVICE", "")).strip().lower()
+    if not choice:
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    dev = torch.device(choice)
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError(
+            f"device {choice!r} was asked for (argument or CARET_DEVICE) but CUDA is not available; "
+            "unset CARET_DEVICE or use 'cpu'"
+        )
+    return dev
+
+
+def torch_generator(seed: int | torch.Generator, device: str | torch.device = "cpu") -> torch.Generator:
+    """A ``torch.Generator`` seeded with ``seed`` (returned unchanged if it already is one)."""
+    if isinstance(seed, torch.Generator):
+        return seed
+    gen = torch.Generator(device=device)
+    gen.manual_seed(int(seed))
+    return gen
+
+
+@contextmanager
+def seeded(seed: int) -> Iterator[None]:
+    """Run a block under a fixed global torch seed, then restore the global RNG state.
+
+    For code that takes no generator argument, such as ``nn.Module`` weight initialisation:
+    ``with seeded(0): model = Net()`` gives the same weights every time and leaves no trace.
+    """
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(seed))
+        yield
+
+
+def numpy_generator(seed: int | np.random.Generator) -> np.random.Generator:
+    """A ``numpy.random.Generator`` from ``seed`` (returned unchanged if it already is one)."""
+    if isinstance(seed, np.random.Generator):
+        return seed
+    return np.random.default_rng(int(seed))
+
+
+def repo_root() -> Path:
+    """The checkout's top folder (the parent of the ``caret`` package)."""
+    return Path(__file__).resolve().parent.parent
+
+
+def data_dir() -> Path:
+    """Where generated datasets and committed assets live: ``$CARET_DATA_DIR`` or ``<repo>/data``."""
+    env = os.environ.get("CARET_DATA_DIR")
+    return Path(env).expanduser().resolve() if env else repo_root() / "data"
+
+
+def runs_dir() -> Path:
+    """Where training runs, reports and figures are written: ``$CARET_RUNS_DIR`` or ``<repo>/runs``."""
+    env = os.environ.get("CARET_RUNS_DIR")
+    return Path(env).expanduser().resolve() if env else repo_root() / "runs"
