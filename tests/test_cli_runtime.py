@@ -1,0 +1,100 @@
+"""The command line, the run-time settings and atomic writes."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+import torch
+
+from caret import io, runtime
+from caret.cli import build_parser, main
+
+
+def test_help_lists_subcommands(capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        build_parser().parse_args(["--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "quickstart" in out and "bench" in out
+
+
+def test_no_subcommand_prints_help_and_fails(capsys):
+    assert main([]) == 2
+    assert "SUBCOMMAND" in capsys.readouterr().out
+
+
+def test_quickstart_smoke_writes_table_and_figures(tmp_path):
+    env = dict(os.environ, CARET_SMOKE="1")
+    done = subprocess.run(
+        [sys.executable, "-m", "caret", "quickstart", "--quiet", "--out", str(tmp_path)],
+        env=env, capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    for name in ("quat", "6d", "9d", "median deg"):
+        assert name in done.stdout
+    assert (tmp_path / "race.png").stat().st_size > 1000
+    record = json.loads((tmp_path / "race.json").read_text())
+    assert set(record["results"]) == {"quat", "6d", "9d"} and record["config"]["steps"] == 20
+
+
+def test_bench_rotations_prints_figures(capsys, monkeypatch):
+    from caret import bench
+
+    monkeypatch.setitem(bench.BENCHES, "rotations", lambda: bench.bench_rotations(batch=256, points=20, poses=4))
+    assert main(["bench", "rotations"]) == 0
+    out = capsys.readouterr().out
+    assert "6d -> matrix" in out and "ADD-S" in out
+
+
+def test_smoke_flag_is_set_for_the_test_session():
+    assert runtime.SMOKE and os.environ["CARET_SMOKE"] == "1"
+
+
+def test_device_is_cpu_without_cuda_and_refuses_missing_cuda(monkeypatch):
+    monkeypatch.delenv("CARET_DEVICE", raising=False)
+    expected = "cuda" if torch.cuda.is_available() else "cpu"
+    assert runtime.device().type == expected
+    if not torch.cuda.is_available():
+        with pytest.raises(RuntimeError, match="CUDA is not available"):
+            runtime.device("cuda")
+
+
+def test_paths_are_absolute_and_overridable(monkeypatch, tmp_path):
+    monkeypatch.delenv("CARET_DATA_DIR", raising=False)
+    assert runtime.data_dir() == runtime.repo_root() / "data"
+    assert (runtime.repo_root() / "caret" / "runtime.py").exists()
+    monkeypatch.setenv("CARET_DATA_DIR", str(tmp_path))
+    monkeypatch.setenv("CARET_RUNS_DIR", str(tmp_path / "runs"))
+    assert runtime.data_dir() == tmp_path and runtime.runs_dir() == tmp_path / "runs"
+
+
+def test_seeded_is_reproducible_and_leaves_global_state_alone():
+    before = torch.random.get_rng_state()
+    with runtime.seeded(7):
+        a = torch.nn.Linear(4, 4).weight.detach().clone()
+    with runtime.seeded(7):
+        b = torch.nn.Linear(4, 4).weight.detach().clone()
+    assert torch.equal(a, b)
+    assert torch.equal(torch.random.get_rng_state(), before)
+
+
+def test_atomic_write_leaves_old_file_on_failure(tmp_path):
+    target = tmp_path / "result.json"
+    io.write_json(target, {"a": 1})
+    with pytest.raises(RuntimeError):
+        with io.atomic_path(target) as tmp:
+            tmp.write_text("half")
+            raise RuntimeError("killed mid-write")
+    assert io.read_json(target) == {"a": 1}
+    assert [p.name for p in tmp_path.iterdir()] == ["result.json"]  # no stray temporary file
+
+
+def test_read_json_errors_say_what_to_do(tmp_path):
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        io.read_json(tmp_path / "missing.json")
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"a": [1, 2')
+    with pytest.raises(ValueError, match="truncated"):
+        io.read_json(broken)
