@@ -6,7 +6,9 @@ training) add theirs here.
 
 from __future__ import annotations
 
+import tempfile
 import time
+from pathlib import Path
 from typing import Callable
 
 import torch
@@ -26,7 +28,7 @@ def _rate(fn: Callable[[], object], items: int, min_seconds: float = 0.5) -> flo
     return items * calls / elapsed
 
 
-def bench_rotations(batch: int = 65536, points: int = 500, poses: int = 256) -> str:
+def bench_rotations(batch: int = 65536, points: int = 500, poses: int = 256, **_) -> str:
     """Throughput of the rotation maps (forward, forward + backward) and of ADD / ADD-S."""
     gen = torch.Generator().manual_seed(0)
     lines = [f"rotations: batch {batch}, float32, {torch.get_num_threads()} threads", ""]
@@ -54,4 +56,55 @@ def bench_rotations(batch: int = 65536, points: int = 500, poses: int = 256) -> 
     return "\n".join(lines)
 
 
-BENCHES: dict[str, Callable[[], str]] = {"rotations": bench_rotations}
+def _bench_dataset(root, frames: int, workers: int, size: int):
+    """Write ``frames`` frames at ``size`` x ``size`` into ``root``: (report, seconds for the models)."""
+    from caret.dataset import SplitSpec, generate, write_models
+    from caret.scenes import SceneConfig
+    from caret.shapes import build_catalog
+
+    catalog = build_catalog()
+    start = time.perf_counter()
+    write_models(Path(root), catalog)  # once per dataset: not part of the frame rate
+    models_seconds = time.perf_counter() - start
+    spec = SplitSpec("train", "train", seed=0, scene=SceneConfig(width=size, height=size, focal=280.0 * size / 256))
+    return generate(root, spec, frames, catalog=catalog, workers=workers, progress=False), models_seconds
+
+
+def bench_generate(frames: int = 64, workers: int = 2, size: int = 256, data: str | None = None) -> str:
+    """Frames per second of dataset generation (default scene: 4 categories + 2 distractors, shadows)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        report, models_seconds = _bench_dataset(tmp, frames, workers, size)
+    return "\n".join(
+        [
+            f"generate: {frames} frames, {size}x{size}, 6 objects (4 categories + 2 distractors), shadows, {workers} worker(s)",
+            f"  models written once per dataset: {models_seconds:.1f} s",
+            f"  frames: {report.seconds:.1f} s incl. worker start-up -> {report.frames_per_second:.2f} frames/s",
+            f"  1000 frames would take about {1000 / report.frames_per_second / 60:.1f} min",
+        ]
+    )
+
+
+def bench_load(frames: int = 64, workers: int = 2, size: int = 256, data: str | None = None) -> str:
+    """Samples per second read with all training targets, in this process and through a DataLoader."""
+    from caret.dataset import PoseDataset
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(data) if data else Path(tmp)
+        if not data:
+            _bench_dataset(root, frames, workers, size)
+        dataset = PoseDataset(root, "train")
+        n = len(dataset)
+        single = _rate(lambda: [dataset[i] for i in range(n)], n, min_seconds=1.0)
+        loader = torch.utils.data.DataLoader(dataset, batch_size=16, shuffle=True, num_workers=workers, persistent_workers=workers > 0)
+        parallel = _rate(lambda: [b for b in loader], n, min_seconds=2.0)
+    return "\n".join(
+        [
+            f"load: {n} stored frames with targets (seg 128, z-map 64, heatmap 32, points)",
+            f"  one process:                      {single:8.0f} samples/s",
+            f"  DataLoader, {workers} workers, batch 16: {parallel:8.0f} samples/s",
+        ]
+    )
+
+
+BENCHES: dict[str, Callable[..., str]] = {"rotations": bench_rotations, "generate": bench_generate, "load": bench_load}
+"""Benchmark targets by name; the dataset ones take ``frames``, ``workers``, ``size`` and ``data``."""

@@ -7,13 +7,21 @@ subsystems join the same way: ``generate`` (the dataset), ``train`` and ``evalua
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
-from caret.runtime import SMOKE, runs_dir
+from caret.runtime import SMOKE, data_dir, runs_dir
 
-PLANNED = "planned, not yet available: generate (datasets), train (CaRET), evaluate (tables)"
+PLANNED = "planned, not yet available: train (CaRET), evaluate (tables)"
+
+# Frames per split of each generate preset (an explicit --scenes wins).
+DATA_PRESETS = {
+    "smoke": {"train": 8, "val": 4, "test": 4},
+    "cpu": {"train": 3000, "val": 200, "test": 400},
+    "paper": {"train": 50000, "val": 1000, "test": 2000},
+}
 
 
 def _quickstart(args: argparse.Namespace) -> int:
@@ -62,10 +70,69 @@ def _add_quickstart(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_quickstart)
 
 
+def _generate(args: argparse.Namespace) -> int:
+    from caret.dataset import DatasetError, SplitSpec, generate, repair
+    from caret.scenes import SceneConfig
+    from caret.shapes import build_catalog
+
+    instances = args.instances or (args.split if args.split in ("train", "val", "test") else None)
+    if instances is None:
+        print(f"error: split {args.split!r} is not train/val/test: say which shapes it uses with --instances", file=sys.stderr)
+        return 2
+    preset = args.preset or ("smoke" if SMOKE else "cpu")
+    frames = args.scenes if args.scenes is not None else DATA_PRESETS[preset].get(instances, 100)
+    out = Path(args.out) if args.out else data_dir() / "caret"
+    scene = SceneConfig(
+        width=args.size, height=args.size, focal=args.focal * args.size / 256, per_category=args.per_category,
+        distractors=args.distractors, container=args.container, shadows=not args.no_shadows,
+    )  # fmt: skip
+    spec = SplitSpec(args.split, instances, args.seed, args.frames_per_scene, scene)
+    n_train, n_val, n_test = args.catalog
+    catalog = build_catalog(seed=args.catalog_seed, frames=args.frames, n_train=n_train, n_val=n_val, n_test=n_test)
+    try:
+        if args.repair and (out / args.split / "split.json").exists():
+            broken = repair(out, args.split)
+            print(f"repair: {len(broken)} broken frame(s) will be rewritten" + (f": {broken[:20]}" if broken else ""))
+        report = generate(out, spec, frames, catalog=catalog, workers=args.workers, start=args.start, progress=not args.quiet)
+    except DatasetError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(
+        f"{report.split_dir}: wrote {report.written} frame(s), {report.skipped} already there; "
+        f"{report.seconds:.1f} s ({report.frames_per_second:.1f} frames/s with {args.workers} worker(s))"
+    )
+    return 0
+
+
+def _add_generate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("generate", help="render a dataset in the BOP layout (parallel, resumable)")
+    p.add_argument("--out", default=None, help="dataset folder (default: data/caret)")
+    p.add_argument("--split", default="train", help="split folder: train, val, test or your own (then give --instances)")
+    p.add_argument("--instances", choices=("train", "val", "test"), default=None, help="which catalog split the shapes come from (default: the split's name)")
+    p.add_argument("--scenes", type=int, default=None, help="number of frames (one image per simulated scene); default from --preset")
+    p.add_argument("--preset", choices=sorted(DATA_PRESETS), default=None, help="frame counts (default: cpu; smoke under CARET_SMOKE)")
+    p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="rendering processes (default: all cores)")
+    p.add_argument("--seed", type=int, default=0, help="frames' seed: frame k depends only on (seed, k)")
+    p.add_argument("--start", type=int, default=0, help="first frame (machines can share a dataset by disjoint ranges)")
+    p.add_argument("--frames-per-scene", type=int, default=1000, help="images per BOP scene folder")
+    p.add_argument("--per-category", type=int, default=1, help="instances of each category per scene")
+    p.add_argument("--distractors", type=int, default=2, help="distractor objects per scene")
+    p.add_argument("--container", choices=("plane", "bin"), default="plane")
+    p.add_argument("--size", type=int, default=256, help="image width and height, pixels")
+    p.add_argument("--focal", type=float, default=280.0, help="focal length in pixels at 256 px (scaled with --size)")
+    p.add_argument("--no-shadows", action="store_true")
+    p.add_argument("--frames", choices=("prealigned", "permuted", "scattered"), default="prealigned", help="authoring frames of the shapes")
+    p.add_argument("--catalog-seed", type=int, default=0, help="seed of the shapes")
+    p.add_argument("--catalog", type=int, nargs=3, metavar=("TRAIN", "VAL", "TEST"), default=(16, 4, 4), help="instances per category in each split")
+    p.add_argument("--repair", action="store_true", help="check every written frame and rewrite broken ones")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=_generate)
+
+
 def _bench(args: argparse.Namespace) -> int:
     from caret.bench import BENCHES
 
-    print(BENCHES[args.target]())
+    print(BENCHES[args.target](frames=args.frames, workers=args.workers, size=args.size, data=args.data))
     return 0
 
 
@@ -74,6 +141,10 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("bench", help="speed benchmarks that print figures")
     p.add_argument("target", choices=sorted(BENCHES), help="what to measure")
+    p.add_argument("--frames", type=int, default=64, help="generate/load: frames to write")
+    p.add_argument("--workers", type=int, default=2, help="generate/load: processes")
+    p.add_argument("--size", type=int, default=256, help="generate/load: image size")
+    p.add_argument("--data", default=None, help="load: an existing dataset folder (default: write a temporary one)")
     p.set_defaults(run=_bench)
 
 
@@ -84,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=PLANNED,
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for add in (_add_quickstart, _add_bench):
+    for add in (_add_quickstart, _add_generate, _add_bench):
         add(sub)
     return parser
 

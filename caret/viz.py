@@ -80,3 +80,266 @@ def plot_gram_schmidt(a1: torch.Tensor, a2: torch.Tensor, frame: torch.Tensor) -
     ax.set(xlim=(-limit, limit), ylim=(-limit, limit), zlim=(-limit, limit), xlabel="x", ylabel="y", zlabel="z")
     ax.set_title("Gram-Schmidt: raw vectors (dashed) -> frame")
     return fig
+
+
+# ---- meshes (notebook 02) ----
+# Category meshes in their object or design frames: matplotlib (static, headless), trimesh's HTML viewer
+# (self-contained, no server, no browser needed to write it) and meshcat (interactive, JupyterLab).
+# trimesh and meshcat are imported inside the functions.
+
+from collections.abc import Sequence  # noqa: E402
+
+CATEGORY_COLOURS = {"drill": "#d9822b", "bottle": "#2b8cd9", "camera": "#555a64", "sprayer": "#3fb36b"}
+"""One colour per category (matplotlib colour strings)."""
+
+_LIGHT = np.array([0.35, -0.5, 0.8]) / np.linalg.norm([0.35, -0.5, 0.8])
+
+
+def _instance_vertices(instance, frame: str) -> np.ndarray:
+    """``(V, 3)`` vertices of an instance's mesh in ``frame`` ("object" or "design")."""
+    vertices = np.asarray(instance.mesh.vertices, dtype=np.float64)
+    if frame == "object":
+        return vertices
+    if frame == "design":
+        if instance.T_design_obj is None:
+            raise ValueError(f"{instance.instance_id} has no design frame (a loaded mesh): use frame='object'")
+        T = instance.T_design_obj
+        return vertices @ T[:3, :3].T + T[:3, 3]
+    raise ValueError(f"frame must be 'object' or 'design', got {frame!r}")
+
+
+def _set_equal_3d(ax, points: np.ndarray, pad: float = 0.05) -> None:
+    lo, hi = points.min(0), points.max(0)
+    centre, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-6) * (1 + pad)
+    ax.set(xlim=(centre[0] - half, centre[0] + half), ylim=(centre[1] - half, centre[1] + half),
+           zlim=(centre[2] - half, centre[2] + half))
+    ax.set_box_aspect((1, 1, 1))
+
+
+def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, colour: str = "tab:gray", alpha: float = 1.0) -> None:
+    """Draw a triangle mesh on 3D axes with flat Lambert shading (a fixed light from above the viewer).
+
+    Args:
+        ax: matplotlib 3D axes.
+        vertices: ``(V, 3)`` metres, in the frame the axes show.
+        faces: ``(F, 3)`` vertex indices.
+        colour: base colour.
+        alpha: opacity.
+    """
+    from matplotlib.colors import to_rgb
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    triangles = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
+    normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    shade = 0.35 + 0.65 * np.abs(normals @ _LIGHT)
+    rgb = np.clip(np.asarray(to_rgb(colour))[None] * shade[:, None], 0, 1)
+    collection = Poly3DCollection(triangles, facecolors=np.hstack([rgb, np.full((len(rgb), 1), alpha)]), linewidths=0)
+    ax.add_collection3d(collection)
+
+
+def draw_frame(ax, T: np.ndarray | None = None, length: float = 0.05, label: str = "") -> None:
+    """Draw a coordinate frame (x red, y green, z blue) on 3D axes.
+
+    Args:
+        ax: matplotlib 3D axes.
+        T: ``(4, 4)`` pose of the frame in the axes' frame (``None``: the axes' own origin and axes).
+        length: arrow length, metres.
+        label: text at the origin.
+    """
+    T = np.eye(4) if T is None else np.asarray(T, dtype=np.float64)
+    origin = T[:3, 3]
+    for k, colour in enumerate(("tab:red", "tab:green", "tab:blue")):
+        ax.quiver(*origin, *(length * T[:3, k]), color=colour, linewidth=1.8, arrow_length_ratio=0.15)
+    if label:
+        ax.text(*origin, label, fontsize=7)
+
+
+def plot_meshes(
+    instances: Sequence,
+    *,
+    frame: str = "object",
+    ncols: int = 4,
+    size: float = 2.6,
+    titles: Sequence[str] | None = None,
+    show_frame: bool = True,
+    elev: float = 18.0,
+    azim: float = -60.0,
+) -> plt.Figure:
+    """A grid of shaded meshes, one instance per panel, each with the frame's axes at its origin.
+
+    Args:
+        instances: :class:`caret.shapes.Instance` objects.
+        frame: ``"object"`` (the authoring frame the vertices are stored in) or ``"design"``.
+        ncols: panels per row.
+        size: inches per panel.
+        titles: one per instance (default: the instance id and its size).
+        show_frame: draw the frame's x/y/z axes (red/green/blue) at its origin.
+        elev, azim: the view, degrees.
+    """
+    n = len(instances)
+    ncols = max(1, min(ncols, n))
+    nrows = -(-n // ncols)
+    fig = plt.figure(figsize=(size * ncols, size * nrows))
+    for k, inst in enumerate(instances):
+        ax = fig.add_subplot(nrows, ncols, k + 1, projection="3d")
+        ax.computed_zorder = False  # draw in order: the frame's arrows stay visible over the mesh
+        vertices = _instance_vertices(inst, frame)
+        draw_mesh(ax, vertices, inst.mesh.faces, CATEGORY_COLOURS.get(inst.category, "tab:gray"))
+        if show_frame:
+            draw_frame(ax, length=0.3 * inst.diameter)
+        _set_equal_3d(ax, np.vstack([vertices, np.zeros((1, 3))]))
+        ax.view_init(elev=elev, azim=azim)
+        ax.set_axis_off()
+        title = titles[k] if titles is not None else f"{inst.instance_id}\n{len(inst.mesh.faces)} faces, d = {inst.diameter * 100:.0f} cm"
+        ax.set_title(title, fontsize=8)
+    fig.tight_layout()
+    return fig
+
+
+def plot_overlay(
+    instances: Sequence,
+    *,
+    frame: str = "object",
+    ax=None,
+    title: str | None = None,
+    max_points: int = 300,
+    elev: float = 18.0,
+    azim: float = -60.0,
+) -> plt.Figure:
+    """Several instances' surface points in one set of axes, one colour each, with the frame at the origin.
+
+    In object frames under ``frames="scattered"`` the instances point every which way; in the design frame
+    they overlap: that common frame is what CaRET's canonical module has to learn (thesis 4.1.3).
+
+    Args:
+        instances: :class:`caret.shapes.Instance` objects.
+        frame: ``"object"`` or ``"design"``.
+        ax: 3D axes to draw into (default: a new figure).
+        title: the axes' title.
+        max_points: points drawn per instance (the first of the farthest-point samples: evenly spread).
+        elev, azim: the view, degrees.
+    """
+    if ax is None:
+        fig = plt.figure(figsize=(4.5, 4.5))
+        ax = fig.add_subplot(projection="3d")
+    fig = ax.figure
+    cmap = plt.get_cmap("tab10")
+    every = []
+    for k, inst in enumerate(instances):
+        pts = np.asarray(inst.points[:max_points], dtype=np.float64)
+        if frame == "design":
+            T = inst.T_design_obj
+            if T is None:
+                raise ValueError(f"{inst.instance_id} has no design frame (a loaded mesh): use frame='object'")
+            pts = pts @ T[:3, :3].T + T[:3, 3]
+        elif frame != "object":
+            raise ValueError(f"frame must be 'object' or 'design', got {frame!r}")
+        ax.scatter(*pts.T, s=2, color=cmap(k % 10), label=inst.instance_id, depthshade=False)
+        every.append(pts)
+    every = np.vstack(every + [np.zeros((1, 3))])
+    draw_frame(ax, length=0.25 * float(np.ptp(every, 0).max()))
+    _set_equal_3d(ax, every)
+    ax.view_init(elev=elev, azim=azim)
+    ax.set(xlabel="x", ylabel="y", zlabel="z")
+    ax.tick_params(labelsize=6)
+    if title:
+        ax.set_title(title, fontsize=9)
+    return fig
+
+
+def _scene(instances: Sequence, frame: str, spacing: float | None):
+    """A ``trimesh.Scene`` with the instances in a row along y, coloured by category, and their transforms."""
+    import trimesh
+    from matplotlib.colors import to_rgba
+
+    scene = trimesh.Scene()
+    gap = spacing if spacing is not None else 1.2 * max(inst.diameter for inst in instances)
+    poses = []
+    for k, inst in enumerate(instances):
+        mesh = inst.mesh.copy()
+        mesh.visual.face_colors = (np.array(to_rgba(CATEGORY_COLOURS.get(inst.category, "tab:gray"))) * 255).astype(np.uint8)
+        T = np.eye(4) if frame == "object" else np.array(inst.T_design_obj, dtype=np.float64)
+        if frame not in ("object", "design") or T is None:
+            raise ValueError(f"frame must be 'object' or 'design' (a loaded mesh has only 'object'), got {frame!r}")
+        T[1, 3] += k * gap
+        scene.add_geometry(mesh, node_name=inst.instance_id, transform=T)
+        poses.append(T)
+    return scene, poses
+
+
+def mesh_scene_html(instances: Sequence, *, frame: str = "design", spacing: float | None = None, height: int = 420) -> str:
+    """A self-contained interactive 3D view (trimesh's three.js viewer) as an ``<iframe>`` string.
+
+    Needs neither a server nor a browser to make (show it with ``IPython.display.HTML``, or write it to a
+    file): the static counterpart of :func:`show_meshcat`.
+
+    Args:
+        instances: :class:`caret.shapes.Instance` objects, laid out in a row along y.
+        frame: ``"object"`` or ``"design"``.
+        spacing: distance between neighbours, metres (default: 1.2 times the largest diameter).
+        height: pixels.
+    """
+    import html
+
+    from trimesh.viewer.notebook import scene_to_html
+
+    scene, _ = _scene(instances, frame, spacing)
+    page = scene_to_html(scene)
+    return f'<iframe srcdoc="{html.escape(page, quote=True)}" width="100%" height="{int(height)}" frameborder="0"></iframe>'
+
+
+def show_meshcat(instances: Sequence, *, frame: str = "design", spacing: float | None = None, vis=None):
+    """Draw instances into a meshcat viewer (interactive, in JupyterLab) and return the viewer.
+
+    ``meshcat.Visualizer()`` starts a zmq server subprocess; drawing works headless. Never call ``open()``
+    or ``wait()`` in a script or CI (they need a browser); show ``vis.jupyter_cell()`` in a notebook, and end
+    the server with :func:`close_meshcat`.
+
+    Args:
+        instances: :class:`caret.shapes.Instance` objects, laid out in a row along y.
+        frame: ``"object"`` or ``"design"``.
+        spacing: distance between neighbours, metres.
+        vis: an existing ``meshcat.Visualizer`` (default: a new one).
+    """
+    import meshcat
+    import meshcat.geometry as g
+    from matplotlib.colors import to_hex
+
+    vis = meshcat.Visualizer() if vis is None else vis
+    scene, poses = _scene(instances, frame, spacing)
+    for inst, T in zip(instances, poses):
+        colour = int(to_hex(CATEGORY_COLOURS.get(inst.category, "tab:gray"))[1:], 16)
+        geometry = g.TriangularMeshGeometry(np.asarray(inst.mesh.vertices, dtype=np.float32), np.asarray(inst.mesh.faces, dtype=np.uint32))
+        node = vis["caret"][inst.instance_id]
+        node.set_object(geometry, g.MeshLambertMaterial(color=colour))
+        node.set_transform(T)  # meshcat takes 4x4 matrices directly (no quaternion order to convert)
+    return vis
+
+
+def close_meshcat(vis) -> None:
+    """End a meshcat viewer's server subprocess (``Visualizer.close()`` raises AttributeError in 0.3.2)."""
+    proc = getattr(getattr(vis, "window", None), "server_proc", None)
+    if proc is not None and proc.poll() is None:
+        proc.kill()
+        proc.wait(timeout=10)
+
+
+def interactive_3d_available() -> bool:
+    """Whether to offer an interactive meshcat view rather than a static one.
+
+    ``CARET_MESHCAT=1`` / ``0`` decides outright. Otherwise: yes only in a kernel started by Jupyter
+    (``JPY_SESSION_NAME`` is set) on a machine with a display (macOS, Windows, or ``DISPLAY`` /
+    ``WAYLAND_DISPLAY`` set) and not under CI (``CI`` unset). Headless runs (nbmake, CI, a server without a
+    display) get the static view. Either way nothing waits for a browser: meshcat's ``open()`` and ``wait()``
+    are never called.
+    """
+    import os
+    import sys
+
+    forced = os.environ.get("CARET_MESHCAT", "").strip().lower()
+    if forced:
+        return forced in {"1", "true", "yes", "on"}
+    if not os.environ.get("JPY_SESSION_NAME") or os.environ.get("CI"):
+        return False
+    return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))

@@ -42,7 +42,7 @@ def test_quickstart_smoke_writes_table_and_figures(tmp_path):
 def test_bench_rotations_prints_figures(capsys, monkeypatch):
     from caret import bench
 
-    monkeypatch.setitem(bench.BENCHES, "rotations", lambda: bench.bench_rotations(batch=256, points=20, poses=4))
+    monkeypatch.setitem(bench.BENCHES, "rotations", lambda **_: bench.bench_rotations(batch=256, points=20, poses=4))
     assert main(["bench", "rotations"]) == 0
     out = capsys.readouterr().out
     assert "6d -> matrix" in out and "ADD-S" in out
@@ -98,3 +98,16 @@ def test_read_json_errors_say_what_to_do(tmp_path):
     broken.write_text('{"a": [1, 2')
     with pytest.raises(ValueError, match="truncated"):
         io.read_json(broken)
+
+
+def test_generate_command_writes_resumes_and_refuses_other_settings(tmp_path, capsys):
+    args = ["generate", "--out", str(tmp_path), "--scenes", "2", "--workers", "1", "--catalog", "1", "1", "1",
+            "--size", "64", "--distractors", "0", "--quiet"]  # fmt: skip
+    assert main(args) == 0
+    assert "wrote 2 frame(s), 0 already there" in capsys.readouterr().out
+    assert main(args[:3] + ["3"] + args[4:]) == 0  # one more frame: the first two are kept
+    assert "wrote 1 frame(s), 2 already there" in capsys.readouterr().out
+    assert main(args + ["--seed", "9"]) == 1
+    assert "seed: 0 on disk, 9 asked for" in capsys.readouterr().err
+    assert main(["generate", "--out", str(tmp_path), "--split", "test_known", "--scenes", "1"]) == 2
+    assert "--instances" in capsys.readouterr().err

@@ -1,0 +1,787 @@
+"""Datasets on disk in the BOP layout: writing (parallel, resumable, atomic), reading, training targets.
+
+Layout of a dataset folder ``DIR`` (BOP's, plus a few caret files that other tools ignore)::
+
+    DIR/dataset.json                  caret: format version and the catalog (which shapes, which frames)
+    DIR/categories.json               caret: obj_id -> instance id, category, class id, symmetry, split
+    DIR/models/obj_000001.ply         BOP: meshes in millimetres, object (authoring) frame
+    DIR/models/models_info.json       BOP: diameter, extents, symmetries_continuous (millimetres)
+    DIR/models_points/obj_000001.npy  caret: the network's surface points, metres, object frame
+    DIR/<split>/split.json            caret: the split's settings (scene config, seed, frame count)
+    DIR/<split>/<scene:06d>/rgb/<im:06d>.png, depth/<im:06d>.png (uint16, mm = value * depth_scale),
+        mask_visib/<im:06d>_<gt:06d>.png, segmentation/<im:06d>.png (caret: gt index + 1, 0 elsewhere),
+        frame_gt/<im:06d>.json (caret: the frame's annotations, written last: the frame's commit mark),
+        scene_gt.json, scene_camera.json, scene_gt_info.json (BOP, assembled from frame_gt/)
+
+Frame ``k`` is image ``k % frames_per_scene`` of scene folder ``k // frames_per_scene``; its content
+depends only on ``(seed, k)``, so any number of workers, or machines writing disjoint ranges, produce the
+same bytes. Every file is written atomically and a frame counts as written only once its
+``frame_gt/<im>.json`` exists, so an interrupted run (even by SIGKILL) leaves each frame complete or
+absent, and running the same command again completes what is missing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import multiprocessing
+import os
+import time
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import cv2
+import numpy as np
+import torch
+from tqdm.auto import tqdm
+
+from caret.io import atomic_path, read_json, write_bytes, write_json
+from caret.shapes import CATEGORIES, Catalog, Instance, build_catalog, distractor_paths
+from caret.scenes import Frame, SceneConfig, SceneRenderer, choose_scene
+
+FORMAT_VERSION = 1
+DEPTH_SCALE = 0.1
+"""BOP depth scale: millimetres per depth-PNG unit (0.1 mm steps, up to 6.5 m)."""
+SPLITS_OF_INSTANCES = ("train", "val", "test")
+
+
+class DatasetError(RuntimeError):
+    """A dataset on disk that cannot be used as asked; the message says what to do."""
+
+
+# ---------------------------------------------------------------------------------------------
+# Settings
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SplitSpec:
+    """What one split of a dataset is: stored as ``<split>/split.json`` and checked on every later write.
+
+    Attributes:
+        split: folder name (``train``, ``val``, ``test``, or your own such as ``test_known``).
+        instances: which catalog split the shapes come from (``train`` / ``val`` / ``test``).
+        seed: the frames' seed; frame ``k`` is drawn from ``numpy.random.default_rng([seed, k])``.
+        frames_per_scene: images per BOP scene folder.
+        scene: how frames are drawn.
+    """
+
+    split: str
+    instances: str
+    seed: int
+    frames_per_scene: int = 1000
+    scene: SceneConfig = SceneConfig()
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, record: dict[str, Any]) -> "SplitSpec":
+        scene = record["scene"]
+        scene = SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in scene.items()})
+        return cls(record["split"], record["instances"], record["seed"], record["frames_per_scene"], scene)
+
+
+def _catalog_record(catalog: Catalog) -> dict[str, Any]:
+    return {"format_version": FORMAT_VERSION, "catalog": dataclasses.asdict(catalog)}
+
+
+def _describe_mismatch(found: dict, expected: dict, prefix: str = "") -> list[str]:
+    """Keys whose values differ between two nested records, as ``key: found != expected`` lines."""
+    lines = []
+    for key in sorted(set(found) | set(expected)):
+        a, b = found.get(key), expected.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            lines += _describe_mismatch(a, b, f"{prefix}{key}.")
+        elif a != b:
+            lines.append(f"{prefix}{key}: {a!r} on disk, {b!r} asked for")
+    return lines
+
+
+def _check_record(path: Path, expected: dict, what: str) -> None:
+    """Raise a :class:`DatasetError` listing the differences if ``path`` holds other settings than ``expected``."""
+    found = read_json(path)
+    # JSON has no tuples: compare through a JSON round trip
+    expected = json.loads(json.dumps(expected))
+    differences = _describe_mismatch(found, expected)
+    if differences:
+        raise DatasetError(
+            f"{path} was written with other {what} than asked for:\n  " + "\n  ".join(differences)
+            + "\nUse the same settings to add to or complete it, or write to another --out folder."
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Models: meshes, info, points, categories
+# ---------------------------------------------------------------------------------------------
+
+
+def catalog_instances(catalog: Catalog) -> list[Instance]:
+    """Every instance of the catalog in obj_id order (category by category, then train, val, test)."""
+    return [i for c in CATEGORIES for s in SPLITS_OF_INSTANCES for i in catalog.instances(s, c)]
+
+
+def _ply_bytes(instance: Instance) -> bytes:
+    """The instance's mesh as a binary PLY in millimetres (BOP's unit)."""
+    mesh = instance.mesh.copy()
+    mesh.apply_scale(1000.0)
+    return mesh.export(file_type="ply", encoding="binary")
+
+
+def _model_info(instance: Instance) -> dict[str, Any]:
+    lo, hi = instance.mesh.bounds * 1000.0
+    info = {
+        "diameter": instance.diameter * 1000.0,
+        "min_x": lo[0], "min_y": lo[1], "min_z": lo[2],
+        "size_x": hi[0] - lo[0], "size_y": hi[1] - lo[1], "size_z": hi[2] - lo[2],
+    }  # fmt: skip
+    if instance.symmetric:
+        offset = instance.symmetry_offset if instance.symmetry_offset is not None else np.zeros(3)
+        info["symmetries_continuous"] = [{"axis": list(map(float, instance.symmetry_axis)), "offset": list(map(float, offset * 1000.0))}]
+    return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in info.items()}
+
+
+def write_models(root: Path, catalog: Catalog) -> None:
+    """Write ``dataset.json``, ``categories.json``, ``models/`` and ``models_points/`` (skipping what exists).
+
+    Raises:
+        DatasetError: if ``root`` already holds a dataset built from another catalog.
+    """
+    record = _catalog_record(catalog)
+    if (root / "dataset.json").exists():
+        _check_record(root / "dataset.json", record, "shapes (catalog)")
+    categories, models_info = {}, {}
+    for obj_id, instance in enumerate(catalog_instances(catalog), start=1):
+        categories[str(obj_id)] = {
+            "instance_id": instance.instance_id,
+            "category": instance.category,
+            "class_id": CATEGORIES.index(instance.category) + 1,
+            "symmetric": bool(instance.symmetric),
+            "split": catalog.split_of(instance.instance_id),
+        }
+        models_info[str(obj_id)] = _model_info(instance)
+        ply = root / "models" / f"obj_{obj_id:06d}.ply"
+        if not ply.exists():
+            write_bytes(ply, _ply_bytes(instance))
+        points = root / "models_points" / f"obj_{obj_id:06d}.npy"
+        if not points.exists():
+            with atomic_path(points) as tmp:
+                with open(tmp, "wb") as f:
+                    np.save(f, np.asarray(instance.points, np.float32))
+    write_json(root / "models" / "models_info.json", models_info)
+    write_json(root / "categories.json", categories)
+    write_json(root / "dataset.json", record)
+
+
+def obj_ids_by_instance(catalog: Catalog) -> dict[str, int]:
+    """``instance_id -> obj_id`` (1-based, in :func:`catalog_instances` order)."""
+    return {instance.instance_id: obj_id for obj_id, instance in enumerate(catalog_instances(catalog), start=1)}
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing frames
+# ---------------------------------------------------------------------------------------------
+
+
+def frame_location(k: int, frames_per_scene: int) -> tuple[int, int]:
+    """``(scene, image)`` numbers of frame ``k``."""
+    return divmod(int(k), int(frames_per_scene))
+
+
+def _png(array: np.ndarray) -> bytes:
+    ok, buffer = cv2.imencode(".png", array)
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return buffer.tobytes()
+
+
+def _pose_record(T_cam_obj: np.ndarray) -> dict[str, list[float]]:
+    """BOP's ``cam_R_m2c`` (row-major 9) and ``cam_t_m2c`` (millimetres)."""
+    return {"cam_R_m2c": T_cam_obj[:3, :3].ravel().tolist(), "cam_t_m2c": (T_cam_obj[:3, 3] * 1000.0).tolist()}
+
+
+def frame_record(frame: Frame, obj_ids: dict[str, int]) -> dict[str, Any]:
+    """The JSON record of one frame: BOP's per-image entries of scene_gt, scene_camera and scene_gt_info."""
+    return {
+        "camera": {
+            "cam_K": frame.K.ravel().tolist(),
+            "depth_scale": DEPTH_SCALE,
+            "cam_R_w2c": frame.T_cam_world[:3, :3].ravel().tolist(),
+            "cam_t_w2c": (frame.T_cam_world[:3, 3] * 1000.0).tolist(),
+        },
+        "gt": [{"obj_id": obj_ids[o.instance_id], **_pose_record(o.T_cam_obj)} for o in frame.objects],
+        "gt_info": [
+            {
+                "bbox_obj": o.bbox_obj,
+                "bbox_visib": o.bbox_visib,
+                "px_count_all": o.px_count_all,
+                "px_count_valid": o.px_count_all,
+                "px_count_visib": o.px_count_visib,
+                "visib_fract": o.visib_fract,
+            }
+            for o in frame.objects
+        ],
+        "caret": {"instance_ids": [o.instance_id for o in frame.objects], **frame.info},
+    }
+
+
+def write_frame(split_dir: Path, k: int, frame: Frame, obj_ids: dict[str, int], frames_per_scene: int) -> None:
+    """Write frame ``k``'s images, masks and finally its ``frame_gt`` record, each atomically."""
+    scene, im = frame_location(k, frames_per_scene)
+    d = split_dir / f"{scene:06d}"
+    write_bytes(d / "rgb" / f"{im:06d}.png", _png(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)))
+    depth = np.round(frame.depth * 1000.0 / DEPTH_SCALE).clip(0, 65535).astype(np.uint16)
+    write_bytes(d / "depth" / f"{im:06d}.png", _png(depth))
+    for gt, _ in enumerate(frame.objects):
+        write_bytes(d / "mask_visib" / f"{im:06d}_{gt:06d}.png", _png(((frame.instance_mask == gt) * 255).astype(np.uint8)))
+    write_bytes(d / "segmentation" / f"{im:06d}.png", _png((frame.instance_mask.astype(np.int32) + 1).astype(np.uint8)))
+    write_json(d / "frame_gt" / f"{im:06d}.json", frame_record(frame, obj_ids))
+
+
+def _frame_done(split_dir: Path, k: int, frames_per_scene: int) -> bool:
+    scene, im = frame_location(k, frames_per_scene)
+    return (split_dir / f"{scene:06d}" / "frame_gt" / f"{im:06d}.json").exists()
+
+
+def assemble_scene(scene_dir: Path) -> int:
+    """Write a scene folder's BOP JSON files from its ``frame_gt`` records; returns the number of frames."""
+    records = {int(p.stem): read_json(p) for p in sorted((scene_dir / "frame_gt").glob("*.json"))}
+    write_json(scene_dir / "scene_gt.json", {str(im): r["gt"] for im, r in records.items()})
+    write_json(scene_dir / "scene_camera.json", {str(im): r["camera"] for im, r in records.items()})
+    write_json(scene_dir / "scene_gt_info.json", {str(im): r["gt_info"] for im, r in records.items()})
+    return len(records)
+
+
+def _remove_stray_temporaries(split_dir: Path) -> int:
+    """Delete temporary files left by an interrupted run; returns how many."""
+    stray = list(split_dir.rglob(".*.tmp"))
+    for path in stray:
+        path.unlink(missing_ok=True)
+    return len(stray)
+
+
+@dataclass
+class _WorkerState:
+    spec: SplitSpec
+    split_dir: Path
+    pool: dict[str, list[Instance]]
+    distractors: list[Path]
+    obj_ids: dict[str, int]
+    renderer: SceneRenderer
+
+
+_STATE: _WorkerState | None = None
+
+
+def _init_worker(root: str, spec_record: dict, catalog_record: dict) -> None:
+    """Per-process set-up: the catalog's instances, the distractor list and a pybullet client."""
+    global _STATE
+    torch.set_num_threads(1)
+    spec = SplitSpec.from_json(spec_record)
+    catalog = build_catalog(**catalog_record)
+    pool = {c: catalog.instances(spec.instances, c) for c in CATEGORIES}
+    _STATE = _WorkerState(
+        spec,
+        Path(root) / spec.split,
+        pool,
+        distractor_paths(),
+        obj_ids_by_instance(catalog),
+        SceneRenderer(spec.scene, cache_dir=Path(root) / ".cache"),
+    )
+
+
+def render_frame_k(state: _WorkerState, k: int) -> Frame:
+    """Frame ``k`` of a split: its contents and every random draw come from ``default_rng([seed, k])``."""
+    rng = np.random.default_rng([state.spec.seed, int(k)])
+    instances, distractors = choose_scene(rng, state.pool, state.distractors, state.spec.scene)
+    return state.renderer.render(instances, distractors, rng)
+
+
+def _generate_one(k: int) -> tuple[int, int]:
+    """Worker job: render and write frame ``k``; returns ``(k, number of annotated objects)``."""
+    state = _STATE
+    frame = render_frame_k(state, k)
+    write_frame(state.split_dir, k, frame, state.obj_ids, state.spec.frames_per_scene)
+    return k, len(frame.objects)
+
+
+@dataclass
+class GenerateReport:
+    """What :func:`generate` did."""
+
+    written: int
+    skipped: int
+    seconds: float
+    split_dir: Path
+
+    @property
+    def frames_per_second(self) -> float:
+        return self.written / self.seconds if self.seconds > 0 else float("nan")
+
+
+def generate(
+    root: str | Path,
+    spec: SplitSpec,
+    num_frames: int,
+    *,
+    catalog: Catalog | None = None,
+    workers: int = 1,
+    start: int = 0,
+    progress: bool = True,
+) -> GenerateReport:
+    """Write frames ``start .. num_frames - 1`` of a split (those not written yet) and assemble the BOP files.
+
+    Args:
+        root: dataset folder (created if needed).
+        spec: the split's settings; must match those of frames already written there.
+        num_frames: end of the frame range (exclusive).
+        catalog: the shapes (default: :func:`caret.shapes.build_catalog`'s defaults).
+        workers: processes rendering in parallel (1: in this process).
+        start: first frame of the range, so that machines can share one dataset by disjoint ranges.
+        progress: show a progress bar.
+
+    Returns:
+        A :class:`GenerateReport`.
+
+    Raises:
+        DatasetError: if ``root`` holds a dataset with other settings.
+    """
+    root = Path(root)
+    catalog = catalog or build_catalog()
+    if spec.instances not in SPLITS_OF_INSTANCES:
+        raise ValueError(f"SplitSpec.instances must be one of {SPLITS_OF_INSTANCES}, not {spec.instances!r}")
+    split_dir = root / spec.split
+    write_models(root, catalog)
+    if (split_dir / "split.json").exists():
+        _check_record(split_dir / "split.json", spec.to_json(), "split settings")
+    else:
+        write_json(split_dir / "split.json", spec.to_json())
+    _remove_stray_temporaries(split_dir)
+    todo = [k for k in range(start, num_frames) if not _frame_done(split_dir, k, spec.frames_per_scene)]
+    began = time.perf_counter()
+    init_args = (str(root), spec.to_json(), dataclasses.asdict(catalog))
+    bar = tqdm(total=len(todo), desc=f"generate {spec.split}", unit="frame", disable=not progress)
+    if workers <= 1:
+        _init_worker(*init_args)
+        try:
+            for k in todo:
+                _generate_one(k)
+                bar.update()
+        finally:
+            _STATE.renderer.close()
+    else:
+        # fork (where the OS has it) lets workers inherit the shapes already built here for write_models;
+        # workers use numpy, OpenCV and pybullet only, never torch, so forking after importing torch is safe.
+        context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
+        # maxtasksperchild restarts workers now and then: pybullet leaks a little memory per reset.
+        with context.Pool(workers, initializer=_init_worker, initargs=init_args, maxtasksperchild=2000) as pool:
+            for _ in pool.imap_unordered(_generate_one, todo, chunksize=1):
+                bar.update()
+    bar.close()
+    seconds = time.perf_counter() - began
+    scenes = sorted({frame_location(k, spec.frames_per_scene)[0] for k in range(start, num_frames)})
+    for scene in scenes:
+        if (split_dir / f"{scene:06d}" / "frame_gt").exists():
+            assemble_scene(split_dir / f"{scene:06d}")
+    return GenerateReport(len(todo), num_frames - start - len(todo), seconds, split_dir)
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FrameAnnotation:
+    """One annotated object of a stored frame (object frame = the mesh's authoring frame)."""
+
+    obj_id: int
+    T_cam_obj: np.ndarray  # (4, 4) float64, metres
+    visib_fract: float
+    bbox_visib: list[int]
+
+
+@dataclass
+class ModelInfo:
+    """What the reader knows of one object model."""
+
+    obj_id: int
+    instance_id: str
+    category: str
+    class_id: int
+    symmetric: bool
+    diameter: float  # metres
+    points: np.ndarray  # (P, 3) float32, metres, object frame
+
+
+def _read_image(path: Path, flags: int) -> np.ndarray:
+    image = cv2.imread(str(path), flags)
+    if image is None:
+        raise DatasetError(
+            f"{path} is missing or unreadable (truncated?). Repair the dataset with the same generate command "
+            "plus --repair: it re-renders every frame with a broken file."
+        )
+    return image
+
+
+class FrameStore:
+    """Read access to one split of a dataset written by :func:`generate`.
+
+    Args:
+        root: dataset folder.
+        split: split folder name.
+        expect: optional ``{"scene": {...}, "seed": ...}`` (a partial split.json): raise if the split was
+            written with other settings.
+
+    Raises:
+        DatasetError: for a missing folder, a missing or broken settings file, or unfinished scenes.
+    """
+
+    def __init__(self, root: str | Path, split: str, expect: dict | None = None):
+        self.root = Path(root)
+        self.split_dir = self.root / split
+        if not (self.root / "dataset.json").exists():
+            raise DatasetError(
+                f"{self.root} is not a caret dataset (no dataset.json): check the path, or create it with "
+                f"`python -m caret generate --out {self.root} --split {split}`"
+            )
+        if not (self.split_dir / "split.json").exists():
+            present = sorted(p.parent.name for p in self.root.glob("*/split.json"))
+            raise DatasetError(f"{self.root} has no split {split!r} (it has {present or 'none'}); generate it first")
+        version = read_json(self.root / "dataset.json").get("format_version")
+        if version != FORMAT_VERSION:
+            raise DatasetError(f"{self.root} has format version {version}, this caret reads {FORMAT_VERSION}: regenerate it")
+        self.spec = SplitSpec.from_json(read_json(self.split_dir / "split.json"))
+        if expect:
+            found = self.spec.to_json()
+            differences = _describe_mismatch({k: found[k] for k in expect}, json.loads(json.dumps(expect)))
+            if differences:
+                raise DatasetError(f"{self.split_dir} was written with other settings than expected:\n  " + "\n  ".join(differences))
+        self.models = self._read_models()
+        self.frames: list[tuple[Path, int, dict, list[FrameAnnotation]]] = []
+        for scene_dir in sorted(p for p in self.split_dir.iterdir() if p.is_dir() and p.name.isdigit()):
+            self.frames += self._index_scene(scene_dir)
+        if not self.frames:
+            raise DatasetError(f"{self.split_dir} holds no frames: run `python -m caret generate` for it")
+
+    def _read_models(self) -> dict[int, ModelInfo]:
+        categories = read_json(self.root / "categories.json")
+        info = read_json(self.root / "models" / "models_info.json")
+        models = {}
+        for key, c in categories.items():
+            path = self.root / "models_points" / f"obj_{int(key):06d}.npy"
+            try:
+                points = np.load(path)
+            except (OSError, ValueError) as err:
+                raise DatasetError(f"{path} is missing or broken ({err}): rerun generate to rewrite the models") from None
+            models[int(key)] = ModelInfo(
+                int(key), c["instance_id"], c["category"], c["class_id"], c["symmetric"], info[key]["diameter"] / 1000.0, points
+            )
+        return models
+
+    def _index_scene(self, scene_dir: Path):
+        names = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json")
+        if not all((scene_dir / n).exists() for n in names):
+            raise DatasetError(f"{scene_dir} is unfinished (no {names[0]}): rerun the generate command to complete it")
+        gt, camera, info = (read_json(scene_dir / n) for n in names)
+        n_marks = len(list((scene_dir / "frame_gt").glob("*.json")))
+        if n_marks != len(gt):
+            raise DatasetError(f"{scene_dir}: scene_gt.json lists {len(gt)} frames but {n_marks} are written: rerun generate to reassemble it")
+        frames = []
+        for im in sorted(gt, key=int):
+            annotations = [
+                FrameAnnotation(
+                    g["obj_id"],
+                    _pose_from_record(g),
+                    gi["visib_fract"],
+                    gi["bbox_visib"],
+                )
+                for g, gi in zip(gt[im], info[im])
+            ]
+            frames.append((scene_dir, int(im), camera[im], annotations))
+        return frames
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    def K(self, index: int) -> np.ndarray:
+        """(3, 3) float64 intrinsics of frame ``index``."""
+        return np.asarray(self.frames[index][2]["cam_K"], np.float64).reshape(3, 3)
+
+    def annotations(self, index: int) -> list[FrameAnnotation]:
+        return self.frames[index][3]
+
+    def rgb(self, index: int) -> np.ndarray:
+        """(H, W, 3) uint8 RGB."""
+        scene_dir, im, _, _ = self.frames[index]
+        return cv2.cvtColor(_read_image(scene_dir / "rgb" / f"{im:06d}.png", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+
+    def depth(self, index: int) -> np.ndarray:
+        """(H, W) float32 z-depth in metres (0 = no depth)."""
+        scene_dir, im, camera, _ = self.frames[index]
+        raw = _read_image(scene_dir / "depth" / f"{im:06d}.png", cv2.IMREAD_UNCHANGED)
+        return raw.astype(np.float32) * camera["depth_scale"] / 1000.0
+
+    def instance_mask(self, index: int) -> np.ndarray:
+        """(H, W) int64: the index of the visible annotated object per pixel, -1 elsewhere."""
+        scene_dir, im, _, _ = self.frames[index]
+        return _read_image(scene_dir / "segmentation" / f"{im:06d}.png", cv2.IMREAD_UNCHANGED).astype(np.int64) - 1
+
+    def mask_visib(self, index: int, gt: int) -> np.ndarray:
+        """(H, W) bool BOP visible mask of annotation ``gt``."""
+        scene_dir, im, _, _ = self.frames[index]
+        return _read_image(scene_dir / "mask_visib" / f"{im:06d}_{gt:06d}.png", cv2.IMREAD_UNCHANGED) > 0
+
+
+def _pose_from_record(record: dict) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(record["cam_R_m2c"], np.float64).reshape(3, 3)
+    T[:3, 3] = np.asarray(record["cam_t_m2c"], np.float64) / 1000.0
+    return T
+
+
+def broken_frames(root: str | Path, split: str) -> list[int]:
+    """Frames whose files are missing or do not decode (checked image by image); they can be regenerated."""
+    split_dir = Path(root) / split
+    spec = SplitSpec.from_json(read_json(split_dir / "split.json"))
+    broken = []
+    for mark in sorted(split_dir.glob("*/frame_gt/*.json")):
+        scene_dir, im = mark.parent.parent, int(mark.stem)
+        k = int(scene_dir.name) * spec.frames_per_scene + im
+        try:
+            record = read_json(mark)
+            files = [scene_dir / "rgb" / f"{im:06d}.png", scene_dir / "depth" / f"{im:06d}.png", scene_dir / "segmentation" / f"{im:06d}.png"]
+            files += [scene_dir / "mask_visib" / f"{im:06d}_{gt:06d}.png" for gt in range(len(record["gt"]))]
+            if any(cv2.imread(str(f), cv2.IMREAD_UNCHANGED) is None for f in files):
+                broken.append(k)
+        except (ValueError, KeyError, FileNotFoundError):
+            broken.append(k)
+    return broken
+
+
+def repair(root: str | Path, split: str) -> list[int]:
+    """Un-mark broken frames (delete their ``frame_gt`` record) so that the next :func:`generate` rewrites them."""
+    split_dir = Path(root) / split
+    spec = SplitSpec.from_json(read_json(split_dir / "split.json"))
+    broken = broken_frames(root, split)
+    for k in broken:
+        scene, im = frame_location(k, spec.frames_per_scene)
+        (split_dir / f"{scene:06d}" / "frame_gt" / f"{im:06d}.json").unlink(missing_ok=True)
+    return broken
+
+
+# ---------------------------------------------------------------------------------------------
+# Training targets
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class TargetSizes:
+    """Output sizes of the network's heads (thesis section 4.2.1) and the heatmap's Gaussian width."""
+
+    seg: int = 128
+    zmap: int = 64
+    heatmap: int = 32
+    heatmap_sigma: float = 1.0  # pixels of the heatmap
+
+
+def _resize_nearest(labels: torch.Tensor, size: int) -> torch.Tensor:
+    """(B, H, W) integer labels -> (B, size, size), sampling the nearest pixel centre."""
+    return torch.nn.functional.interpolate(labels[:, None].float(), size=(size, size), mode="nearest-exact")[:, 0].long()
+
+
+def dense_targets(
+    instance_mask: torch.Tensor,
+    categories: torch.Tensor,
+    origins_cam: torch.Tensor,
+    K: torch.Tensor,
+    num_categories: int = len(CATEGORIES),
+    sizes: TargetSizes = TargetSizes(),
+) -> dict[str, torch.Tensor]:
+    """Segmentation, z-map and origin-heatmap targets for a batch, for given object origins.
+
+    The origin is the point whose pixel the heatmap marks and whose depth the z-map holds: the object
+    frame's origin for stored labels, or the *predicted canonical* origin during CaRET training (thesis
+    eq. 4.6-4.7), which is why this is a batched torch function usable inside the training step.
+
+    Args:
+        instance_mask: (B, H, W) int64, index of the visible object per pixel, -1 elsewhere.
+        categories: (B, M) int64 class ids (1..N) of the objects, 0 for padding.
+        origins_cam: (B, M, 3) origins in the camera frame, metres.
+        K: (B, 3, 3) intrinsics of the (H, W) image.
+        num_categories: N.
+        sizes: output sizes.
+
+    Returns:
+        ``seg`` (B, S, S) int64 class ids; ``zmap`` (B, N, Z, Z) float32 origin depth at the object's
+        visible pixels (0 elsewhere); ``zmask`` (B, N, Z, Z) bool where ``zmap`` is defined; ``heatmap``
+        (B, N, R, R) float32 Gaussians peaking at exactly 1 on the pixel of each projected origin
+        (combined by maximum; an origin outside the image gives none).
+    """
+    B, H, W = instance_mask.shape
+    device = instance_mask.device
+    padded_cats = torch.cat((torch.zeros(B, 1, dtype=torch.long, device=device), categories.long()), 1)  # index 0: background
+    seg = padded_cats.gather(1, (_resize_nearest(instance_mask, sizes.seg) + 1).flatten(1)).view(B, sizes.seg, sizes.seg)
+
+    small = _resize_nearest(instance_mask, sizes.zmap) + 1  # (B, Z, Z), 0 = background
+    z_per_object = torch.cat((torch.zeros(B, 1, device=device), origins_cam[..., 2].float()), 1)
+    z = z_per_object.gather(1, small.flatten(1)).view_as(small)
+    cls = padded_cats.gather(1, small.flatten(1)).view_as(small)
+    onehot = torch.nn.functional.one_hot(cls, num_categories + 1)[..., 1:].permute(0, 3, 1, 2).bool()  # (B, N, Z, Z)
+    zmap = onehot * z[:, None]
+
+    uvw = origins_cam.float() @ K.float().transpose(-1, -2)
+    uv = uvw[..., :2] / uvw[..., 2:].clamp_min(1e-6)  # (B, M, 2) image pixels
+    scale = torch.tensor([sizes.heatmap / W, sizes.heatmap / H], device=device)
+    peak = torch.round((uv + 0.5) * scale - 0.5)  # the heatmap pixel containing the origin
+    inside = (peak >= 0).all(-1) & (peak < sizes.heatmap).all(-1) & (uvw[..., 2] > 0) & (categories > 0)
+    grid = torch.arange(sizes.heatmap, device=device, dtype=torch.float32)
+    gx = torch.exp(-((grid - peak[..., 0:1]) ** 2) / (2 * sizes.heatmap_sigma**2))  # (B, M, R)
+    gy = torch.exp(-((grid - peak[..., 1:2]) ** 2) / (2 * sizes.heatmap_sigma**2))
+    blobs = gy[..., :, None] * gx[..., None, :] * inside[..., None, None]  # (B, M, R, R)
+    owner = torch.nn.functional.one_hot(categories.long(), num_categories + 1)[..., 1:].float()  # (B, M, N)
+    heatmap = (blobs[:, :, None] * owner[..., None, None]).amax(1)  # (B, N, R, R)
+    return {"seg": seg, "zmap": zmap.float(), "zmask": onehot, "heatmap": heatmap}
+
+
+# ---------------------------------------------------------------------------------------------
+# torch Datasets
+# ---------------------------------------------------------------------------------------------
+
+
+def _to_sample(
+    rgb: np.ndarray,
+    instance_mask: np.ndarray,
+    K: np.ndarray,
+    annotations: Sequence[tuple[ModelInfo, np.ndarray, float]],
+    max_objects: int,
+    sizes: TargetSizes,
+) -> dict[str, torch.Tensor]:
+    """One training sample from a frame's arrays; annotations are ``(model, T_cam_obj, visib_fract)``."""
+    M = max_objects
+    P = max((m.points.shape[0] for m, _, _ in annotations), default=1)
+    category = torch.zeros(M, dtype=torch.long)
+    T = torch.eye(4).repeat(M, 1, 1)
+    points = torch.zeros(M, P, 3)
+    symmetric = torch.zeros(M, dtype=torch.bool)
+    diameter = torch.zeros(M)
+    obj_id = torch.zeros(M, dtype=torch.long)
+    visib = torch.zeros(M)
+    for j, (model, T_cam_obj, visib_fract) in enumerate(annotations[:M]):
+        category[j] = model.class_id
+        T[j] = torch.as_tensor(T_cam_obj, dtype=torch.float32)
+        points[j, : model.points.shape[0]] = torch.from_numpy(model.points)
+        symmetric[j] = model.symmetric
+        diameter[j] = model.diameter
+        obj_id[j] = model.obj_id
+        visib[j] = visib_fract
+    K_t = torch.as_tensor(K, dtype=torch.float32)
+    mask = torch.from_numpy(np.where(instance_mask < M, instance_mask, -1).astype(np.int64))
+    targets = dense_targets(mask[None], category[None], T[None, :, :3, 3], K_t[None], sizes=sizes)
+    return {
+        "image": torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float() / 255.0,
+        "K": K_t,
+        "valid": category > 0,
+        "category": category,
+        "T_cam_obj": T,
+        "points": points,
+        "symmetric": symmetric,
+        "diameter": diameter,
+        "obj_id": obj_id,
+        "visib_fract": visib,
+        "instance_mask": mask,
+        **{k: v[0] for k, v in targets.items()},
+    }
+
+
+class PoseDataset(torch.utils.data.Dataset):
+    """Training samples from a stored split: the image, masks, poses, ``K``, the instances' points, and
+    the segmentation / z-map / heatmap targets at the network's output sizes (for the object origins).
+
+    Each item is a dict of tensors (objects padded to ``max_objects``; ``valid`` says which are real):
+    ``image`` (3, H, W) float32 in [0, 1]; ``K`` (3, 3); ``category`` (M,) class ids; ``T_cam_obj``
+    (M, 4, 4); ``points`` (M, P, 3) object-frame surface points, metres; ``symmetric``, ``diameter``,
+    ``obj_id``, ``visib_fract`` (M,); ``instance_mask`` (H, W) int64; ``seg`` (128, 128); ``zmap``,
+    ``zmask`` (N, 64, 64); ``heatmap`` (N, 32, 32). Images are not augmented here: the training step does
+    that on whole batches (:mod:`caret.augment`).
+
+    Args:
+        root: dataset folder.
+        split: split folder name.
+        sizes: target sizes.
+        expect: settings the split must have been written with (see :class:`FrameStore`).
+    """
+
+    def __init__(self, root: str | Path, split: str, sizes: TargetSizes = TargetSizes(), expect: dict | None = None):
+        self.store = FrameStore(root, split, expect)
+        self.sizes = sizes
+        self.max_objects = self.store.spec.scene.per_category * len(CATEGORIES)
+
+    def __len__(self) -> int:
+        return len(self.store)
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        store = self.store
+        annotations = [(store.models[a.obj_id], a.T_cam_obj, a.visib_fract) for a in store.annotations(index)]
+        return _to_sample(store.rgb(index), store.instance_mask(index), store.K(index), annotations, self.max_objects, self.sizes)
+
+
+class MixedDataset(torch.utils.data.Dataset):
+    """Stored frames mixed with frames rendered on the fly (thesis section 4.1.2).
+
+    Item ``i`` is a fresh frame with probability ``fresh_fraction``, decided by ``(seed, epoch, i)``;
+    fresh frames are drawn with the stored split's settings but from their own stream of seeds, so they
+    never repeat a stored frame. Call :meth:`set_epoch` at the start of each epoch for new fresh frames.
+    Rendering takes about 0.1-0.2 s a frame: use DataLoader workers, and a small fraction on a CPU.
+
+    Args:
+        stored: the stored split.
+        fresh_fraction: share of items rendered on the fly, in [0, 1].
+        seed: seed of the mixing and of the fresh frames.
+    """
+
+    def __init__(self, stored: PoseDataset, fresh_fraction: float, seed: int = 0):
+        if not 0.0 <= fresh_fraction <= 1.0:
+            raise ValueError(f"fresh_fraction must be in [0, 1], got {fresh_fraction}")
+        self.stored = stored
+        self.fresh_fraction = fresh_fraction
+        self.seed = seed
+        self.epoch = 0
+        self._state: _WorkerState | None = None
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return len(self.stored)
+
+    def is_fresh(self, index: int) -> bool:
+        return bool(np.random.default_rng([self.seed, self.epoch, int(index), 1]).random() < self.fresh_fraction)
+
+    def _worker_state(self) -> _WorkerState:
+        if self._state is None:  # built lazily, once per DataLoader worker process
+            store = self.stored.store
+            catalog = build_catalog(**read_json(store.root / "dataset.json")["catalog"])
+            spec = store.spec
+            self._state = _WorkerState(
+                spec,
+                store.split_dir,
+                {c: catalog.instances(spec.instances, c) for c in CATEGORIES},
+                distractor_paths(),
+                obj_ids_by_instance(catalog),
+                SceneRenderer(spec.scene, cache_dir=store.root / ".cache"),
+            )
+        return self._state
+
+    def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
+        if not self.is_fresh(index):
+            return self.stored[index]
+        state = self._worker_state()
+        rng = np.random.default_rng([self.seed, self.epoch, int(index), 2])
+        instances, distractors = choose_scene(rng, state.pool, state.distractors, state.spec.scene)
+        frame = state.renderer.render(instances, distractors, rng)
+        models = self.stored.store.models
+        annotations = [(models[state.obj_ids[o.instance_id]], o.T_cam_obj, o.visib_fract) for o in frame.objects]
+        return _to_sample(frame.rgb, frame.instance_mask.astype(np.int64), frame.K, annotations, self.stored.max_objects, self.stored.sizes)

@@ -1,0 +1,693 @@
+"""Cluttered scenes with pybullet: drop, settle, light, texture, camera, render -> one annotated frame.
+
+This is the thesis's Stillleben step (section 4.1.1) done on a CPU: objects are dropped into a pile on a
+textured plane (or into a bin) and simulated until at rest; the light, the ground texture, the objects'
+materials and a camera on a shell around the pile are drawn at random; TinyRenderer renders RGB, depth and
+segmentation with shadows.
+
+Conventions (see ``docs/conventions.md``):
+
+* The camera is OpenCV's (x right, y down, z forward) with intrinsics ``K``. pybullet's OpenGL camera is
+  converted here and nowhere else: view = ``diag(1, -1, -1, 1) @ T_cam_world``; the projection is built
+  from ``K`` (:func:`opengl_projection`).
+* Every object's pose is ``T_cam_obj`` in the object's *authoring* frame (the frame of its mesh), not its
+  centre-of-mass frame, which is what pybullet reports.
+* Frame ``k`` of a dataset depends only on ``(seed, k)``: each frame is simulated in a freshly reset world
+  with bodies created in a fixed order, so a worker's history cannot change the result.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Sequence
+
+import cv2
+import numpy as np
+import pybullet
+import pybullet_utils.bullet_client as bullet_client
+
+from caret.shapes import CATEGORIES, Instance
+
+OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
+"""Camera-axis flip between OpenCV (x right, y down, z forward) and OpenGL (x right, y up, z backward)."""
+
+TINYRENDERER_ROW_OFFSET = 1.0
+"""TinyRenderer samples image rows one pixel off from OpenGL's convention (columns are exact): measured
+by rendering spheres at known camera-frame points, and checked by ``tests/test_scenes.py``."""
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Everything that defines how a frame is drawn. Stored with a dataset, checked when it is read.
+
+    Attributes:
+        width, height: image size, pixels.
+        focal: focal length ``fx = fy``, pixels (280 px at 256 x 256 gives a 49-degree field of view).
+        near, far: clipping planes, metres.
+        per_category: instances of each category in a scene (the thesis: 1).
+        distractors: distractor objects from pybullet_data (the thesis: 1 YCB object).
+        container: ``"plane"`` (a pile on a textured plane) or ``"bin"`` (inside four walls).
+        shadows: render shadows.
+        drop_radius: objects start within this horizontal radius of the centre, metres.
+        camera_distance: range of the camera's distance to the pile, metres.
+        camera_elevation_deg: range of the camera's elevation above the ground plane, degrees.
+        camera_roll_deg: largest roll of the camera about its optical axis, degrees.
+        texture_pool: number of procedural ground textures.
+        settle_steps: most physics steps (240 Hz) to wait for the pile to come to rest.
+        redrops: how often an object that fell off the ground is dropped again.
+    """
+
+    width: int = 256
+    height: int = 256
+    focal: float = 280.0
+    near: float = 0.05
+    far: float = 4.0
+    per_category: int = 1
+    distractors: int = 2
+    container: str = "plane"
+    shadows: bool = True
+    drop_radius: float = 0.08
+    camera_distance: tuple[float, float] = (0.5, 0.85)
+    camera_elevation_deg: tuple[float, float] = (30.0, 80.0)
+    camera_roll_deg: float = 10.0
+    texture_pool: int = 32
+    settle_steps: int = 480
+    redrops: int = 2
+
+    def __post_init__(self):
+        if self.container not in ("plane", "bin"):
+            raise ValueError(f"SceneConfig.container must be 'plane' or 'bin', not {self.container!r}")
+        if self.width < 16 or self.height < 16:
+            raise ValueError(f"image size {self.width}x{self.height} is too small (>= 16 x 16)")
+        if not 0 < self.near < self.far:
+            raise ValueError(f"need 0 < near < far, got near={self.near}, far={self.far}")
+
+    @property
+    def intrinsics(self) -> np.ndarray:
+        """``K`` (3, 3) float64, principal point at the image centre ((W - 1) / 2, (H - 1) / 2)."""
+        return np.array(
+            [[self.focal, 0.0, (self.width - 1) / 2], [0.0, self.focal, (self.height - 1) / 2], [0.0, 0.0, 1.0]]
+        )
+
+
+@dataclass
+class ObjectLabel:
+    """Ground truth of one annotated object in a frame.
+
+    Attributes:
+        instance_id: the shape's instance id (``caret.shapes.Instance.instance_id``).
+        category: category name.
+        T_cam_obj: (4, 4) float64 pose of the object's authoring frame in the camera, metres.
+        px_count_all: pixels the object would cover if nothing occluded it (its projected triangles,
+            filled: this counts boundary pixels that are only partly covered, so ``visib_fract`` of an
+            unoccluded object is a few percent below 1).
+        px_count_visib: pixels where it is visible.
+        visib_fract: ``px_count_visib / px_count_all`` (0 when it is outside the image).
+        bbox_obj: ``[x, y, w, h]`` of the unoccluded silhouette (``[-1, -1, -1, -1]`` if empty).
+        bbox_visib: ``[x, y, w, h]`` of the visible mask (``[-1, -1, -1, -1]`` if empty).
+    """
+
+    instance_id: str
+    category: str
+    T_cam_obj: np.ndarray
+    px_count_all: int
+    px_count_visib: int
+    visib_fract: float
+    bbox_obj: list[int]
+    bbox_visib: list[int]
+
+    @property
+    def category_id(self) -> int:
+        """1-based class index (0 is the background)."""
+        return CATEGORIES.index(self.category) + 1
+
+
+@dataclass
+class Frame:
+    """One rendered, annotated frame.
+
+    Attributes:
+        rgb: (H, W, 3) uint8.
+        depth: (H, W) float32 z-depth in metres, 0 where nothing was rendered.
+        class_mask: (H, W) uint8 category id per pixel, 0 for background and distractors.
+        instance_mask: (H, W) int16 index into ``objects`` per pixel, -1 elsewhere.
+        objects: annotations of the category objects (distractors are not annotated).
+        K: (3, 3) float64 intrinsics.
+        T_cam_world: (4, 4) float64 camera extrinsics.
+        info: the random draws (light, camera) for reference.
+    """
+
+    rgb: np.ndarray
+    depth: np.ndarray
+    class_mask: np.ndarray
+    instance_mask: np.ndarray
+    objects: list[ObjectLabel]
+    K: np.ndarray
+    T_cam_world: np.ndarray
+    info: dict = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera conversions (pure functions)
+# ---------------------------------------------------------------------------------------------
+
+
+def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0, up: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """``T_world_cam`` of an OpenCV camera at ``eye`` looking at ``target``.
+
+    Args:
+        eye: (3,) camera position in the world, metres.
+        target: (3,) point the optical axis passes through.
+        roll: rotation about the optical axis, radians.
+        up: world direction that appears "up" in the image (before roll); must not be parallel to the view.
+
+    Returns:
+        (4, 4) float64 ``T_world_cam``: columns of its rotation are the camera's x (right), y (down) and
+        z (forward) axes in world coordinates.
+    """
+    forward = np.asarray(target, float) - np.asarray(eye, float)
+    forward /= np.linalg.norm(forward)
+    right = np.cross(forward, up)
+    right /= np.linalg.norm(right)
+    down = np.cross(forward, right)
+    c, s = math.cos(roll), math.sin(roll)
+    right, down = c * right + s * down, -s * right + c * down
+    T = np.eye(4)
+    T[:3, :3] = np.stack((right, down, forward), axis=1)
+    T[:3, 3] = eye
+    return T
+
+
+def opengl_view(T_cam_world: np.ndarray) -> list[float]:
+    """pybullet's view matrix (column-major 16 floats) for an OpenCV camera with extrinsics ``T_cam_world``."""
+    return (OPENCV_TO_OPENGL @ T_cam_world).T.ravel().tolist()
+
+
+def opengl_projection(K: np.ndarray, width: int, height: int, near: float, far: float) -> list[float]:
+    """pybullet's projection matrix (column-major 16 floats) that renders like the pinhole camera ``K``.
+
+    The textbook conversion from ``K`` would shift the principal point by half a pixel (OpenGL puts pixel
+    centres at half-integers); TinyRenderer, as measured, needs no shift for columns and a whole pixel for
+    rows (:data:`TINYRENDERER_ROW_OFFSET`). With these, a camera-frame point projected with ``K`` lands on
+    the centre of its rendered pixels.
+    """
+    fx, fy = K[0, 0], K[1, 1]
+    cx, cy = K[0, 2], K[1, 2] + TINYRENDERER_ROW_OFFSET
+    proj = np.array(
+        [
+            [2 * fx / width, 0.0, 1 - 2 * cx / width, 0.0],
+            [0.0, 2 * fy / height, 2 * cy / height - 1, 0.0],
+            [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
+            [0.0, 0.0, -1.0, 0.0],
+        ]
+    )
+    return proj.T.ravel().tolist()
+
+
+def depth_from_buffer(buffer: np.ndarray, near: float, far: float) -> np.ndarray:
+    """z-depth in metres from an OpenGL depth buffer in [0, 1]; 0 where the buffer is 1 (background)."""
+    buffer = np.asarray(buffer, dtype=np.float64)
+    z = far * near / (far - (far - near) * buffer)
+    return np.where(buffer >= 1.0, 0.0, z).astype(np.float32)
+
+
+def pose_matrix(position: Sequence[float], quat_xyzw: Sequence[float]) -> np.ndarray:
+    """(4, 4) float64 transform from a pybullet position and (x, y, z, w) quaternion."""
+    T = np.eye(4)
+    T[:3, :3] = np.asarray(pybullet.getMatrixFromQuaternion(quat_xyzw)).reshape(3, 3)
+    T[:3, 3] = position
+    return T
+
+
+def _matrix_to_quat_xyzw(R: np.ndarray) -> list[float]:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(R).as_quat().tolist()
+
+
+def box_xywh(mask: np.ndarray) -> list[int]:
+    """BOP box ``[x, y, w, h]`` of a boolean mask, ``[-1, -1, -1, -1]`` when it is empty."""
+    ys, xs = np.nonzero(mask)
+    if xs.size == 0:
+        return [-1, -1, -1, -1]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+
+
+def silhouette(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Unoccluded silhouette of a mesh: its camera-facing triangles projected with ``K`` and filled.
+
+    Triangles are filled one by one (``cv2.fillPoly`` on many polygons would apply the even-odd rule and
+    punch holes where triangles overlap), at 1/16-pixel precision. For a closed, consistently wound mesh
+    the camera-facing triangles cover the silhouette; other meshes are filled with every triangle.
+
+    Args:
+        vertices_cam: (V, 3) vertices in the camera frame, metres.
+        faces: (F, 3) vertex indices.
+        K: (3, 3) intrinsics.
+        width, height: image size.
+
+    Returns:
+        (H, W) bool mask.
+    """
+    mask = np.zeros((height, width), np.uint8)
+    v = vertices_cam[faces]  # (F, 3, 3)
+    keep = (v[..., 2] > 1e-3).all(axis=1)
+    normals = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
+    facing = (normals * v[:, 0]).sum(-1) < 0
+    if facing[keep].any() and (~facing[keep]).any():  # consistently wound: the facing half suffices
+        keep &= facing
+    if not keep.any():
+        return mask.astype(bool)
+    shift = 4  # fixed-point bits: 1/16 pixel
+    uv = v[keep, :, :2] / v[keep, :, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+    uv = uv[(uv > -width).all(axis=(1, 2)) & (uv < 2 * width).all(axis=(1, 2))]
+    for triangle in np.round(uv * (1 << shift)).astype(np.int32):
+        cv2.fillConvexPoly(mask, triangle, 1, cv2.LINE_8, shift)
+    return mask.astype(bool)
+
+
+# ---------------------------------------------------------------------------------------------
+# Procedural textures and materials
+# ---------------------------------------------------------------------------------------------
+
+
+def procedural_texture(index: int, size: int = 256) -> np.ndarray:
+    """A ground texture, the same for the same ``index``: blotchy noise, stripes, tiles or wood grain.
+
+    Args:
+        index: which texture of the pool.
+        size: side length, pixels.
+
+    Returns:
+        (size, size, 3) uint8 RGB.
+    """
+    rng = np.random.default_rng([7331, index])
+    base = rng.uniform(0.15, 0.9, 3)
+    accent = np.clip(base + rng.normal(0, 0.25, 3), 0, 1)
+    y, x = np.mgrid[0:size, 0:size] / size
+    kind = index % 4
+    if kind == 0:  # blotches: smoothed noise at two scales
+        noise = sum(cv2.resize(rng.random((n, n)), (size, size), interpolation=cv2.INTER_CUBIC) / k for n, k in ((6, 1), (24, 2)))
+        t = (noise - noise.min()) / (np.ptp(noise) + 1e-9)
+    elif kind == 1:  # stripes at a random angle
+        a = rng.uniform(0, math.pi)
+        t = 0.5 + 0.5 * np.sin(2 * math.pi * rng.integers(3, 12) * (x * math.cos(a) + y * math.sin(a)))
+    elif kind == 2:  # tiles with grout
+        n = int(rng.integers(3, 9))
+        t = ((np.floor(x * n) + np.floor(y * n)) % 2) * 0.6 + 0.2
+        t = np.where((np.abs((x * n) % 1 - 0.5) > 0.45) | (np.abs((y * n) % 1 - 0.5) > 0.45), 0.0, t)
+    else:  # wood-like rings
+        cx, cy = rng.uniform(-1, 2, 2)
+        r = np.hypot(x - cx, (y - cy) * 0.25) * rng.uniform(15, 40)
+        t = 0.5 + 0.5 * np.sin(r + 2 * cv2.resize(rng.random((8, 8)), (size, size)))
+    t = t + rng.normal(0, 0.04, t.shape)  # fine grain
+    img = base[None, None] * (1 - t[..., None]) + accent[None, None] * t[..., None]
+    return (np.clip(img, 0, 1) * 255).astype(np.uint8)
+
+
+@lru_cache(maxsize=None)
+def texture_file(cache_dir: str, index: int) -> str:
+    """Path of pool texture ``index`` as a PNG under ``cache_dir`` (written once, atomically)."""
+    from caret.io import write_bytes
+
+    path = Path(cache_dir) / f"ground_{index:03d}.png"
+    if not path.exists():
+        ok, png = cv2.imencode(".png", cv2.cvtColor(procedural_texture(index), cv2.COLOR_RGB2BGR))
+        write_bytes(path, png.tobytes())
+    return str(path)
+
+
+def _random_colour(rng: np.random.Generator) -> list[float]:
+    """An object material: any hue, mostly saturated, never black or white."""
+    hsv = np.uint8([[[rng.integers(0, 180), rng.integers(60, 256), rng.integers(70, 240)]]])
+    rgb = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)[0, 0] / 255.0
+    return [*rgb.tolist(), 1.0]
+
+
+# ---------------------------------------------------------------------------------------------
+# Bodies
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _BodyParts:
+    """What pybullet needs of a mesh, computed once per instance: convex parts, masses, the visual mesh."""
+
+    hull_vertices: tuple[list, ...]  # convex hull vertices of each part, object frame (lists: pybullet's input)
+    part_centres: tuple[np.ndarray, ...]  # centre of mass of each part, object frame
+    part_masses: tuple[float, ...]
+    vertices: list
+    indices: list
+    normals: list
+
+
+_DENSITY = 400.0  # kg / m^3, plastic-ish objects with hollow bodies
+_MIN_PART_FRACTION = 0.03  # parts below this share of the volume get no collision shape
+
+
+_BODY_PARTS: dict[tuple[str, int], _BodyParts] = {}
+
+
+def _body_parts(instance: Instance) -> _BodyParts:
+    """Split a mesh into its connected parts and take each part's convex hull (a cheap convex decomposition).
+
+    The category families are built from watertight parts, so connected components are exactly those parts.
+    Cached per instance (keyed by its id and its vertices, so a rebuilt instance is not confused with it).
+    """
+    mesh = instance.mesh
+    key = (instance.instance_id, hash(np.asarray(mesh.vertices).tobytes()))
+    if key not in _BODY_PARTS:
+        _BODY_PARTS[key] = _split_into_convex_parts(mesh)
+    return _BODY_PARTS[key]
+
+
+def _split_into_convex_parts(mesh) -> _BodyParts:
+    hulls = [part.convex_hull for part in (mesh.split(only_watertight=False) or [mesh])]
+    # Small parts (buttons, triggers) barely change how a pile settles but each costs a link: leave them
+    # out of the collision model (they are still rendered).
+    total = sum(h.volume for h in hulls)
+    hulls = sorted((h for h in hulls if h.volume >= _MIN_PART_FRACTION * total), key=lambda h: -h.volume) or [mesh.convex_hull]
+    return _BodyParts(
+        hull_vertices=tuple(np.asarray(h.vertices).tolist() for h in hulls),
+        part_centres=tuple(np.asarray(h.center_mass) for h in hulls),
+        part_masses=tuple(max(float(h.volume) * _DENSITY, 1e-3) for h in hulls),
+        vertices=np.asarray(mesh.vertices).tolist(),
+        indices=np.asarray(mesh.faces).ravel().tolist(),
+        normals=np.asarray(mesh.vertex_normals).tolist(),
+    )
+
+
+@contextmanager
+def _silenced_stdout():
+    """Hide what C code prints on file descriptor 1 (pybullet's connect prints a stray ``argv[0]=``)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "w") as devnull:
+            os.dup2(devnull.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+class SceneRenderer:
+    """A pybullet client (DIRECT mode) that turns a choice of instances into annotated frames.
+
+    Each call of :meth:`render` resets the world, so frames do not depend on earlier ones. Keep one
+    renderer per process (worker) and reuse it; call :meth:`close` (or use it as a context manager).
+    """
+
+    def __init__(self, config: SceneConfig, cache_dir: str | Path):
+        self.config = config
+        self.cache_dir = Path(cache_dir)
+        with _silenced_stdout():
+            self.client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.disconnect()
+            self.client = None
+
+    def __enter__(self) -> "SceneRenderer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- world ------------------------------------------------------------------------------------
+
+    def _reset_world(self, rng: np.random.Generator) -> None:
+        p = self.client
+        p.resetSimulation()
+        p.setGravity(0, 0, -9.81)
+        # Kubric's settling settings: no bounce, no warm start, no slop.
+        # 10 solver iterations instead of 50 settle piles as well here at 2/3 of the cost (measured).
+        p.setPhysicsEngineParameter(restitutionVelocityThreshold=0, warmStartingFactor=0, contactSlop=0, numSolverIterations=10)
+        half = 0.5
+        ground_visual = p.createVisualShape(
+            pybullet.GEOM_MESH,
+            vertices=[[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]],
+            indices=[0, 1, 2, 0, 2, 3],
+            uvs=[[0, 0], [2, 0], [2, 2], [0, 2]],
+            normals=[[0, 0, 1]] * 4,
+        )
+        ground = p.createMultiBody(0, p.createCollisionShape(pybullet.GEOM_PLANE), ground_visual)
+        texture = p.loadTexture(texture_file(str(self.cache_dir), int(rng.integers(self.config.texture_pool))))
+        p.changeVisualShape(ground, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1])
+        p.changeDynamics(ground, -1, lateralFriction=0.8, restitution=0.0)
+        if self.config.container == "bin":
+            wall_colour = _random_colour(rng)
+            for axis, sign in ((0, 1), (0, -1), (1, 1), (1, -1)):
+                extents = [0.01, 0.2, 0.06] if axis == 0 else [0.2, 0.01, 0.06]
+                position = [0.0, 0.0, 0.06]
+                position[axis] = sign * 0.2
+                p.createMultiBody(
+                    0,
+                    p.createCollisionShape(pybullet.GEOM_BOX, halfExtents=extents),
+                    p.createVisualShape(pybullet.GEOM_BOX, halfExtents=extents, rgbaColor=wall_colour),
+                    position,
+                )
+
+    def _add_instance(
+        self, instance: Instance, position, quat, rng: np.random.Generator, static: bool = False
+    ) -> tuple[int, np.ndarray]:
+        """Create a rigid body for ``instance``: its convex parts welded by fixed joints, its mesh as visual.
+
+        ``position`` and ``quat`` place the base's centre-of-mass frame. Returns the body id and
+        ``T_obj_com``, that frame's pose in the object frame.
+        """
+        p = self.client
+        parts = _body_parts(instance)
+        shapes = [p.createCollisionShape(pybullet.GEOM_MESH, vertices=v) for v in parts.hull_vertices]
+        visual = p.createVisualShape(
+            pybullet.GEOM_MESH,
+            vertices=parts.vertices,
+            indices=parts.indices,
+            normals=parts.normals,
+            rgbaColor=_random_colour(rng),
+            specularColor=[float(rng.uniform(0.0, 0.6))] * 3,
+        )
+        n_links = len(shapes) - 1
+        T_obj_com = np.eye(4)
+        T_obj_com[:3, 3] = parts.part_centres[0]
+        # The base link's frame is the object frame; pybullet puts the base's inertial frame at part 0's
+        # centre and reports poses of that inertial frame (corrected in _object_pose).
+        body = p.createMultiBody(
+            baseMass=0.0 if static else parts.part_masses[0],
+            baseCollisionShapeIndex=shapes[0],
+            baseVisualShapeIndex=visual,
+            basePosition=position,
+            baseOrientation=quat,
+            baseInertialFramePosition=parts.part_centres[0].tolist(),
+            linkMasses=[0.0] * n_links if static else list(parts.part_masses[1:]),
+            linkCollisionShapeIndices=shapes[1:],
+            linkVisualShapeIndices=[-1] * n_links,
+            linkPositions=[[0, 0, 0]] * n_links,
+            linkOrientations=[[0, 0, 0, 1]] * n_links,
+            linkInertialFramePositions=[c.tolist() for c in parts.part_centres[1:]],
+            linkInertialFrameOrientations=[[0, 0, 0, 1]] * n_links,
+            linkParentIndices=[0] * n_links,
+            linkJointTypes=[pybullet.JOINT_FIXED] * n_links,
+            linkJointAxis=[[0, 0, 1]] * n_links,
+        )
+        p.changeDynamics(body, -1, lateralFriction=0.7, restitution=0.0)
+        return body, T_obj_com
+
+    def _object_pose(self, body: int, T_obj_com: np.ndarray) -> np.ndarray:
+        """``T_world_obj``: pybullet's base (centre-of-mass) pose corrected to the object frame."""
+        position, quat = self.client.getBasePositionAndOrientation(body)
+        return pose_matrix(position, quat) @ np.linalg.inv(T_obj_com)
+
+    def _drop_pose(self, rng: np.random.Generator, height: float) -> tuple[list[float], list[float]]:
+        r = self.config.drop_radius * math.sqrt(rng.random())
+        a = rng.uniform(0, 2 * math.pi)
+        quat = rng.normal(size=4)
+        quat /= np.linalg.norm(quat)
+        return [r * math.cos(a), r * math.sin(a), height], quat.tolist()
+
+    def _settle(self, bodies: list[int]) -> None:
+        """Step the physics until every body is at rest (or ``settle_steps`` have passed)."""
+        p = self.client
+        for step in range(1, self.config.settle_steps + 1):
+            p.stepSimulation()
+            if step % 20 == 0:
+                speeds = [np.linalg.norm(v) + 0.05 * np.linalg.norm(w) for v, w in (p.getBaseVelocity(b) for b in bodies)]
+                if max(speeds, default=0.0) < 0.01:
+                    return
+
+    def _fallen_off(self, body: int) -> bool:
+        position, _ = self.client.getBasePositionAndOrientation(body)
+        limit = 0.18 if self.config.container == "bin" else 0.42
+        return max(abs(position[0]), abs(position[1])) > limit or position[2] < -0.05
+
+    # -- frame ------------------------------------------------------------------------------------
+
+    def render(self, instances: Sequence[Instance], distractors: Sequence[Path], rng: np.random.Generator) -> Frame:
+        """Build, settle and render one scene.
+
+        Args:
+            instances: category objects to annotate, in a fixed order.
+            distractors: URDF paths of unannotated distractor objects.
+            rng: the frame's random generator (all draws come from it).
+
+        Returns:
+            The annotated :class:`Frame`.
+        """
+        cfg, p = self.config, self.client
+        self._reset_world(rng)
+        bodies, coms = [], []
+        height = 0.08
+        for instance in instances:
+            position, quat = self._drop_pose(rng, height)
+            body, T_obj_com = self._add_instance(instance, position, quat, rng)
+            bodies.append(body)
+            coms.append(T_obj_com)
+            height += 0.04 + 0.6 * instance.diameter
+        distractor_bodies = []
+        for path in distractors:
+            position, quat = self._drop_pose(rng, height)
+            distractor_bodies.append(p.loadURDF(str(path), position, quat))
+            height += 0.15
+        all_bodies = bodies + distractor_bodies
+        self._settle(all_bodies)
+        for _ in range(cfg.redrops):
+            fallen = [b for b in all_bodies if self._fallen_off(b)]
+            if not fallen:
+                break
+            for b in fallen:
+                position, quat = self._drop_pose(rng, 0.35)
+                p.resetBasePositionAndOrientation(b, position, quat)
+                p.resetBaseVelocity(b, [0, 0, 0], [0, 0, 0])
+            self._settle(all_bodies)
+        T_world_objs = [self._object_pose(b, c) for b, c in zip(bodies, coms)]
+        T_cam_world, camera_info = self._draw_camera(rng, all_bodies)
+        return self._render(instances, bodies, T_world_objs, T_cam_world, rng, camera_info)
+
+    def render_posed(
+        self, instances: Sequence[Instance], T_world_objs: Sequence[np.ndarray], T_cam_world: np.ndarray, rng: np.random.Generator
+    ) -> Frame:
+        """Render instances at given poses, without physics (for tests, figures and step-by-step teaching).
+
+        Args:
+            instances: the objects.
+            T_world_objs: (4, 4) pose of each object's authoring frame in the world (z up, ground at z = 0).
+            T_cam_world: (4, 4) camera extrinsics (OpenCV camera).
+            rng: draws the ground texture, the materials and the light.
+
+        Returns:
+            The annotated :class:`Frame`.
+        """
+        self._reset_world(rng)
+        bodies = []
+        for instance, T_world_obj in zip(instances, T_world_objs):
+            T_obj_com = np.eye(4)
+            T_obj_com[:3, 3] = _body_parts(instance).part_centres[0]
+            T_world_com = np.asarray(T_world_obj) @ T_obj_com
+            quat = _matrix_to_quat_xyzw(T_world_com[:3, :3])
+            body, _ = self._add_instance(instance, T_world_com[:3, 3].tolist(), quat, rng, static=True)
+            bodies.append(body)
+        return self._render(instances, bodies, [np.asarray(T, float) for T in T_world_objs], np.asarray(T_cam_world, float), rng, {})
+
+    def _draw_camera(self, rng: np.random.Generator, bodies: list[int]) -> tuple[np.ndarray, dict]:
+        cfg = self.config
+        centres = np.array([self.client.getBasePositionAndOrientation(b)[0] for b in bodies]) if bodies else np.zeros((1, 3))
+        target = centres.mean(0) + rng.normal(0, 0.02, 3)
+        target[2] = max(target[2], 0.02)
+        distance = rng.uniform(*cfg.camera_distance)
+        elevation = math.radians(rng.uniform(*cfg.camera_elevation_deg))
+        azimuth = rng.uniform(0, 2 * math.pi)
+        roll = math.radians(rng.uniform(-cfg.camera_roll_deg, cfg.camera_roll_deg))
+        eye = target + distance * np.array(
+            [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
+        )
+        T_world_cam = look_at(eye, target, roll)
+        info = {"distance": distance, "elevation_deg": math.degrees(elevation), "azimuth_deg": math.degrees(azimuth)}
+        return np.linalg.inv(T_world_cam), info
+
+    def _render(self, instances, bodies, T_world_objs, T_cam_world, rng, camera_info) -> Frame:
+        cfg, p = self.config, self.client
+        K = cfg.intrinsics
+        light_elevation = rng.uniform(math.radians(30), math.radians(85))
+        light_azimuth = rng.uniform(0, 2 * math.pi)
+        light = {
+            "direction": [math.cos(light_elevation) * math.cos(light_azimuth), math.cos(light_elevation) * math.sin(light_azimuth), math.sin(light_elevation)],
+            "colour": (1 - rng.uniform(0, 0.25, 3)).tolist(),
+            "ambient": float(rng.uniform(0.25, 0.6)),
+            "diffuse": float(rng.uniform(0.4, 0.8)),
+            "specular": float(rng.uniform(0.0, 0.4)),
+        }
+        _, _, rgba, depth_buffer, seg = p.getCameraImage(
+            cfg.width,
+            cfg.height,
+            viewMatrix=opengl_view(T_cam_world),
+            projectionMatrix=opengl_projection(K, cfg.width, cfg.height, cfg.near, cfg.far),
+            shadow=int(cfg.shadows),
+            lightDirection=light["direction"],
+            lightColor=light["colour"],
+            lightDistance=2.0,
+            lightAmbientCoeff=light["ambient"],
+            lightDiffuseCoeff=light["diffuse"],
+            lightSpecularCoeff=light["specular"],
+            renderer=pybullet.ER_TINY_RENDERER,
+        )
+        rgb = np.asarray(rgba, np.uint8).reshape(cfg.height, cfg.width, 4)[..., :3].copy()
+        depth = depth_from_buffer(np.asarray(depth_buffer).reshape(cfg.height, cfg.width), cfg.near, cfg.far)
+        seg = np.asarray(seg, np.int32).reshape(cfg.height, cfg.width)
+        instance_mask = np.full(seg.shape, -1, np.int16)
+        class_mask = np.zeros(seg.shape, np.uint8)
+        objects = []
+        for i, (instance, body, T_world_obj) in enumerate(zip(instances, bodies, T_world_objs)):
+            visible = seg == body
+            instance_mask[visible] = i
+            class_mask[visible] = CATEGORIES.index(instance.category) + 1
+            T_cam_obj = T_cam_world @ T_world_obj
+            vertices_cam = np.asarray(instance.mesh.vertices) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+            full = silhouette(vertices_cam, np.asarray(instance.mesh.faces), K, cfg.width, cfg.height) | visible
+            n_all, n_visib = int(full.sum()), int(visible.sum())
+            objects.append(
+                ObjectLabel(
+                    instance_id=instance.instance_id,
+                    category=instance.category,
+                    T_cam_obj=T_cam_obj,
+                    px_count_all=n_all,
+                    px_count_visib=n_visib,
+                    visib_fract=n_visib / n_all if n_all else 0.0,
+                    bbox_obj=box_xywh(full),
+                    bbox_visib=box_xywh(visible),
+                )
+            )
+        return Frame(rgb, depth, class_mask, instance_mask, objects, K, T_cam_world, {"light": light, "camera": camera_info})
+
+
+def choose_scene(
+    rng: np.random.Generator, pool: dict[str, Sequence[Instance]], distractors: Sequence[Path], config: SceneConfig
+) -> tuple[list[Instance], list[Path]]:
+    """Draw a scene's contents: ``per_category`` instances of each category in ``pool`` and the distractors.
+
+    Args:
+        rng: the frame's generator.
+        pool: instances available per category (e.g. a catalog split).
+        distractors: distractor URDF paths to draw from.
+        config: how many of each.
+
+    Returns:
+        The instances (categories in ``CATEGORIES`` order) and the distractor paths.
+    """
+    chosen = []
+    for category in CATEGORIES:
+        candidates = pool.get(category, ())
+        if not candidates:
+            continue
+        picks = rng.choice(len(candidates), size=config.per_category, replace=len(candidates) < config.per_category)
+        chosen += [candidates[int(i)] for i in picks]
+    extra = []
+    if config.distractors and distractors:
+        extra = [distractors[int(i)] for i in rng.choice(len(distractors), size=config.distractors)]
+    return chosen, extra

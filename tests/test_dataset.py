@@ -1,0 +1,227 @@
+"""caret.dataset: BOP layout, determinism across workers, resume after SIGKILL, clear errors, targets."""
+
+import filecmp
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from caret.dataset import (
+    DatasetError,
+    FrameStore,
+    MixedDataset,
+    PoseDataset,
+    SplitSpec,
+    TargetSizes,
+    broken_frames,
+    dense_targets,
+    generate,
+    repair,
+)
+from caret.scenes import SceneConfig
+from caret.shapes import build_catalog
+
+CATALOG = build_catalog(n_train=2, n_val=1, n_test=1)
+SCENE = SceneConfig(width=96, height=96, focal=105.0, distractors=1)
+SPEC = SplitSpec("train", "train", seed=3, frames_per_scene=4, scene=SCENE)
+N = 6
+
+
+def tree_files(root: Path) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file() and ".cache" not in p.parts)
+
+
+def assert_same_tree(a: Path, b: Path):
+    files = tree_files(a)
+    assert files == tree_files(b)
+    _, mismatch, errors = filecmp.cmpfiles(a, b, files, shallow=False)
+    assert not mismatch and not errors, mismatch or errors
+
+
+@pytest.fixture(scope="module")
+def reference(tmp_path_factory):
+    """A small dataset written by one worker in this process."""
+    root = tmp_path_factory.mktemp("reference")
+    report = generate(root, SPEC, N, catalog=CATALOG, workers=1, progress=False)
+    assert report.written == N
+    return root
+
+
+def test_bop_layout(reference):
+    scene = reference / "train" / "000000"
+    for name in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json"):
+        assert (scene / name).exists()
+    assert (reference / "train" / "000001" / "rgb" / "000001.png").exists()  # frame 5 = scene 1, image 1
+    gt = json.loads((scene / "scene_gt.json").read_text())
+    assert sorted(gt, key=int) == ["0", "1", "2", "3"]
+    assert {"obj_id", "cam_R_m2c", "cam_t_m2c"} <= set(gt["0"][0])
+    info = json.loads((reference / "models" / "models_info.json").read_text())
+    assert len(info) == 16 and all(v["diameter"] > 20 for v in info.values())  # millimetres
+    bottles = [k for k, c in json.loads((reference / "categories.json").read_text()).items() if c["category"] == "bottle"]
+    assert all("symmetries_continuous" in info[k] for k in bottles)
+    assert (reference / "models" / "obj_000001.ply").stat().st_size > 1000
+
+
+def test_same_bytes_whatever_the_number_of_workers(reference, tmp_path):
+    generate(tmp_path, SPEC, N, catalog=CATALOG, workers=2, progress=False)
+    assert_same_tree(reference, tmp_path)
+
+
+def test_disjoint_ranges_make_the_same_dataset(reference, tmp_path):
+    generate(tmp_path, SPEC, 3, catalog=CATALOG, workers=1, progress=False)
+    generate(tmp_path, SPEC, N, catalog=CATALOG, workers=1, start=3, progress=False)
+    assert_same_tree(reference, tmp_path)
+
+
+def test_resume_after_sigkill(reference, tmp_path):
+    """Kill a generating process mid-run with SIGKILL, rerun: nothing missing, duplicated or broken."""
+    script = (
+        "from caret.dataset import generate, SplitSpec; from caret.scenes import SceneConfig; "
+        "from caret.shapes import build_catalog; import sys; "
+        f"generate(sys.argv[1], SplitSpec('train', 'train', 3, 4, SceneConfig(width=96, height=96, focal=105.0, distractors=1)), "
+        f"{N}, catalog=build_catalog(n_train=2, n_val=1, n_test=1), workers=1, progress=False)"
+    )
+    proc = subprocess.Popen([sys.executable, "-c", script, str(tmp_path)])
+    deadline = time.time() + 120
+    while time.time() < deadline and len(list(tmp_path.glob("train/*/frame_gt/*.json"))) < 2:
+        time.sleep(0.02)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    written = len(list(tmp_path.glob("train/*/frame_gt/*.json")))
+    assert 2 <= written < N, "the kill should land mid-run"
+    with pytest.raises(DatasetError, match="unfinished|rerun"):
+        FrameStore(tmp_path, "train")  # the killed run never assembled its scenes
+    report = generate(tmp_path, SPEC, N, catalog=CATALOG, workers=1, progress=False)
+    assert report.written == N - written and report.skipped == written
+    assert broken_frames(tmp_path, "train") == []
+    assert_same_tree(reference, tmp_path)
+
+
+def test_other_settings_are_refused(reference, tmp_path):
+    import shutil
+
+    shutil.copytree(reference, tmp_path / "d")
+    other = SplitSpec("train", "train", seed=4, frames_per_scene=4, scene=SCENE)
+    with pytest.raises(DatasetError, match="seed: 3 on disk, 4 asked for"):
+        generate(tmp_path / "d", other, N, catalog=CATALOG, workers=1, progress=False)
+    with pytest.raises(DatasetError, match="catalog.n_train"):
+        generate(tmp_path / "d", SPEC, N, catalog=build_catalog(n_train=3, n_val=1, n_test=1), workers=1, progress=False)
+    with pytest.raises(DatasetError, match="width"):
+        FrameStore(tmp_path / "d", "train", expect={"scene": {**SCENE.__dict__, "width": 256}})
+
+
+def test_wrong_folder_and_missing_split(reference, tmp_path):
+    with pytest.raises(DatasetError, match="not a caret dataset"):
+        FrameStore(tmp_path, "train")
+    with pytest.raises(DatasetError, match="no split 'val'"):
+        FrameStore(reference, "val")
+
+
+def test_missing_truncated_files_are_named_and_repaired(reference, tmp_path):
+    import shutil
+
+    root = tmp_path / "d"
+    shutil.copytree(reference, root)
+    rgb = root / "train" / "000000" / "rgb" / "000002.png"
+    rgb.write_bytes(rgb.read_bytes()[:100])  # truncated
+    (root / "train" / "000001" / "segmentation" / "000000.png").unlink()  # missing
+    store = FrameStore(root, "train")
+    with pytest.raises(DatasetError, match="000002.png is missing or unreadable.*--repair"):
+        store.rgb(2)
+    with pytest.raises(DatasetError, match="segmentation/000000.png"):
+        store.instance_mask(4)
+    assert broken_frames(root, "train") == [2, 4]
+    assert repair(root, "train") == [2, 4]
+    generate(root, SPEC, N, catalog=CATALOG, workers=1, progress=False)
+    assert_same_tree(reference, root)
+    scene_gt = root / "train" / "000000" / "scene_gt.json"
+    scene_gt.write_text(scene_gt.read_text()[:50])
+    with pytest.raises(ValueError, match="truncated"):
+        FrameStore(root, "train")
+
+
+def test_read_back_poses_and_masks_agree(reference):
+    """Projected model points of unoccluded objects fall inside their visible box; masks agree."""
+    store = FrameStore(reference, "train")
+    checked = 0
+    for index in range(len(store)):
+        K = store.K(index)
+        segmentation = store.instance_mask(index)
+        for gt, a in enumerate(store.annotations(index)):
+            assert np.array_equal(store.mask_visib(index, gt), segmentation == gt)
+            if a.visib_fract < 0.9:
+                continue
+            model = store.models[a.obj_id]
+            x = model.points @ a.T_cam_obj[:3, :3].T + a.T_cam_obj[:3, 3]
+            uv = x[:, :2] / x[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+            in_image = (uv > -0.5).all(1) & (uv[:, 0] < 95.5) & (uv[:, 1] < 95.5)  # objects may be cut by the border
+            bx, by, bw, bh = a.bbox_visib
+            inside = (uv[:, 0] > bx - 1.5) & (uv[:, 0] < bx + bw + 0.5) & (uv[:, 1] > by - 1.5) & (uv[:, 1] < by + bh + 0.5)
+            assert inside[in_image].mean() > 0.98
+            checked += 1
+    assert checked >= 3
+    depth = store.depth(0)
+    assert depth.dtype == np.float32 and 0.2 < depth[depth > 0].mean() < 2.0
+
+
+def test_pose_dataset_sample(reference):
+    ds = PoseDataset(reference, "train")
+    s = ds[1]
+    assert s["image"].shape == (3, 96, 96) and s["image"].dtype == torch.float32 and 0 <= s["image"].min() <= s["image"].max() <= 1
+    assert s["seg"].shape == (128, 128) and s["zmap"].shape == (4, 64, 64) and s["heatmap"].shape == (4, 32, 32)
+    assert s["valid"].sum() == 4 and sorted(s["category"].tolist()) == [1, 2, 3, 4]
+    assert s["points"].shape[:2] == (4, 1024)
+    for j in range(4):  # z-map holds the object's depth on its pixels
+        c = s["category"][j] - 1
+        if s["zmask"][c].any():
+            assert torch.allclose(s["zmap"][c][s["zmask"][c]], s["T_cam_obj"][j, 2, 3])
+    batch = torch.utils.data.default_collate([ds[0], ds[1]])
+    assert batch["T_cam_obj"].shape == (2, 4, 4, 4)
+
+
+def test_dense_targets_known_answers():
+    K = torch.tensor([[100.0, 0, 31.5], [0, 100.0, 31.5], [0, 0, 1]])[None]
+    mask = torch.full((1, 64, 64), -1)
+    mask[0, 10:20, 30:40] = 0
+    mask[0, 40:50, 5:15] = 1
+    categories = torch.tensor([[2, 3]])
+    origins = torch.tensor([[[0.0, 0.0, 0.5], [-0.2, 0.1, 0.8]]])  # (31.5, 31.5) and (6.5, 44.0)
+    t = dense_targets(mask, categories, origins, K, sizes=TargetSizes(seg=64, zmap=64, heatmap=32))
+    assert t["seg"][0, 15, 35] == 2 and t["seg"][0, 45, 10] == 3 and t["seg"][0, 0, 0] == 0
+    assert t["zmap"][0, 1, 15, 35] == pytest.approx(0.5) and t["zmap"][0, 2, 45, 10] == pytest.approx(0.8)
+    assert not t["zmask"][0, 0].any() and t["zmask"][0, 1].sum() == 100
+    heat = t["heatmap"][0]
+    assert heat[1].max() == 1 and divmod(int(heat[1].argmax()), 32) == (16, 16)  # pixel (31.5+0.5)/2-0.5 = 15.5 -> 16
+    assert heat[2].max() == 1 and divmod(int(heat[2].argmax()), 32) == (22, 3)
+    assert heat[0].max() == 0 and heat[3].max() == 0
+    # an origin that moves (a predicted canonical frame, eq. 4.6-4.7) moves the peak with it
+    moved = origins.clone()
+    moved[0, 0, 0] = 0.1  # 10 cm right at 0.5 m -> u = 51.5 -> heatmap column 25.5 -> 26
+    heat2 = dense_targets(mask, categories, moved, K, sizes=TargetSizes(heatmap=32))["heatmap"][0]
+    assert divmod(int(heat2[1].argmax()), 32) == (16, 26)
+    # an origin outside the image has no peak
+    outside = origins.clone()
+    outside[0, 0, 0] = 1.0
+    assert dense_targets(mask, categories, outside, K)["heatmap"][0, 1].max() == 0
+
+
+def test_mixed_dataset(reference):
+    stored = PoseDataset(reference, "train")
+    all_stored = MixedDataset(stored, 0.0, seed=1)
+    assert torch.equal(all_stored[2]["image"], stored[2]["image"])
+    all_fresh = MixedDataset(stored, 1.0, seed=1)
+    fresh = all_fresh[2]
+    assert fresh["image"].shape == stored[2]["image"].shape and not torch.equal(fresh["image"], stored[2]["image"])
+    assert torch.equal(MixedDataset(stored, 1.0, seed=1)[2]["image"], fresh["image"])  # reproducible
+    all_fresh.set_epoch(1)
+    assert not torch.equal(all_fresh[2]["image"], fresh["image"])  # new frames each epoch
+    half = MixedDataset(stored, 0.5, seed=1)
+    share = np.mean([half.is_fresh(i) for i in range(2000)])
+    assert 0.45 < share < 0.55

@@ -1,0 +1,131 @@
+"""caret.scenes: the camera conventions against what pybullet renders, physics poses, determinism."""
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+
+from caret.scenes import (
+    SceneConfig,
+    SceneRenderer,
+    choose_scene,
+    depth_from_buffer,
+    look_at,
+    silhouette,
+)
+from caret.shapes import Instance, make_instance
+
+
+def probe_sphere(radius=0.02, centre=(0.0, 0.0, 0.0)):
+    """A sphere instance whose authoring origin is ``centre`` away from its centre of mass."""
+    mesh = trimesh.creation.icosphere(subdivisions=3, radius=radius)
+    mesh.apply_translation(centre)
+    return Instance("bottle", "probe", mesh, False, None, 2 * radius, np.asarray(mesh.vertices[:64], np.float32), None)
+
+
+@pytest.fixture(scope="module")
+def renderer(tmp_path_factory):
+    with SceneRenderer(SceneConfig(), tmp_path_factory.mktemp("cache")) as r:
+        yield r
+
+
+def test_look_at_is_an_opencv_camera():
+    T_world_cam = look_at(np.array([1.0, 0.0, 1.0]), np.zeros(3))
+    R = T_world_cam[:3, :3]
+    np.testing.assert_allclose(R.T @ R, np.eye(3), atol=1e-12)
+    assert np.linalg.det(R) == pytest.approx(1.0)
+    np.testing.assert_allclose(R[:, 2], np.array([-1.0, 0, -1]) / math.sqrt(2))  # z looks at the target
+    assert R[2, 1] < 0  # image y (down) points down in the world
+
+
+def test_depth_buffer_conversion():
+    near, far = 0.05, 4.0
+    z = np.array([0.1, 0.5, 3.0])
+    buffer = (far / (far - near)) * (1 - near / z)  # OpenGL's depth for z
+    np.testing.assert_allclose(depth_from_buffer(buffer, near, far), z, rtol=1e-6)
+    assert depth_from_buffer(np.ones(1), near, far)[0] == 0
+
+
+@pytest.mark.parametrize("point", [(0.0, 0.0, 0.6), (0.08, -0.05, 0.5), (-0.1, 0.07, 0.7), (0.02, 0.09, 0.45)])
+def test_known_point_projects_onto_its_rendered_mask_and_depth(renderer, point):
+    """A sphere at a known camera-frame point: its mask is centred within half a pixel of the point's
+    projection with K, and the depth at its centre is the sphere's front, z - r."""
+    cfg, K = renderer.config, renderer.config.intrinsics
+    T_world_cam = look_at(np.array([0.3, -0.4, 1.2]), np.array([0.0, 0.0, 0.6]), roll=0.3)  # points float above the ground
+    T_cam_world = np.linalg.inv(T_world_cam)
+    sphere = probe_sphere(radius=0.02)
+    p_cam = np.array(point)
+    T_world_obj = np.eye(4)
+    T_world_obj[:3, 3] = T_world_cam[:3, :3] @ p_cam + T_world_cam[:3, 3]
+    frame = renderer.render_posed([sphere], [T_world_obj], T_cam_world, np.random.default_rng(0))
+    mask = frame.instance_mask == 0
+    ys, xs = np.nonzero(mask)
+    u, v, w = K @ p_cam
+    # the disc's centroid sits at the projected centre up to perspective (< 0.05 px at these distances)
+    assert abs(xs.mean() - u / w) < 0.5 and abs(ys.mean() - v / w) < 0.5
+    centre_depth = frame.depth[int(round(v / w)), int(round(u / w))]
+    assert centre_depth == pytest.approx(p_cam[2] - 0.02, abs=1e-3)
+    np.testing.assert_allclose(frame.objects[0].T_cam_obj[:3, 3], p_cam, atol=1e-6)
+    # our own silhouette of the same mesh covers the rendered mask, with at most a one-pixel rim more
+    full = silhouette(np.asarray(sphere.mesh.vertices) + p_cam, np.asarray(sphere.mesh.faces), K, cfg.width, cfg.height)
+    rim = (np.pi * 2 * np.sqrt(mask.sum() / np.pi))  # perimeter of a disc of the mask's area
+    assert (mask & ~full).sum() <= 2 and (full & ~mask).sum() <= rim
+    assert frame.objects[0].visib_fract > 0.85
+
+
+def test_physics_pose_is_the_authoring_frame_not_the_centre_of_mass(renderer):
+    """pybullet reports the centre of mass; the label must be the mesh frame's pose."""
+    offset = np.array([0.05, -0.03, 0.02])  # the mesh's origin is 6 cm from its centre
+    sphere = probe_sphere(radius=0.03, centre=offset)
+    frame = renderer.render([sphere], [], np.random.default_rng(3))
+    T_cam_obj = frame.objects[0].T_cam_obj
+    ground_z_in_cam = frame.T_cam_world[:3, :3] @ np.array([0, 0, 1.0])
+    # the settled sphere rests on the ground: its centre is one radius above z = 0
+    centre_world = np.linalg.inv(frame.T_cam_world) @ np.append(T_cam_obj[:3, :3] @ offset + T_cam_obj[:3, 3], 1)
+    assert centre_world[2] == pytest.approx(0.03, abs=2e-3)
+    assert np.isfinite(ground_z_in_cam).all()
+    # and the projected mesh lands on the rendered mask
+    K = renderer.config.intrinsics
+    vertices_cam = np.asarray(sphere.mesh.vertices) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    uv = vertices_cam[:, :2] / vertices_cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+    x, y, w, h = frame.objects[0].bbox_visib
+    inside = (uv[:, 0] > x - 1) & (uv[:, 0] < x + w) & (uv[:, 1] > y - 1) & (uv[:, 1] < y + h)
+    assert inside.mean() > 0.99
+
+
+def test_frames_do_not_depend_on_history(tmp_path):
+    cfg = SceneConfig(width=96, height=96, focal=105, distractors=1)
+    pool = {c: [make_instance(c, i, seed=0) for i in range(2)] for c in ("drill", "bottle", "camera", "sprayer")}
+    from caret.shapes import distractor_paths
+
+    distractors = distractor_paths()[:10]
+
+    def frame(renderer, k):
+        rng = np.random.default_rng([5, k])
+        return renderer.render(*choose_scene(rng, pool, distractors, cfg), rng)
+
+    with SceneRenderer(cfg, tmp_path) as a, SceneRenderer(cfg, tmp_path) as b:
+        first = frame(a, 3)
+        frame(b, 1)
+        frame(b, 2)  # b has another history
+        second = frame(b, 3)
+    assert np.array_equal(first.rgb, second.rgb)
+    assert np.array_equal(first.instance_mask, second.instance_mask)
+    assert all(np.array_equal(o.T_cam_obj, p.T_cam_obj) for o, p in zip(first.objects, second.objects))
+    assert len(first.objects) == 4 and first.rgb.shape == (96, 96, 3)
+
+
+def test_choose_scene_counts():
+    cfg = SceneConfig(per_category=2, distractors=3)
+    pool = {"drill": ["d1", "d2", "d3"], "bottle": ["b1"]}
+    instances, distractors = choose_scene(np.random.default_rng(0), pool, ["x", "y"], cfg)
+    assert len(instances) == 4 and instances[:2] != ["d1", "d1"] and len(distractors) == 3
+    assert set(instances[2:]) == {"b1"}
+
+
+def test_scene_config_rejects_nonsense():
+    with pytest.raises(ValueError, match="container"):
+        SceneConfig(container="box")
+    with pytest.raises(ValueError, match="near"):
+        SceneConfig(near=0.0)
