@@ -105,7 +105,7 @@ def test_generate_command_writes_resumes_and_refuses_other_settings(tmp_path, ca
             "--size", "64", "--distractors", "0", "--quiet"]  # fmt: skip
     assert main(args) == 0
     assert "wrote 2 frame(s), 0 already there" in capsys.readouterr().out
-    assert main(args[:3] + ["3"] + args[4:]) == 0  # one more frame: the first two are kept
+    assert main(args[:4] + ["3"] + args[5:]) == 0  # one more frame: the first two are kept
     assert "wrote 1 frame(s), 2 already there" in capsys.readouterr().out
     assert main(args + ["--seed", "9"]) == 1
     assert "seed: 0 on disk, 9 asked for" in capsys.readouterr().err
