@@ -153,6 +153,23 @@ class Frame:
     info: dict = field(default_factory=dict)
 
 
+@dataclass
+class Pile:
+    """Objects at rest in the simulated world (:meth:`SceneRenderer.build_pile`).
+
+    Attributes:
+        instances: the annotated objects.
+        bodies: their pybullet body ids.
+        T_world_objs: their poses (authoring frames) in the world, (4, 4) float64 each.
+        all_bodies: every dropped body, distractors included.
+    """
+
+    instances: list[Instance]
+    bodies: list[int]
+    T_world_objs: list[np.ndarray]
+    all_bodies: list[int]
+
+
 # ---------------------------------------------------------------------------------------------
 # Camera conversions (pure functions)
 # ---------------------------------------------------------------------------------------------
@@ -530,7 +547,10 @@ class SceneRenderer:
     # -- frame ------------------------------------------------------------------------------------
 
     def render(self, instances: Sequence[Instance], distractors: Sequence[Path], rng: np.random.Generator) -> Frame:
-        """Build, settle and render one scene.
+        """Build and settle a pile, place a camera, render: one annotated frame.
+
+        The same as :meth:`build_pile`, then :meth:`draw_camera`, then :meth:`snapshot`, each drawing from
+        ``rng`` in turn (notebook 03 calls the steps one by one).
 
         Args:
             instances: category objects to annotate, in a fixed order.
@@ -540,7 +560,28 @@ class SceneRenderer:
         Returns:
             The annotated :class:`Frame`.
         """
-        cfg, p = self.config, self.client
+        pile = self.build_pile(instances, distractors, rng)
+        T_cam_world, camera_info = self.draw_camera(pile, rng)
+        return self.snapshot(pile, T_cam_world, rng, camera_info)
+
+    def build_pile(
+        self, instances: Sequence[Instance], distractors: Sequence[Path], rng: np.random.Generator, settle: bool = True
+    ) -> Pile:
+        """Reset the world (ground texture, optional bin), drop the objects above it and let them settle.
+
+        Objects start one above the other within ``drop_radius`` of the centre, in random orientations;
+        any that fall off the ground are dropped again (``redrops`` times at most).
+
+        Args:
+            instances: category objects, in a fixed order.
+            distractors: URDF paths of distractor objects.
+            rng: the frame's generator.
+            settle: run the physics; ``False`` leaves the objects where they were dropped (in the air).
+
+        Returns:
+            The :class:`Pile`: bodies and the objects' poses ``T_world_obj`` (authoring frames).
+        """
+        p = self.client
         self._reset_world(rng)
         bodies, coms = [], []
         height = 0.08
@@ -556,19 +597,19 @@ class SceneRenderer:
             distractor_bodies.append(p.loadURDF(str(path), position, quat))
             height += 0.15
         all_bodies = bodies + distractor_bodies
-        self._settle(all_bodies)
-        for _ in range(cfg.redrops):
-            fallen = [b for b in all_bodies if self._fallen_off(b)]
-            if not fallen:
-                break
-            for b in fallen:
-                position, quat = self._drop_pose(rng, 0.35)
-                p.resetBasePositionAndOrientation(b, position, quat)
-                p.resetBaseVelocity(b, [0, 0, 0], [0, 0, 0])
+        if settle:
             self._settle(all_bodies)
+            for _ in range(self.config.redrops):
+                fallen = [b for b in all_bodies if self._fallen_off(b)]
+                if not fallen:
+                    break
+                for b in fallen:
+                    position, quat = self._drop_pose(rng, 0.35)
+                    p.resetBasePositionAndOrientation(b, position, quat)
+                    p.resetBaseVelocity(b, [0, 0, 0], [0, 0, 0])
+                self._settle(all_bodies)
         T_world_objs = [self._object_pose(b, c) for b, c in zip(bodies, coms)]
-        T_cam_world, camera_info = self._draw_camera(rng, all_bodies)
-        return self._render(instances, bodies, T_world_objs, T_cam_world, rng, camera_info)
+        return Pile(list(instances), bodies, T_world_objs, all_bodies)
 
     def render_posed(
         self, instances: Sequence[Instance], T_world_objs: Sequence[np.ndarray], T_cam_world: np.ndarray, rng: np.random.Generator
@@ -595,8 +636,14 @@ class SceneRenderer:
             bodies.append(body)
         return self._render(instances, bodies, [np.asarray(T, float) for T in T_world_objs], np.asarray(T_cam_world, float), rng, {})
 
-    def _draw_camera(self, rng: np.random.Generator, bodies: list[int]) -> tuple[np.ndarray, dict]:
+    def draw_camera(self, pile: Pile, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+        """A camera on a shell around the pile: random azimuth, elevation, distance and a little roll.
+
+        Returns:
+            ``T_cam_world`` (4, 4) and the draws (distance, elevation, azimuth).
+        """
         cfg = self.config
+        bodies = pile.all_bodies
         centres = np.array([self.client.getBasePositionAndOrientation(b)[0] for b in bodies]) if bodies else np.zeros((1, 3))
         target = centres.mean(0) + rng.normal(0, 0.02, 3)
         target[2] = max(target[2], 0.02)
@@ -610,6 +657,13 @@ class SceneRenderer:
         T_world_cam = look_at(eye, target, roll)
         info = {"distance": distance, "elevation_deg": math.degrees(elevation), "azimuth_deg": math.degrees(azimuth)}
         return np.linalg.inv(T_world_cam), info
+
+    def snapshot(self, pile: Pile, T_cam_world: np.ndarray, rng: np.random.Generator, camera_info: dict | None = None) -> Frame:
+        """Light the scene at random (direction, colour, ambient / diffuse / specular) and render it.
+
+        Can be called several times on one pile, for other cameras or lights.
+        """
+        return self._render(pile.instances, pile.bodies, pile.T_world_objs, T_cam_world, rng, camera_info or {})
 
     def _render(self, instances, bodies, T_world_objs, T_cam_world, rng, camera_info) -> Frame:
         cfg, p = self.config, self.client

@@ -343,3 +343,91 @@ def interactive_3d_available() -> bool:
     if not os.environ.get("JPY_SESSION_NAME") or os.environ.get("CI"):
         return False
     return sys.platform in ("darwin", "win32") or bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+
+
+# ---- scenes and datasets (notebook 03) ----
+
+
+def draw_pose_axes(rgb: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, length: float = 0.05, thickness: int = 1) -> np.ndarray:
+    """A copy of ``rgb`` with the object frame's axes drawn (x red, y green, z blue) at pose ``T_cam_obj``.
+
+    Args:
+        rgb: (H, W, 3) uint8.
+        T_cam_obj: (4, 4) pose, metres.
+        K: (3, 3) intrinsics.
+        length: axis length, metres.
+    """
+    import cv2
+
+    out = np.ascontiguousarray(rgb).copy()
+    points = np.vstack((np.zeros(3), np.eye(3) * length)) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    if (points[:, 2] <= 1e-3).any():
+        return out
+    uv = points[:, :2] / points[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+    origin = tuple(int(round(c)) for c in uv[0])
+    for end, colour in zip(uv[1:], ((255, 0, 0), (0, 200, 0), (0, 80, 255))):
+        cv2.line(out, origin, tuple(int(round(c)) for c in end), colour, thickness, cv2.LINE_AA)
+    return out
+
+
+def plot_frame(frame) -> plt.Figure:
+    """A rendered frame's annotations side by side: RGB with boxes and pose axes, depth, class and
+    instance segmentation (``frame`` is a :class:`caret.scenes.Frame`)."""
+    rgb = frame.rgb
+    for obj in frame.objects:
+        rgb = draw_pose_axes(rgb, obj.T_cam_obj, frame.K, length=0.04)
+    fig, axes = plt.subplots(1, 4, figsize=(15, 4))
+    axes[0].imshow(rgb)
+    for obj in frame.objects:
+        x, y, w, h = obj.bbox_visib
+        if w > 0:
+            axes[0].add_patch(plt.Rectangle((x - 0.5, y - 0.5), w, h, fill=False, color="yellow", lw=1))
+            axes[0].text(x, y - 2, f"{obj.category} {obj.visib_fract:.0%}", color="yellow", fontsize=7)
+    depth = np.where(frame.depth > 0, frame.depth, np.nan)
+    im = axes[1].imshow(depth, cmap="viridis")
+    fig.colorbar(im, ax=axes[1], fraction=0.046, label="z (m)")
+    axes[2].imshow(frame.class_mask, cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
+    axes[3].imshow(np.where(frame.instance_mask >= 0, frame.instance_mask, np.nan), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
+    for ax, title in zip(axes, ("RGB, visible boxes, object axes", "depth", "class segmentation", "instance segmentation")):
+        ax.set_title(title)
+        ax.axis("off")
+    fig.tight_layout()
+    return fig
+
+
+def plot_targets(sample: dict) -> plt.Figure:
+    """A training sample and its targets: image, segmentation (128), z-map (64) and origin heatmap (32)."""
+    fig, axes = plt.subplots(1, 4, figsize=(15, 4))
+    axes[0].imshow(sample["image"].permute(1, 2, 0).numpy())
+    axes[1].imshow(sample["seg"].numpy(), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
+    zmap = (sample["zmap"] * sample["zmask"]).amax(0).numpy()
+    im = axes[2].imshow(np.where(sample["zmask"].any(0).numpy(), zmap, np.nan), cmap="viridis", interpolation="nearest")
+    fig.colorbar(im, ax=axes[2], fraction=0.046, label="origin z (m)")
+    axes[3].imshow(sample["heatmap"].amax(0).numpy(), cmap="magma", vmin=0, vmax=1, interpolation="nearest")
+    for ax, title in zip(axes, ("image", "seg target", "z-map target", "origin heatmap target")):
+        ax.set_title(title)
+        ax.axis("off")
+    fig.tight_layout()
+    return fig
+
+
+def image_mosaic(images: list[np.ndarray], columns: int = 4) -> np.ndarray:
+    """Tile equally sized (H, W, 3) uint8 images into one array, row by row (blank tiles fill the last row)."""
+    if not images:
+        raise ValueError("image_mosaic needs at least one image")
+    rows = -(-len(images) // columns)
+    blank = np.full_like(images[0], 255)
+    tiles = list(images) + [blank] * (rows * columns - len(images))
+    return np.vstack([np.hstack(tiles[r * columns : (r + 1) * columns]) for r in range(rows)])
+
+
+def plot_visibility(visib_fractions: np.ndarray) -> plt.Figure:
+    """Histogram of annotated objects' visible fractions, with the share occluded by more than 40%."""
+    v = np.asarray(visib_fractions, float)
+    fig, ax = plt.subplots(figsize=(6, 3))
+    ax.hist(v, bins=np.linspace(0, 1, 21), color="tab:blue")
+    ax.axvline(0.6, color="tab:red", ls="--", label=f"> 40% occluded: {np.mean(v < 0.6):.0%} of {v.size}")
+    ax.set(xlabel="visible fraction", ylabel="objects", title="occlusion over a batch of frames")
+    ax.legend()
+    fig.tight_layout()
+    return fig
