@@ -129,6 +129,67 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_generate)
 
 
+def _mosaic(args: argparse.Namespace) -> int:
+    import cv2
+
+    from caret.dataset import DatasetError, FrameStore
+    from caret.io import write_bytes
+    from caret.viz import image_mosaic
+
+    try:
+        store = FrameStore(args.data, args.split)
+        images = [store.rgb(i) for i in range(min(args.count, len(store)))]
+    except DatasetError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    ok, png = cv2.imencode(".png", cv2.cvtColor(image_mosaic(images, args.columns), cv2.COLOR_RGB2BGR))
+    write_bytes(args.out, png.tobytes())
+    print(f"wrote {args.out}: {len(images)} frames of {args.data}/{args.split}")
+    return 0
+
+
+def _add_mosaic(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("mosaic", help="tile the first frames of a dataset split into one PNG")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--split", default="train")
+    p.add_argument("--count", type=int, default=12)
+    p.add_argument("--columns", type=int, default=4)
+    p.add_argument("--out", required=True, help="PNG to write")
+    p.set_defaults(run=_mosaic)
+
+
+def _stats(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from caret.dataset import DatasetError, FrameStore
+
+    try:
+        store = FrameStore(args.data, args.split)
+    except DatasetError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    visib = np.array([a.visib_fract for i in range(len(store)) for a in store.annotations(i)])
+    per_category: dict[str, list[float]] = {}
+    for i in range(len(store)):
+        for a in store.annotations(i):
+            per_category.setdefault(store.models[a.obj_id].category, []).append(a.visib_fract)
+    print(f"{args.data}/{args.split}: {len(store)} frames, {visib.size} annotated objects")
+    print(f"visible fraction: mean {visib.mean():.3f}, median {np.median(visib):.3f}")
+    for limit in (0.1, 0.2, 0.4, 0.6):
+        print(f"  occluded by more than {limit:.0%}: {np.mean(visib < 1 - limit):6.1%}")
+    print(f"  fully hidden or out of view (visible fraction 0): {np.mean(visib == 0):.1%}")
+    for category, values in sorted(per_category.items()):
+        print(f"  {category:<8} mean visible {np.mean(values):.3f} (n={len(values)})")
+    return 0
+
+
+def _add_stats(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("stats", help="occlusion statistics of a dataset split")
+    p.add_argument("--data", required=True, help="dataset folder")
+    p.add_argument("--split", default="train")
+    p.set_defaults(run=_stats)
+
+
 def _bench(args: argparse.Namespace) -> int:
     from caret.bench import BENCHES
 
@@ -155,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=PLANNED,
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for add in (_add_quickstart, _add_generate, _add_bench):
+    for add in (_add_quickstart, _add_generate, _add_mosaic, _add_stats, _add_bench):
         add(sub)
     return parser
 

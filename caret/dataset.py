@@ -8,7 +8,7 @@ Layout of a dataset folder ``DIR`` (BOP's, plus a few caret files that other too
     DIR/models/models_info.json       BOP: diameter, extents, symmetries_continuous (millimetres)
     DIR/models_points/obj_000001.npy  caret: the network's surface points, metres, object frame
     DIR/<split>/split.json            caret: the split's settings (scene config, seed, frame count)
-    DIR/<split>/<scene:06d>/rgb/<im:06d>.png, depth/<im:06d>.png (uint16, mm = value * depth_scale),
+    DIR/<split>/<scene:06d>/rgb/<im:06d>.jpg, depth/<im:06d>.png (uint16, mm = value * depth_scale),
         mask_visib/<im:06d>_<gt:06d>.png, segmentation/<im:06d>.png (caret: gt index + 1, 0 elsewhere),
         frame_gt/<im:06d>.json (caret: the frame's annotations, written last: the frame's commit mark),
         scene_gt.json, scene_camera.json, scene_gt_info.json (BOP, assembled from frame_gt/)
@@ -190,11 +190,22 @@ def frame_location(k: int, frames_per_scene: int) -> tuple[int, int]:
     return divmod(int(k), int(frames_per_scene))
 
 
-def _png(array: np.ndarray) -> bytes:
-    ok, buffer = cv2.imencode(".png", array)
+RGB_JPEG_QUALITY = 95
+"""RGB frames are JPEG, as BOP's own PBR training sets: decoding is 3-4x faster than PNG, which is most
+of the cost of reading a training sample. Depth and masks stay lossless PNG."""
+
+
+def _encode(array: np.ndarray, ext: str) -> bytes:
+    # PNG level 1: masks decode ~2x faster than at the default level and are barely larger.
+    params = [cv2.IMWRITE_JPEG_QUALITY, RGB_JPEG_QUALITY] if ext == ".jpg" else [cv2.IMWRITE_PNG_COMPRESSION, 1]
+    ok, buffer = cv2.imencode(ext, array, params)
     if not ok:
-        raise RuntimeError("PNG encoding failed")
+        raise RuntimeError(f"{ext} encoding failed")
     return buffer.tobytes()
+
+
+def _png(array: np.ndarray) -> bytes:
+    return _encode(array, ".png")
 
 
 def _pose_record(T_cam_obj: np.ndarray) -> dict[str, list[float]]:
@@ -231,7 +242,7 @@ def write_frame(split_dir: Path, k: int, frame: Frame, obj_ids: dict[str, int], 
     """Write frame ``k``'s images, masks and finally its ``frame_gt`` record, each atomically."""
     scene, im = frame_location(k, frames_per_scene)
     d = split_dir / f"{scene:06d}"
-    write_bytes(d / "rgb" / f"{im:06d}.png", _png(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR)))
+    write_bytes(d / "rgb" / f"{im:06d}.jpg", _encode(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), ".jpg"))
     depth = np.round(frame.depth * 1000.0 / DEPTH_SCALE).clip(0, 65535).astype(np.uint16)
     write_bytes(d / "depth" / f"{im:06d}.png", _png(depth))
     for gt, _ in enumerate(frame.objects):
@@ -416,8 +427,23 @@ class ModelInfo:
     points: np.ndarray  # (P, 3) float32, metres, object frame
 
 
+_END_MARKS = {".jpg": b"\xff\xd9", ".png": b"IEND\xaeB`\x82"}
+
+
+def _decode(path: Path, flags: int) -> np.ndarray | None:
+    """Decode an image file; ``None`` if it is missing, or truncated (checked by its end marker, since
+    decoders return a partial image for a JPEG cut short)."""
+    try:
+        data = path.read_bytes()
+    except OSError:
+        return None
+    if not data.endswith(_END_MARKS.get(path.suffix, b"")):
+        return None
+    return cv2.imdecode(np.frombuffer(data, np.uint8), flags)
+
+
 def _read_image(path: Path, flags: int) -> np.ndarray:
-    image = cv2.imread(str(path), flags)
+    image = _decode(path, flags)
     if image is None:
         raise DatasetError(
             f"{path} is missing or unreadable (truncated?). Repair the dataset with the same generate command "
@@ -516,7 +542,7 @@ class FrameStore:
     def rgb(self, index: int) -> np.ndarray:
         """(H, W, 3) uint8 RGB."""
         scene_dir, im, _, _ = self.frames[index]
-        return cv2.cvtColor(_read_image(scene_dir / "rgb" / f"{im:06d}.png", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        return cv2.cvtColor(_read_image(scene_dir / "rgb" / f"{im:06d}.jpg", cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
 
     def depth(self, index: int) -> np.ndarray:
         """(H, W) float32 z-depth in metres (0 = no depth)."""
@@ -552,9 +578,9 @@ def broken_frames(root: str | Path, split: str) -> list[int]:
         k = int(scene_dir.name) * spec.frames_per_scene + im
         try:
             record = read_json(mark)
-            files = [scene_dir / "rgb" / f"{im:06d}.png", scene_dir / "depth" / f"{im:06d}.png", scene_dir / "segmentation" / f"{im:06d}.png"]
+            files = [scene_dir / "rgb" / f"{im:06d}.jpg", scene_dir / "depth" / f"{im:06d}.png", scene_dir / "segmentation" / f"{im:06d}.png"]
             files += [scene_dir / "mask_visib" / f"{im:06d}_{gt:06d}.png" for gt in range(len(record["gt"]))]
-            if any(cv2.imread(str(f), cv2.IMREAD_UNCHANGED) is None for f in files):
+            if any(_decode(f, cv2.IMREAD_UNCHANGED) is None for f in files):
                 broken.append(k)
         except (ValueError, KeyError, FileNotFoundError):
             broken.append(k)
@@ -691,7 +717,7 @@ def _to_sample(
         "diameter": diameter,
         "obj_id": obj_id,
         "visib_fract": visib,
-        "instance_mask": mask,
+        "instance_mask": mask.to(torch.int16),  # compact: DataLoader workers pass every sample through shared memory
         **{k: v[0] for k, v in targets.items()},
     }
 
@@ -703,7 +729,7 @@ class PoseDataset(torch.utils.data.Dataset):
     Each item is a dict of tensors (objects padded to ``max_objects``; ``valid`` says which are real):
     ``image`` (3, H, W) float32 in [0, 1]; ``K`` (3, 3); ``category`` (M,) class ids; ``T_cam_obj``
     (M, 4, 4); ``points`` (M, P, 3) object-frame surface points, metres; ``symmetric``, ``diameter``,
-    ``obj_id``, ``visib_fract`` (M,); ``instance_mask`` (H, W) int64; ``seg`` (128, 128); ``zmap``,
+    ``obj_id``, ``visib_fract`` (M,); ``instance_mask`` (H, W) int16 (-1 = none); ``seg`` (128, 128); ``zmap``,
     ``zmask`` (N, 64, 64); ``heatmap`` (N, 32, 32). Images are not augmented here: the training step does
     that on whole batches (:mod:`caret.augment`).
 

@@ -74,7 +74,7 @@ class SceneConfig:
     shadows: bool = True
     drop_radius: float = 0.08
     camera_distance: tuple[float, float] = (0.5, 0.85)
-    camera_elevation_deg: tuple[float, float] = (30.0, 80.0)
+    camera_elevation_deg: tuple[float, float] = (35.0, 80.0)
     camera_roll_deg: float = 10.0
     texture_pool: int = 32
     settle_steps: int = 480
@@ -447,12 +447,12 @@ class SceneRenderer:
         # Kubric's settling settings: no bounce, no warm start, no slop.
         # 10 solver iterations instead of 50 settle piles as well here at 2/3 of the cost (measured).
         p.setPhysicsEngineParameter(restitutionVelocityThreshold=0, warmStartingFactor=0, contactSlop=0, numSolverIterations=10)
-        half = 0.5
+        half, tiles = 2.0, 8.0  # 4 m x 4 m, so the camera never sees past it; one texture tile per 0.5 m
         ground_visual = p.createVisualShape(
             pybullet.GEOM_MESH,
             vertices=[[-half, -half, 0], [half, -half, 0], [half, half, 0], [-half, half, 0]],
             indices=[0, 1, 2, 0, 2, 3],
-            uvs=[[0, 0], [2, 0], [2, 2], [0, 2]],
+            uvs=[[0, 0], [tiles, 0], [tiles, tiles], [0, tiles]],
             normals=[[0, 0, 1]] * 4,
         )
         ground = p.createMultiBody(0, p.createCollisionShape(pybullet.GEOM_PLANE), ground_visual)

@@ -111,3 +111,11 @@ def test_generate_command_writes_resumes_and_refuses_other_settings(tmp_path, ca
     assert "seed: 0 on disk, 9 asked for" in capsys.readouterr().err
     assert main(["generate", "--out", str(tmp_path), "--split", "test_known", "--scenes", "1"]) == 2
     assert "--instances" in capsys.readouterr().err
+    assert main(["stats", "--data", str(tmp_path)]) == 0
+    assert "3 frames, 12 annotated objects" in capsys.readouterr().out
+    assert main(["mosaic", "--data", str(tmp_path), "--count", "3", "--columns", "2", "--out", str(tmp_path / "m.png")]) == 0
+    import cv2
+
+    assert cv2.imread(str(tmp_path / "m.png")).shape == (128, 128, 3)
+    assert main(["stats", "--data", str(tmp_path / "nowhere")]) == 1
+    assert "not a caret dataset" in capsys.readouterr().err

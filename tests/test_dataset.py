@@ -58,7 +58,7 @@ def test_bop_layout(reference):
     scene = reference / "train" / "000000"
     for name in ("scene_gt.json", "scene_camera.json", "scene_gt_info.json"):
         assert (scene / name).exists()
-    assert (reference / "train" / "000001" / "rgb" / "000001.png").exists()  # frame 5 = scene 1, image 1
+    assert (reference / "train" / "000001" / "rgb" / "000001.jpg").exists()  # frame 5 = scene 1, image 1
     gt = json.loads((scene / "scene_gt.json").read_text())
     assert sorted(gt, key=int) == ["0", "1", "2", "3"]
     assert {"obj_id", "cam_R_m2c", "cam_t_m2c"} <= set(gt["0"][0])
@@ -129,11 +129,11 @@ def test_missing_truncated_files_are_named_and_repaired(reference, tmp_path):
 
     root = tmp_path / "d"
     shutil.copytree(reference, root)
-    rgb = root / "train" / "000000" / "rgb" / "000002.png"
-    rgb.write_bytes(rgb.read_bytes()[:100])  # truncated
+    rgb = root / "train" / "000000" / "rgb" / "000002.jpg"
+    rgb.write_bytes(rgb.read_bytes()[:-300])  # truncated (a JPEG decoder would return a partial image)
     (root / "train" / "000001" / "segmentation" / "000000.png").unlink()  # missing
     store = FrameStore(root, "train")
-    with pytest.raises(DatasetError, match="000002.png is missing or unreadable.*--repair"):
+    with pytest.raises(DatasetError, match="000002.jpg is missing or unreadable.*--repair"):
         store.rgb(2)
     with pytest.raises(DatasetError, match="segmentation/000000.png"):
         store.instance_mask(4)
