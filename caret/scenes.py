@@ -477,8 +477,9 @@ class SceneRenderer:
     ) -> tuple[int, np.ndarray]:
         """Create a rigid body for ``instance``: its convex parts welded by fixed joints, its mesh as visual.
 
-        ``position`` and ``quat`` place the base's centre-of-mass frame. Returns the body id and
-        ``T_obj_com``, that frame's pose in the object frame.
+        ``position`` and ``quat`` place the base link's frame, which is the object frame (pybullet then
+        *reports* the base's centre-of-mass frame). Returns the body id and ``T_obj_com``, the
+        centre-of-mass frame's pose in the object frame.
         """
         p = self.client
         parts = _body_parts(instance)
@@ -628,11 +629,9 @@ class SceneRenderer:
         self._reset_world(rng)
         bodies = []
         for instance, T_world_obj in zip(instances, T_world_objs):
-            T_obj_com = np.eye(4)
-            T_obj_com[:3, 3] = _body_parts(instance).part_centres[0]
-            T_world_com = np.asarray(T_world_obj) @ T_obj_com
-            quat = _matrix_to_quat_xyzw(T_world_com[:3, :3])
-            body, _ = self._add_instance(instance, T_world_com[:3, 3].tolist(), quat, rng, static=True)
+            T_world_obj = np.asarray(T_world_obj, float)
+            quat = _matrix_to_quat_xyzw(T_world_obj[:3, :3])
+            body, _ = self._add_instance(instance, T_world_obj[:3, 3].tolist(), quat, rng, static=True)
             bodies.append(body)
         return self._render(instances, bodies, [np.asarray(T, float) for T in T_world_objs], np.asarray(T_cam_world, float), rng, {})
 

@@ -370,6 +370,12 @@ def draw_pose_axes(rgb: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, length
     return out
 
 
+def _labels(labels: np.ndarray, background: int) -> np.ndarray:
+    """Label image as floats with the background as NaN, so that it is drawn white in every panel."""
+    labels = np.asarray(labels, float)
+    return np.where(labels == background, np.nan, labels)
+
+
 def plot_frame(frame) -> plt.Figure:
     """A rendered frame's annotations side by side: RGB with boxes and pose axes, depth, class and
     instance segmentation (``frame`` is a :class:`caret.scenes.Frame`)."""
@@ -386,8 +392,8 @@ def plot_frame(frame) -> plt.Figure:
     depth = np.where(frame.depth > 0, frame.depth, np.nan)
     im = axes[1].imshow(depth, cmap="viridis")
     fig.colorbar(im, ax=axes[1], fraction=0.046, label="z (m)")
-    axes[2].imshow(frame.class_mask, cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
-    axes[3].imshow(np.where(frame.instance_mask >= 0, frame.instance_mask, np.nan), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
+    axes[2].imshow(_labels(frame.class_mask, background=0), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
+    axes[3].imshow(_labels(frame.instance_mask, background=-1), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
     for ax, title in zip(axes, ("RGB, visible boxes, object axes", "depth", "class segmentation", "instance segmentation")):
         ax.set_title(title)
         ax.axis("off")
@@ -399,7 +405,7 @@ def plot_targets(sample: dict) -> plt.Figure:
     """A training sample and its targets: image, segmentation (128), z-map (64) and origin heatmap (32)."""
     fig, axes = plt.subplots(1, 4, figsize=(15, 4))
     axes[0].imshow(sample["image"].permute(1, 2, 0).numpy())
-    axes[1].imshow(sample["seg"].numpy(), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
+    axes[1].imshow(_labels(sample["seg"].numpy(), background=0), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
     zmap = (sample["zmap"] * sample["zmask"]).amax(0).numpy()
     im = axes[2].imshow(np.where(sample["zmask"].any(0).numpy(), zmap, np.nan), cmap="viridis", interpolation="nearest")
     fig.colorbar(im, ax=axes[2], fraction=0.046, label="origin z (m)")

@@ -47,17 +47,21 @@ def test_depth_buffer_conversion():
     assert depth_from_buffer(np.ones(1), near, far)[0] == 0
 
 
+@pytest.mark.parametrize("offset", [(0.0, 0.0, 0.0), (0.03, -0.01, 0.02)])
 @pytest.mark.parametrize("point", [(0.0, 0.0, 0.6), (0.08, -0.05, 0.5), (-0.1, 0.07, 0.7), (0.02, 0.09, 0.45)])
-def test_known_point_projects_onto_its_rendered_mask_and_depth(renderer, point):
+def test_known_point_projects_onto_its_rendered_mask_and_depth(renderer, point, offset):
     """A sphere at a known camera-frame point: its mask is centred within half a pixel of the point's
-    projection with K, and the depth at its centre is the sphere's front, z - r."""
+    projection with K, and the depth at its centre is the sphere's front, z - r. With ``offset``, the
+    mesh's origin is away from its centre of mass, which pybullet treats differently."""
     cfg, K = renderer.config, renderer.config.intrinsics
     T_world_cam = look_at(np.array([0.3, -0.4, 1.2]), np.array([0.0, 0.0, 0.6]), roll=0.3)  # points float above the ground
     T_cam_world = np.linalg.inv(T_world_cam)
-    sphere = probe_sphere(radius=0.02)
+    offset = np.array(offset)
+    sphere = probe_sphere(radius=0.02, centre=offset)  # centre at ``offset`` in the object frame
     p_cam = np.array(point)
     T_world_obj = np.eye(4)
-    T_world_obj[:3, 3] = T_world_cam[:3, :3] @ p_cam + T_world_cam[:3, 3]
+    T_world_obj[:3, :3] = T_world_cam[:3, :3]  # object axes = camera axes, so the centre is p_cam + offset
+    T_world_obj[:3, 3] = T_world_cam[:3, :3] @ (p_cam - offset) + T_world_cam[:3, 3]
     frame = renderer.render_posed([sphere], [T_world_obj], T_cam_world, np.random.default_rng(0))
     mask = frame.instance_mask == 0
     ys, xs = np.nonzero(mask)
@@ -66,9 +70,9 @@ def test_known_point_projects_onto_its_rendered_mask_and_depth(renderer, point):
     assert abs(xs.mean() - u / w) < 0.5 and abs(ys.mean() - v / w) < 0.5
     centre_depth = frame.depth[int(round(v / w)), int(round(u / w))]
     assert centre_depth == pytest.approx(p_cam[2] - 0.02, abs=1e-3)
-    np.testing.assert_allclose(frame.objects[0].T_cam_obj[:3, 3], p_cam, atol=1e-6)
+    np.testing.assert_allclose(frame.objects[0].T_cam_obj[:3, 3], p_cam - offset, atol=1e-6)
     # our own silhouette of the same mesh covers the rendered mask, with at most a one-pixel rim more
-    full = silhouette(np.asarray(sphere.mesh.vertices) + p_cam, np.asarray(sphere.mesh.faces), K, cfg.width, cfg.height)
+    full = silhouette(np.asarray(sphere.mesh.vertices) - offset + p_cam, np.asarray(sphere.mesh.faces), K, cfg.width, cfg.height)
     rim = (np.pi * 2 * np.sqrt(mask.sum() / np.pi))  # perimeter of a disc of the mask's area
     assert (mask & ~full).sum() <= 2 and (full & ~mask).sum() <= rim
     assert frame.objects[0].visib_fract > 0.85
