@@ -23,6 +23,7 @@ absent, and running the same command again completes what is missing.
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import multiprocessing
 import os
@@ -37,7 +38,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from caret.io import atomic_path, read_json, write_bytes, write_json
+from caret.io import read_json, write_bytes, write_json
 from caret.shapes import CATEGORIES, Catalog, Instance, build_catalog, distractor_paths
 from caret.scenes import Frame, SceneConfig, SceneRenderer, choose_scene
 
@@ -74,27 +75,42 @@ class SplitSpec:
     frames_per_scene: int = 1000
     scene: SceneConfig = SceneConfig()
 
+    def __post_init__(self):
+        if not self.split or not self.split.replace("_", "").replace("-", "").isalnum():
+            raise ValueError(f"split name {self.split!r} must be a plain folder name (letters, digits, _ or -)")
+        if self.instances not in SPLITS_OF_INSTANCES:
+            raise ValueError(f"instances must be one of {SPLITS_OF_INSTANCES}, not {self.instances!r}")
+        if self.frames_per_scene < 1:
+            raise ValueError(f"frames_per_scene must be >= 1, got {self.frames_per_scene}")
+
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
     def from_json(cls, record: dict[str, Any]) -> "SplitSpec":
-        scene = record["scene"]
-        scene = SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in scene.items()})
-        return cls(record["split"], record["instances"], record["seed"], record["frames_per_scene"], scene)
+        try:
+            scene = SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in record["scene"].items()})
+            return cls(record["split"], record["instances"], record["seed"], record["frames_per_scene"], scene)
+        except (KeyError, TypeError) as err:
+            raise DatasetError(
+                f"split.json does not describe a split of this caret version ({err!r}): regenerate the split"
+            ) from None
 
 
 def _catalog_record(catalog: Catalog) -> dict[str, Any]:
     return {"format_version": FORMAT_VERSION, "catalog": dataclasses.asdict(catalog)}
 
 
-def _describe_mismatch(found: dict, expected: dict, prefix: str = "") -> list[str]:
-    """Keys whose values differ between two nested records, as ``key: found != expected`` lines."""
+def _describe_mismatch(found: dict, expected: dict, prefix: str = "", partial: bool = False) -> list[str]:
+    """Keys whose values differ between two nested records, as ``key: found != expected`` lines.
+
+    With ``partial``, only the keys of ``expected`` are compared (at every level).
+    """
     lines = []
-    for key in sorted(set(found) | set(expected)):
+    for key in sorted(set(expected) if partial else set(found) | set(expected)):
         a, b = found.get(key), expected.get(key)
         if isinstance(a, dict) and isinstance(b, dict):
-            lines += _describe_mismatch(a, b, f"{prefix}{key}.")
+            lines += _describe_mismatch(a, b, f"{prefix}{key}.", partial)
         elif a != b:
             lines.append(f"{prefix}{key}: {a!r} on disk, {b!r} asked for")
     return lines
@@ -152,12 +168,14 @@ def write_models(root: Path, catalog: Catalog) -> None:
     record = _catalog_record(catalog)
     if (root / "dataset.json").exists():
         _check_record(root / "dataset.json", record, "shapes (catalog)")
+    else:  # first, so that an interrupted run's models are never taken for another catalog's
+        write_json(root / "dataset.json", record)
     categories, models_info = {}, {}
     for obj_id, instance in enumerate(catalog_instances(catalog), start=1):
         categories[str(obj_id)] = {
             "instance_id": instance.instance_id,
             "category": instance.category,
-            "class_id": CATEGORIES.index(instance.category) + 1,
+            "class_id": instance.class_id,
             "symmetric": bool(instance.symmetric),
             "split": catalog.split_of(instance.instance_id),
         }
@@ -167,12 +185,11 @@ def write_models(root: Path, catalog: Catalog) -> None:
             write_bytes(ply, _ply_bytes(instance))
         points = root / "models_points" / f"obj_{obj_id:06d}.npy"
         if not points.exists():
-            with atomic_path(points) as tmp:
-                with open(tmp, "wb") as f:
-                    np.save(f, np.asarray(instance.points, np.float32))
+            buffer = io.BytesIO()
+            np.save(buffer, np.asarray(instance.points, np.float32))
+            write_bytes(points, buffer.getvalue())
     write_json(root / "models" / "models_info.json", models_info)
     write_json(root / "categories.json", categories)
-    write_json(root / "dataset.json", record)
 
 
 def obj_ids_by_instance(catalog: Catalog) -> dict[str, int]:
@@ -265,9 +282,14 @@ def assemble_scene(scene_dir: Path) -> int:
     return len(records)
 
 
-def _remove_stray_temporaries(split_dir: Path) -> int:
-    """Delete temporary files left by an interrupted run; returns how many."""
-    stray = list(split_dir.rglob(".*.tmp"))
+def _remove_stray_temporaries(split_dir: Path, older_than_s: float = 600.0) -> int:
+    """Delete temporary files left by an interrupted run; returns how many.
+
+    Only those older than ``older_than_s``: another run writing the same split (a second machine on shared
+    storage) holds its temporaries for milliseconds, and must not lose them.
+    """
+    now = time.time()
+    stray = [p for p in split_dir.rglob(".*.tmp") if now - p.stat().st_mtime > older_than_s]
     for path in stray:
         path.unlink(missing_ok=True)
     return len(stray)
@@ -289,7 +311,6 @@ _STATE: _WorkerState | None = None
 def _init_worker(root: str, spec_record: dict, catalog_record: dict) -> None:
     """Per-process set-up: the catalog's instances, the distractor list and a pybullet client."""
     global _STATE
-    torch.set_num_threads(1)
     spec = SplitSpec.from_json(spec_record)
     catalog = build_catalog(**catalog_record)
     pool = {c: catalog.instances(spec.instances, c) for c in CATEGORIES}
@@ -301,6 +322,11 @@ def _init_worker(root: str, spec_record: dict, catalog_record: dict) -> None:
         obj_ids_by_instance(catalog),
         SceneRenderer(spec.scene, cache_dir=Path(root) / ".cache"),
     )
+
+
+def _init_pool_worker(*args) -> None:
+    torch.set_num_threads(1)  # a rendering process needs no torch threads (and forked ones must not share)
+    _init_worker(*args)
 
 
 def render_frame_k(state: _WorkerState, k: int) -> Frame:
@@ -361,8 +387,6 @@ def generate(
     """
     root = Path(root)
     catalog = catalog or build_catalog()
-    if spec.instances not in SPLITS_OF_INSTANCES:
-        raise ValueError(f"SplitSpec.instances must be one of {SPLITS_OF_INSTANCES}, not {spec.instances!r}")
     split_dir = root / spec.split
     write_models(root, catalog)
     if (split_dir / "split.json").exists():
@@ -374,7 +398,9 @@ def generate(
     began = time.perf_counter()
     init_args = (str(root), spec.to_json(), dataclasses.asdict(catalog))
     bar = tqdm(total=len(todo), desc=f"generate {spec.split}", unit="frame", disable=not progress)
-    if workers <= 1:
+    if not todo:
+        pass
+    elif workers <= 1:
         _init_worker(*init_args)
         try:
             for k in todo:
@@ -387,7 +413,7 @@ def generate(
         # workers use numpy, OpenCV and pybullet only, never torch, so forking after importing torch is safe.
         context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
         # maxtasksperchild restarts workers now and then: pybullet leaks a little memory per reset.
-        with context.Pool(workers, initializer=_init_worker, initargs=init_args, maxtasksperchild=2000) as pool:
+        with context.Pool(workers, initializer=_init_pool_worker, initargs=init_args, maxtasksperchild=2000) as pool:
             for _ in pool.imap_unordered(_generate_one, todo, chunksize=1):
                 bar.update()
     bar.close()
@@ -481,8 +507,7 @@ class FrameStore:
             raise DatasetError(f"{self.root} has format version {version}, this caret reads {FORMAT_VERSION}: regenerate it")
         self.spec = SplitSpec.from_json(read_json(self.split_dir / "split.json"))
         if expect:
-            found = self.spec.to_json()
-            differences = _describe_mismatch({k: found[k] for k in expect}, json.loads(json.dumps(expect)))
+            differences = _describe_mismatch(self.spec.to_json(), json.loads(json.dumps(expect)), partial=True)
             if differences:
                 raise DatasetError(f"{self.split_dir} was written with other settings than expected:\n  " + "\n  ".join(differences))
         self.models = self._read_models()
@@ -511,7 +536,10 @@ class FrameStore:
         names = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json")
         if not all((scene_dir / n).exists() for n in names):
             raise DatasetError(f"{scene_dir} is unfinished (no {names[0]}): rerun the generate command to complete it")
-        gt, camera, info = (read_json(scene_dir / n) for n in names)
+        try:
+            gt, camera, info = (read_json(scene_dir / n) for n in names)
+        except ValueError as err:
+            raise DatasetError(f"{err}; rerunning the generate command reassembles it from frame_gt/") from None
         n_marks = len(list((scene_dir / "frame_gt").glob("*.json")))
         if n_marks != len(gt):
             raise DatasetError(f"{scene_dir}: scene_gt.json lists {len(gt)} frames but {n_marks} are written: rerun generate to reassemble it")
@@ -759,8 +787,11 @@ class MixedDataset(torch.utils.data.Dataset):
 
     Item ``i`` is a fresh frame with probability ``fresh_fraction``, decided by ``(seed, epoch, i)``;
     fresh frames are drawn with the stored split's settings but from their own stream of seeds, so they
-    never repeat a stored frame. Call :meth:`set_epoch` at the start of each epoch for new fresh frames.
-    Rendering takes about 0.1-0.2 s a frame: use DataLoader workers, and a small fraction on a CPU.
+    never repeat a stored frame. Call :meth:`set_epoch` at the start of each epoch for new fresh frames
+    (with DataLoader workers, do not use ``persistent_workers=True``: they would keep the epoch they
+    started with). Fresh RGB goes through the same JPEG encoding as stored frames, so the two sources do
+    not differ systematically. Rendering takes about 0.1-0.2 s a frame: use DataLoader workers, and a small
+    fraction on a CPU.
 
     Args:
         stored: the stored split.
@@ -779,6 +810,9 @@ class MixedDataset(torch.utils.data.Dataset):
 
     def set_epoch(self, epoch: int) -> None:
         self.epoch = int(epoch)
+
+    def __getstate__(self) -> dict:
+        return {**self.__dict__, "_state": None}  # a pybullet client does not travel to worker processes
 
     def __len__(self) -> int:
         return len(self.stored)
@@ -810,4 +844,5 @@ class MixedDataset(torch.utils.data.Dataset):
         frame = state.renderer.render(instances, distractors, rng)
         models = self.stored.store.models
         annotations = [(models[state.obj_ids[o.instance_id]], o.T_cam_obj, o.visib_fract) for o in frame.objects]
-        return _to_sample(frame.rgb, frame.instance_mask.astype(np.int64), frame.K, annotations, self.stored.max_objects, self.stored.sizes)
+        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(_encode(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), ".jpg"), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        return _to_sample(rgb, frame.instance_mask.astype(np.int64), frame.K, annotations, self.stored.max_objects, self.stored.sizes)

@@ -32,7 +32,7 @@ import numpy as np
 import pybullet
 import pybullet_utils.bullet_client as bullet_client
 
-from caret.shapes import CATEGORIES, Instance
+from caret.shapes import CATEGORIES, Instance, MeshError, class_id
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 """Camera-axis flip between OpenCV (x right, y down, z forward) and OpenGL (x right, y up, z backward)."""
@@ -125,7 +125,7 @@ class ObjectLabel:
     @property
     def category_id(self) -> int:
         """1-based class index (0 is the background)."""
-        return CATEGORIES.index(self.category) + 1
+        return class_id(self.category)
 
 
 @dataclass
@@ -283,7 +283,8 @@ def silhouette(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width
         return mask.astype(bool)
     shift = 4  # fixed-point bits: 1/16 pixel
     uv = v[keep, :, :2] / v[keep, :, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
-    uv = uv[(uv > -width).all(axis=(1, 2)) & (uv < 2 * width).all(axis=(1, 2))]
+    size = np.array([width, height])
+    uv = uv[((uv > -size) & (uv < 2 * size)).all(axis=(1, 2))]  # far-off triangles would overflow fixed point
     for triangle in np.round(uv * (1 << shift)).astype(np.int32):
         cv2.fillConvexPoly(mask, triangle, 1, cv2.LINE_8, shift)
     return mask.astype(bool)
@@ -292,6 +293,11 @@ def silhouette(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width
 # ---------------------------------------------------------------------------------------------
 # Procedural textures and materials
 # ---------------------------------------------------------------------------------------------
+
+
+TEXTURE_VERSION = 1
+"""Part of the texture cache's file names: bump it whenever :func:`procedural_texture` changes, so that
+no machine renders with stale cached textures (frames must depend only on the seed and the code)."""
 
 
 def procedural_texture(index: int, size: int = 256) -> np.ndarray:
@@ -333,9 +339,11 @@ def texture_file(cache_dir: str, index: int) -> str:
     """Path of pool texture ``index`` as a PNG under ``cache_dir`` (written once, atomically)."""
     from caret.io import write_bytes
 
-    path = Path(cache_dir) / f"ground_{index:03d}.png"
+    path = Path(cache_dir) / f"ground_v{TEXTURE_VERSION}_{index:03d}.png"
     if not path.exists():
         ok, png = cv2.imencode(".png", cv2.cvtColor(procedural_texture(index), cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise RuntimeError(f"could not encode texture {index}")
         write_bytes(path, png.tobytes())
     return str(path)
 
@@ -380,15 +388,20 @@ def _body_parts(instance: Instance) -> _BodyParts:
     mesh = instance.mesh
     key = (instance.instance_id, hash(np.asarray(mesh.vertices).tobytes()))
     if key not in _BODY_PARTS:
-        _BODY_PARTS[key] = _split_into_convex_parts(mesh)
+        _BODY_PARTS[key] = _split_into_convex_parts(mesh, instance.instance_id)
     return _BODY_PARTS[key]
 
 
-def _split_into_convex_parts(mesh) -> _BodyParts:
-    hulls = [part.convex_hull for part in (mesh.split(only_watertight=False) or [mesh])]
+def _split_into_convex_parts(mesh, name: str) -> _BodyParts:
+    try:
+        hulls = [part.convex_hull for part in (mesh.split(only_watertight=False) or [mesh])]
+    except Exception as err:  # qhull refuses flat input outright
+        raise MeshError(f"{name}: qhull finds no convex hull: its parts enclose no volume (a flat or degenerate mesh)") from err
+    total = sum(h.volume for h in hulls)
+    if not total > 1e-9:
+        raise MeshError(f"{name}: its parts enclose no volume (a flat or degenerate mesh): pybullet cannot simulate it")
     # Small parts (buttons, triggers) barely change how a pile settles but each costs a link: leave them
     # out of the collision model (they are still rendered).
-    total = sum(h.volume for h in hulls)
     hulls = sorted((h for h in hulls if h.volume >= _MIN_PART_FRACTION * total), key=lambda h: -h.volume) or [mesh.convex_hull]
     return _BodyParts(
         hull_vertices=tuple(np.asarray(h.vertices).tolist() for h in hulls),
@@ -523,6 +536,24 @@ class SceneRenderer:
         position, quat = self.client.getBasePositionAndOrientation(body)
         return pose_matrix(position, quat) @ np.linalg.inv(T_obj_com)
 
+    def _aabb(self, body: int) -> tuple[np.ndarray, np.ndarray]:
+        """World axis-aligned bounding box of a body with all its links: (lo, hi), each (3,)."""
+        p = self.client
+        boxes = [p.getAABB(body, link) for link in range(-1, p.getNumJoints(body))]
+        return np.min([b[0] for b in boxes], axis=0), np.max([b[1] for b in boxes], axis=0)
+
+    def _lift_above(self, body: int, top: float, gap: float = 0.01) -> float:
+        """Move a body straight up or down so that its lowest point is ``gap`` above ``top``; returns its new top.
+
+        Objects then start one above the other, never inside the ground or inside each other.
+        """
+        p = self.client
+        lo, hi = self._aabb(body)
+        shift = top + gap - lo[2]
+        position, quat = p.getBasePositionAndOrientation(body)  # centre-of-mass frame: shifting it is fine
+        p.resetBasePositionAndOrientation(body, [position[0], position[1], position[2] + shift], quat)
+        return float(hi[2] + shift)
+
     def _drop_pose(self, rng: np.random.Generator, height: float) -> tuple[list[float], list[float]]:
         r = self.config.drop_radius * math.sqrt(rng.random())
         a = rng.uniform(0, 2 * math.pi)
@@ -585,18 +616,19 @@ class SceneRenderer:
         p = self.client
         self._reset_world(rng)
         bodies, coms = [], []
-        height = 0.08
+        top = 0.0  # highest point of what has been dropped so far
         for instance in instances:
-            position, quat = self._drop_pose(rng, height)
+            position, quat = self._drop_pose(rng, 0.0)
             body, T_obj_com = self._add_instance(instance, position, quat, rng)
+            top = self._lift_above(body, top)
             bodies.append(body)
             coms.append(T_obj_com)
-            height += 0.04 + 0.6 * instance.diameter
         distractor_bodies = []
         for path in distractors:
-            position, quat = self._drop_pose(rng, height)
-            distractor_bodies.append(p.loadURDF(str(path), position, quat))
-            height += 0.15
+            position, quat = self._drop_pose(rng, 0.0)
+            body = p.loadURDF(str(path), position, quat)
+            top = self._lift_above(body, top)
+            distractor_bodies.append(body)
         all_bodies = bodies + distractor_bodies
         if settle:
             self._settle(all_bodies)
@@ -604,10 +636,12 @@ class SceneRenderer:
                 fallen = [b for b in all_bodies if self._fallen_off(b)]
                 if not fallen:
                     break
+                top = max(self._aabb(b)[1][2] for b in all_bodies if b not in fallen) if len(fallen) < len(all_bodies) else 0.0
                 for b in fallen:
-                    position, quat = self._drop_pose(rng, 0.35)
+                    position, quat = self._drop_pose(rng, 0.0)
                     p.resetBasePositionAndOrientation(b, position, quat)
                     p.resetBaseVelocity(b, [0, 0, 0], [0, 0, 0])
+                    top = self._lift_above(b, top)
                 self._settle(all_bodies)
         T_world_objs = [self._object_pose(b, c) for b, c in zip(bodies, coms)]
         return Pile(list(instances), bodies, T_world_objs, all_bodies)
@@ -699,7 +733,7 @@ class SceneRenderer:
         for i, (instance, body, T_world_obj) in enumerate(zip(instances, bodies, T_world_objs)):
             visible = seg == body
             instance_mask[visible] = i
-            class_mask[visible] = CATEGORIES.index(instance.category) + 1
+            class_mask[visible] = class_id(instance.category)
             T_cam_obj = T_cam_world @ T_world_obj
             vertices_cam = np.asarray(instance.mesh.vertices) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
             full = silhouette(vertices_cam, np.asarray(instance.mesh.faces), K, cfg.width, cfg.height) | visible

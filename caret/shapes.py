@@ -656,7 +656,6 @@ def _design_shape(category: str, index: int, seed: int) -> tuple[trimesh.Trimesh
     return mesh, _apply(T, samples), params
 
 
-@functools.lru_cache(maxsize=1024)
 def make_instance(category: str, index: int, *, seed: int = 0, frames: str = "prealigned", num_points: int = 1024) -> Instance:
     """Instance ``index`` of ``category``'s family, in its authoring frame. Deterministic and memoised.
 
@@ -677,6 +676,12 @@ def make_instance(category: str, index: int, *, seed: int = 0, frames: str = "pr
         raise ValueError(f"index must be >= 0, got {index}")
     if int(num_points) < 1:
         raise ValueError(f"num_points must be >= 1, got {num_points}")
+    # one cache entry per instance, however the arguments were spelled
+    return _make_instance(category, int(index), int(seed), frames, int(num_points))
+
+
+@functools.lru_cache(maxsize=1024)
+def _make_instance(category: str, index: int, seed: int, frames: str, num_points: int) -> Instance:
     design_mesh, design_samples, params = _design_shape(category, int(index), int(seed))
     cat = CATEGORIES.index(category)
     rng_origin = np.random.default_rng(np.random.SeedSequence([int(seed), cat, int(index), 1]))

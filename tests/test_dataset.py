@@ -113,8 +113,34 @@ def test_other_settings_are_refused(reference, tmp_path):
         generate(tmp_path / "d", other, N, catalog=CATALOG, workers=1, progress=False)
     with pytest.raises(DatasetError, match="catalog.n_train"):
         generate(tmp_path / "d", SPEC, N, catalog=build_catalog(n_train=3, n_val=1, n_test=1), workers=1, progress=False)
-    with pytest.raises(DatasetError, match="width"):
-        FrameStore(tmp_path / "d", "train", expect={"scene": {**SCENE.__dict__, "width": 256}})
+    with pytest.raises(DatasetError, match="scene.width: 96 on disk, 256 asked for"):
+        FrameStore(tmp_path / "d", "train", expect={"scene": {"width": 256}})
+    assert len(FrameStore(tmp_path / "d", "train", expect={"scene": {"width": 96}, "seed": 3})) == N  # partial is fine
+
+
+def test_split_spec_validation():
+    with pytest.raises(ValueError, match="plain folder name"):
+        SplitSpec("../up", "train", 0)
+    with pytest.raises(ValueError, match="instances"):
+        SplitSpec("train", "everything", 0)
+    with pytest.raises(ValueError, match="frames_per_scene"):
+        SplitSpec("train", "train", 0, frames_per_scene=0)
+
+
+def test_generate_keeps_the_callers_threads_and_others_temporaries(reference, tmp_path):
+    import shutil
+
+    root = tmp_path / "d"
+    shutil.copytree(reference, root)
+    fresh = root / "train" / "000000" / "rgb" / ".000009.jpg.abc.tmp"  # another run's file in flight
+    stale = root / "train" / "000000" / "rgb" / ".000008.jpg.def.tmp"  # left by a run killed long ago
+    fresh.write_bytes(b"x")
+    stale.write_bytes(b"x")
+    os.utime(stale, (time.time() - 3600, time.time() - 3600))
+    threads = torch.get_num_threads()
+    generate(root, SPEC, N, catalog=CATALOG, workers=1, progress=False)
+    assert fresh.exists() and not stale.exists()
+    assert torch.get_num_threads() == threads
 
 
 def test_wrong_folder_and_missing_split(reference, tmp_path):
@@ -143,7 +169,7 @@ def test_missing_truncated_files_are_named_and_repaired(reference, tmp_path):
     assert_same_tree(reference, root)
     scene_gt = root / "train" / "000000" / "scene_gt.json"
     scene_gt.write_text(scene_gt.read_text()[:50])
-    with pytest.raises(ValueError, match="truncated"):
+    with pytest.raises(DatasetError, match="truncated.*reassembles"):
         FrameStore(root, "train")
 
 
@@ -222,6 +248,9 @@ def test_mixed_dataset(reference):
     assert torch.equal(MixedDataset(stored, 1.0, seed=1)[2]["image"], fresh["image"])  # reproducible
     all_fresh.set_epoch(1)
     assert not torch.equal(all_fresh[2]["image"], fresh["image"])  # new frames each epoch
+    import pickle
+
+    assert pickle.loads(pickle.dumps(all_fresh))._state is None  # can go to spawned DataLoader workers
     half = MixedDataset(stored, 0.5, seed=1)
     share = np.mean([half.is_fresh(i) for i in range(2000)])
     assert 0.45 < share < 0.55

@@ -133,3 +133,25 @@ def test_scene_config_rejects_nonsense():
         SceneConfig(container="box")
     with pytest.raises(ValueError, match="near"):
         SceneConfig(near=0.0)
+
+
+def test_objects_start_above_the_ground_and_each_other(renderer):
+    pool = {c: [make_instance(c, i, seed=0) for i in range(2)] for c in ("drill", "bottle", "camera", "sprayer")}
+    from caret.shapes import distractor_paths
+
+    for k in range(3):
+        rng = np.random.default_rng([11, k])
+        pile = renderer.build_pile(*choose_scene(rng, pool, distractor_paths()[:5], renderer.config), rng, settle=False)
+        boxes = sorted((renderer._aabb(b) for b in pile.all_bodies), key=lambda box: box[0][2])
+        assert boxes[0][0][2] > 0  # nothing starts inside the ground
+        for below, above in zip(boxes, boxes[1:]):
+            assert above[0][2] >= below[1][2] - 1e-6  # each starts above the previous one's top
+
+
+def test_flat_mesh_is_refused_with_its_name(renderer):
+    flat = trimesh.Trimesh(vertices=[[0, 0, 0], [0.1, 0, 0], [0, 0.1, 0]], faces=[[0, 1, 2]])
+    instance = Instance("bottle", "flat_thing", flat, False, None, 0.14, np.zeros((3, 3), np.float32), None)
+    from caret.shapes import MeshError
+
+    with pytest.raises(MeshError, match="flat_thing.*no volume"):
+        renderer.render([instance], [], np.random.default_rng(0))

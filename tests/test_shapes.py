@@ -57,7 +57,7 @@ def test_categories_and_class_ids():
 
 def test_same_arguments_same_bytes_and_indices_differ():
     first = S.make_instance("sprayer", 3, seed=5, frames="scattered")
-    S.make_instance.cache_clear()
+    S._make_instance.cache_clear()
     S._design_shape.cache_clear()
     again = S.make_instance("sprayer", 3, seed=5, frames="scattered")
     assert first is not again
@@ -300,3 +300,7 @@ def test_broken_meshes_are_refused_with_a_message(tmp_path, case, match):
     with pytest.raises(S.MeshError, match=match) as info:
         S.load_mesh_folder(folder)
     assert isinstance(info.value, ValueError)
+
+
+def test_make_instance_is_one_object_however_called():
+    assert S.make_instance("drill", 0) is S.make_instance("drill", 0, seed=0, frames="prealigned")
