@@ -142,8 +142,11 @@ def _mosaic(args: argparse.Namespace) -> int:
     except DatasetError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
-    ok, png = cv2.imencode(".png", cv2.cvtColor(image_mosaic(images, args.columns), cv2.COLOR_RGB2BGR))
-    write_bytes(args.out, png.tobytes())
+    ok, encoded = cv2.imencode(Path(args.out).suffix or ".png", cv2.cvtColor(image_mosaic(images, args.columns), cv2.COLOR_RGB2BGR))
+    if not ok:
+        print(f"error: cannot encode an image as {args.out!r}: use .png or .jpg", file=sys.stderr)
+        return 2
+    write_bytes(args.out, encoded.tobytes())
     print(f"wrote {args.out}: {len(images)} frames of {args.data}/{args.split}")
     return 0
 

@@ -119,3 +119,10 @@ def test_generate_command_writes_resumes_and_refuses_other_settings(tmp_path, ca
     assert cv2.imread(str(tmp_path / "m.png")).shape == (128, 128, 3)
     assert main(["stats", "--data", str(tmp_path / "nowhere")]) == 1
     assert "not a caret dataset" in capsys.readouterr().err
+
+
+def test_atomic_writes_have_ordinary_permissions(tmp_path):
+    path = io.write_bytes(tmp_path / "f.bin", b"data")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert path.stat().st_mode & 0o777 == 0o666 & ~mask
