@@ -152,12 +152,12 @@ def _mosaic(args: argparse.Namespace) -> int:
 
 
 def _add_mosaic(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("mosaic", help="tile the first frames of a dataset split into one PNG")
+    p = sub.add_parser("mosaic", help="tile the first frames of a dataset split into one image")
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--split", default="train")
     p.add_argument("--count", type=int, default=12)
     p.add_argument("--columns", type=int, default=4)
-    p.add_argument("--out", required=True, help="PNG to write")
+    p.add_argument("--out", required=True, help="image to write (.png or .jpg)")
     p.set_defaults(run=_mosaic)
 
 
