@@ -1,0 +1,382 @@
+"""CaRET, CaRE and the baseline: the networks of the thesis (sections 4.2 and 5.1), trained from scratch.
+
+CaRET has two stages (thesis Fig. 4.6):
+
+1. A RefineNet-style backbone (a small ResNet-like encoder at four scales, multi-path refinement with residual
+   conv units, multi-resolution fusion and chained residual pooling; section 2.6) with three heads: class
+   segmentation ``(N + 1) x 128 x 128``, z-map ``N x 64 x 64`` and origin heatmap ``N x 32 x 32``.
+2. A PointNet over each object's surface points gives a shape signature. The canonical module (an MLP on the
+   signature) predicts ``T_canon_obj``; a rotation branch per category (RoI-aligned backbone features, a
+   VGG-like stack with stride-2 convolutions, then an MLP that also sees the signature) predicts
+   ``R_cam_canon``. The translation comes from the heatmap and z-map (:mod:`caret.decode`).
+
+CaRE (section 5.1) predicts rotation only, from its own image encoder. The baseline is CaRET without the
+canonical module (``T_canon_obj = I``). There are no ImageNet weights here: everything trains from scratch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from caret.decode import boxes_from_masks, category_masks
+from caret.geometry import make_transform
+from caret.losses import FOCAL_PRIOR_BIAS
+from caret.rotations import get_representation
+
+
+@dataclass(frozen=True)
+class CaretConfig:
+    """Sizes of a CaRET / CaRE model.
+
+    Attributes:
+        num_categories: N, categories with their own heads and branches.
+        rotation: ``"quat"``, ``"6d"`` or ``"9d"`` for both ``T_canon_obj`` and ``R_cam_canon``.
+        width: channels of the encoder's first stage (stages: w, 2w, 4w, 8w).
+        refine_channels: channels of the refinement path and the heads.
+        roi_size: side of the RoI-aligned feature patch (the thesis: 128).
+        branch_channels: channels of the rotation branches' convolutions.
+        point_features: size of the PointNet signature.
+        hidden: width of the MLPs.
+        canonical: learn ``T_canon_obj``; ``False`` is the baseline.
+        initial_depth: the z-map head's initial output, metres (about the cameras' distance).
+    """
+
+    num_categories: int = 4
+    rotation: str = "6d"
+    width: int = 32
+    refine_channels: int = 64
+    roi_size: int = 16
+    branch_channels: int = 64
+    point_features: int = 256
+    hidden: int = 256
+    canonical: bool = True
+    initial_depth: float = 0.7
+
+    def __post_init__(self):
+        get_representation(self.rotation)  # raises with the valid names
+        if self.roi_size < 4 or self.roi_size & (self.roi_size - 1):
+            raise ValueError(f"roi_size must be a power of two >= 4, got {self.roi_size}")
+        if min(self.num_categories, self.width, self.refine_channels, self.branch_channels, self.point_features, self.hidden) < 1:
+            raise ValueError(f"every size in {self} must be positive")
+
+
+# ---------------------------------------------------------------------------------------------
+# Building blocks
+# ---------------------------------------------------------------------------------------------
+
+
+def _conv(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
+    return nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False)
+
+
+class BasicBlock(nn.Module):
+    """ResNet's basic block: two 3 x 3 convolutions with batch norm and a (projected) shortcut."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1):
+        super().__init__()
+        self.conv1, self.bn1 = _conv(cin, cout, stride), nn.BatchNorm2d(cout)
+        self.conv2, self.bn2 = _conv(cout, cout), nn.BatchNorm2d(cout)
+        self.shortcut = (
+            nn.Identity() if stride == 1 and cin == cout
+            else nn.Sequential(nn.Conv2d(cin, cout, 1, stride=stride, bias=False), nn.BatchNorm2d(cout))
+        )  # fmt: skip
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = F.relu(self.bn1(self.conv1(x)))
+        return F.relu(self.bn2(self.conv2(y)) + self.shortcut(x))
+
+
+class Encoder(nn.Module):
+    """A small ResNet: ``(B, 3, H, W) ->`` features at 1/4, 1/8, 1/16 and 1/32 of the input size."""
+
+    def __init__(self, width: int):
+        super().__init__()
+        w = width
+        self.stem = nn.Sequential(_conv(3, w, 2), nn.BatchNorm2d(w), nn.ReLU(inplace=True))  # 1/2
+        self.stages = nn.ModuleList(
+            [
+                nn.Sequential(BasicBlock(w, w, 2), BasicBlock(w, w)),  # 1/4
+                nn.Sequential(BasicBlock(w, 2 * w, 2), BasicBlock(2 * w, 2 * w)),  # 1/8
+                nn.Sequential(BasicBlock(2 * w, 4 * w, 2), BasicBlock(4 * w, 4 * w)),  # 1/16
+                nn.Sequential(BasicBlock(4 * w, 8 * w, 2), BasicBlock(8 * w, 8 * w)),  # 1/32
+            ]
+        )
+        self.channels = (w, 2 * w, 4 * w, 8 * w)
+
+    def forward(self, images: Tensor) -> list[Tensor]:
+        x = self.stem(images)
+        features = []
+        for stage in self.stages:
+            x = stage(x)
+            features.append(x)
+        return features
+
+
+class ResidualConvUnit(nn.Module):
+    """RefineNet's RCU: ``x + conv(relu(conv(relu(x))))``."""
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
+        self.conv2 = nn.Conv2d(channels, channels, 3, padding=1, bias=False)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return x + self.conv2(F.relu(self.conv1(F.relu(x))))
+
+
+class ChainedResidualPool(nn.Module):
+    """RefineNet's chained residual pooling: context from growing windows, added back to the input."""
+
+    def __init__(self, channels: int, stages: int = 2):
+        super().__init__()
+        self.convs = nn.ModuleList(nn.Conv2d(channels, channels, 3, padding=1, bias=False) for _ in range(stages))
+
+    def forward(self, x: Tensor) -> Tensor:
+        x = F.relu(x)
+        path, out = x, x
+        for conv in self.convs:
+            path = conv(F.max_pool2d(path, 5, stride=1, padding=2))
+            out = out + path
+        return out
+
+
+class RefineBlock(nn.Module):
+    """One RefineNet unit: adapt each input (conv + 2 RCUs), fuse at the finest resolution, pool, RCU."""
+
+    def __init__(self, in_channels: tuple[int, ...], channels: int):
+        super().__init__()
+        self.adapt = nn.ModuleList(
+            nn.Sequential(nn.Conv2d(c, channels, 3, padding=1, bias=False), ResidualConvUnit(channels), ResidualConvUnit(channels))
+            for c in in_channels
+        )
+        self.fuse = nn.ModuleList(nn.Conv2d(channels, channels, 3, padding=1, bias=False) for _ in in_channels)
+        self.pool = ChainedResidualPool(channels)
+        self.out = ResidualConvUnit(channels)
+
+    def forward(self, *inputs: Tensor) -> Tensor:
+        size = max((x.shape[-2:] for x in inputs), key=lambda s: s[0])
+        fused = 0
+        for x, adapt, fuse in zip(inputs, self.adapt, self.fuse):
+            y = fuse(adapt(x))
+            fused = fused + (y if y.shape[-2:] == size else F.interpolate(y, size=size, mode="bilinear", align_corners=False))
+        return self.out(self.pool(fused))
+
+
+class RefineNetBackbone(nn.Module):
+    """Encoder + cascaded refinement from 1/32 to 1/4: ``(B, 3, H, W) -> (B, C, H/4, W/4)``."""
+
+    def __init__(self, width: int, channels: int):
+        super().__init__()
+        self.encoder = Encoder(width)
+        c1, c2, c3, c4 = self.encoder.channels
+        self.refine4 = RefineBlock((c4,), channels)
+        self.refine3 = RefineBlock((c3, channels), channels)
+        self.refine2 = RefineBlock((c2, channels), channels)
+        self.refine1 = RefineBlock((c1, channels), channels)
+
+    def forward(self, images: Tensor) -> Tensor:
+        f1, f2, f3, f4 = self.encoder(images)
+        x = self.refine4(f4)
+        x = self.refine3(f3, x)
+        x = self.refine2(f2, x)
+        return self.refine1(f1, x)
+
+
+class PointNet(nn.Module):
+    """Vanilla PointNet: a shared per-point MLP and max-pooling, ``(..., P, 3) -> (..., F)``."""
+
+    def __init__(self, features: int):
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(3, 64), nn.ReLU(inplace=True), nn.Linear(64, 128), nn.ReLU(inplace=True), nn.Linear(128, features)
+        )  # fmt: skip
+
+    def forward(self, points: Tensor) -> Tensor:
+        return self.mlp(points).amax(-2)
+
+
+def _identity_output(layer: nn.Linear, rotation: str, extra: int = 0) -> None:
+    """Start a rotation head near the identity: small weights, the identity's representation as bias."""
+    rep = get_representation(rotation)
+    with torch.no_grad():
+        layer.weight.mul_(0.01)
+        layer.bias.zero_()
+        layer.bias[: rep.dim] = rep.from_matrix(torch.eye(3))
+
+
+class CanonicalModule(nn.Module):
+    """MLP(signature) -> rotation representation + 3 translation parameters = ``T_canon_obj`` (eq. 4.16).
+
+    Starts at the identity (the canonical frame is the authoring frame until it learns otherwise).
+    """
+
+    def __init__(self, config: CaretConfig):
+        super().__init__()
+        self.rep = get_representation(config.rotation)
+        self.mlp = nn.Sequential(
+            nn.Linear(config.point_features, config.hidden), nn.ReLU(inplace=True),
+            nn.Linear(config.hidden, config.hidden), nn.ReLU(inplace=True),
+            nn.Linear(config.hidden, self.rep.dim + 3),
+        )  # fmt: skip
+        _identity_output(self.mlp[-1], config.rotation)
+
+    def forward(self, signature: Tensor) -> Tensor:
+        out = self.mlp(signature)
+        return make_transform(self.rep.to_matrix(out[..., : self.rep.dim]), out[..., self.rep.dim :])
+
+
+def roi_align(features: Tensor, boxes: Tensor, size: int) -> Tensor:
+    """Bilinear RoI-align (one sample per output cell), without torchvision.
+
+    Args:
+        features: (B, C, H, W).
+        boxes: (B, N, 4) ``[x0, y0, x1, y1]`` as fractions of the image's width and height (edges, not pixel
+            centres: ``[0, 0, 1, 1]`` is the whole map).
+        size: output side S.
+
+    Returns:
+        (B, N, C, S, S) features.
+    """
+    B, N = boxes.shape[:2]
+    steps = (torch.arange(size, device=features.device, dtype=features.dtype) + 0.5) / size  # (S,)
+    x = boxes[..., 0:1] + (boxes[..., 2:3] - boxes[..., 0:1]) * steps  # (B, N, S)
+    y = boxes[..., 1:2] + (boxes[..., 3:4] - boxes[..., 1:2]) * steps
+    grid = torch.stack((x[:, :, None, :].expand(B, N, size, size), y[:, :, :, None].expand(B, N, size, size)), -1)
+    grid = (grid * 2 - 1).reshape(B, N * size, size, 2)  # grid_sample's [-1, 1], align_corners=False
+    sampled = F.grid_sample(features, grid.to(features.dtype), mode="bilinear", align_corners=False)  # (B, C, N*S, S)
+    return sampled.reshape(B, -1, N, size, size).permute(0, 2, 1, 3, 4)
+
+
+def normalised_boxes(boxes: Tensor, width: int, height: int) -> Tensor:
+    """Inclusive pixel boxes ``[x0, y0, x1, y1]`` of a (height, width) map -> edge fractions for :func:`roi_align`."""
+    scale = boxes.new_tensor([width, height, width, height])
+    return (boxes + boxes.new_tensor([0.0, 0.0, 1.0, 1.0])) / scale
+
+
+class RotationBranch(nn.Module):
+    """One category's rotation head (thesis Fig. 4.8): RoI features -> VGG-like stack -> MLP with the signature."""
+
+    def __init__(self, config: CaretConfig, in_channels: int):
+        super().__init__()
+        b = config.branch_channels
+        layers, size, c = [], config.roi_size, in_channels
+        while size > 4:  # 3x3 convolutions, then a stride-2 convolution, until 4 x 4
+            layers += [nn.Conv2d(c, b, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(b, b, 3, stride=2, padding=1), nn.ReLU(inplace=True)]
+            c, size = b, size // 2
+        self.features = nn.Sequential(*layers, nn.Flatten())
+        self.image_mlp = nn.Sequential(nn.Linear(c * 16, config.hidden), nn.ReLU(inplace=True))
+        self.rep = get_representation(config.rotation)
+        self.head = nn.Sequential(
+            nn.Linear(config.hidden + config.point_features, config.hidden), nn.ReLU(inplace=True), nn.Linear(config.hidden, self.rep.dim)
+        )  # fmt: skip
+        _identity_output(self.head[-1], config.rotation)
+
+    def forward(self, rois: Tensor, signature: Tensor) -> Tensor:
+        image = self.image_mlp(self.features(rois))  # (B, hidden)
+        return self.rep.to_matrix(self.head(torch.cat((image, signature), -1)))  # (B, 3, 3)
+
+
+# ---------------------------------------------------------------------------------------------
+# The models
+# ---------------------------------------------------------------------------------------------
+
+
+class CaRET(nn.Module):
+    """The full pipeline: ``images (B, 3, H, W)``, ``points (B, N, P, 3)`` (one object per category slot) ->
+    outputs for the losses and :func:`caret.decode.decode`.
+
+    Outputs: ``seg_logits`` (B, N + 1, H/2, W/2); ``zmap`` (B, N, H/4, W/4); ``heatmap_logits``
+    (B, N, H/8, W/8); ``signature`` (B, N, F); ``T_canon_obj`` (B, N, 4, 4) (the identity for the baseline);
+    ``rois`` (B, N, 4) the boxes used, as edge fractions; ``R_cam_canon`` (B, N, 3, 3).
+    """
+
+    def __init__(self, config: CaretConfig = CaretConfig()):
+        super().__init__()
+        self.config = config
+        n, c = config.num_categories, config.refine_channels
+        self.backbone = RefineNetBackbone(config.width, c)
+        self.seg_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n + 1, 1))
+        self.z_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
+        self.heat_head = nn.Sequential(nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
+        nn.init.constant_(self.z_head[-1].bias, config.initial_depth)
+        nn.init.constant_(self.heat_head[-1].bias, FOCAL_PRIOR_BIAS)
+        self.pointnet = PointNet(config.point_features)
+        self.canonical = CanonicalModule(config) if config.canonical else None
+        self.branches = nn.ModuleList(RotationBranch(config, c) for _ in range(n))
+
+    def first_stage(self, images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
+        """Backbone features (B, C, H/4, W/4) and the segmentation, z-map and heatmap outputs."""
+        features = self.backbone(images)
+        seg = F.interpolate(self.seg_head(features), scale_factor=2, mode="bilinear", align_corners=False)
+        return features, {"seg_logits": seg, "zmap": self.z_head(features), "heatmap_logits": self.heat_head(features)}
+
+    def forward(self, images: Tensor, points: Tensor, rois: Tensor | None = None) -> dict[str, Tensor]:
+        """Run both stages.
+
+        Args:
+            images: (B, 3, H, W) float in [0, 1].
+            points: (B, N, P, 3) each category slot's surface points in its object frame (after any noise).
+            rois: optional (B, N, 4) boxes as edge fractions (e.g. from ground-truth masks during staged
+                training); by default they come from the predicted segmentation.
+
+        Returns:
+            The dict described in the class docstring.
+        """
+        features, out = self.first_stage(images)
+        if rois is None:
+            masks = category_masks(out["seg_logits"].detach())
+            boxes, _ = boxes_from_masks(masks)
+            rois = normalised_boxes(boxes, masks.shape[-1], masks.shape[-2])
+        signature = self.pointnet(points)  # (B, N, F)
+        B, N = signature.shape[:2]
+        if self.canonical is not None:
+            T_canon_obj = self.canonical(signature)
+        else:
+            T_canon_obj = torch.eye(4, device=images.device, dtype=signature.dtype).expand(B, N, 4, 4)
+        patches = roi_align(features, rois, self.config.roi_size)  # (B, N, C, S, S)
+        R = torch.stack([branch(patches[:, k], signature[:, k]) for k, branch in enumerate(self.branches)], 1)
+        return {**out, "signature": signature, "T_canon_obj": T_canon_obj, "rois": rois, "R_cam_canon": R}
+
+
+class CaRE(nn.Module):
+    """Rotation only (thesis section 5.1): ``images (B, 3, H, W)``, ``points (B, P, 3)`` -> rotations.
+
+    Its own encoder reads the whole image (the object sits at a fixed place); the canonical module and one
+    rotation branch as in CaRET. Outputs: ``T_canon_obj`` (B, 4, 4), ``R_cam_canon`` (B, 3, 3) and
+    ``R_cam_obj = R_cam_canon @ R_canon_obj`` (B, 3, 3).
+    """
+
+    def __init__(self, config: CaretConfig = CaretConfig(num_categories=1)):
+        super().__init__()
+        self.config = config
+        self.encoder = Encoder(config.width)
+        self.pointnet = PointNet(config.point_features)
+        self.canonical = CanonicalModule(config) if config.canonical else None
+        self.branch = RotationBranch(replace(config, roi_size=self.PATCH), self.encoder.channels[-1])
+
+    PATCH = 8  # the encoder's last features are pooled to 8 x 8 (a 256 x 256 image gives exactly that)
+
+    def forward(self, images: Tensor, points: Tensor) -> dict[str, Tensor]:
+        features = self.encoder(images)[-1]  # (B, 8w, H/32, W/32)
+        patch = F.adaptive_avg_pool2d(features, self.PATCH)
+        signature = self.pointnet(points)
+        if self.canonical is not None:
+            T_canon_obj = self.canonical(signature)
+        else:
+            T_canon_obj = torch.eye(4, device=images.device, dtype=signature.dtype).expand(points.shape[0], 4, 4)
+        R_cam_canon = self.branch(patch, signature)
+        return {"T_canon_obj": T_canon_obj, "R_cam_canon": R_cam_canon, "R_cam_obj": R_cam_canon @ T_canon_obj[..., :3, :3]}
+
+
+def baseline(config: CaretConfig = CaretConfig()) -> CaRET:
+    """CaRET without the canonical module (the thesis's baseline)."""
+    return CaRET(replace(config, canonical=False))
+
+
+def parameter_count(model: nn.Module) -> int:
+    """Number of trainable parameters."""
+    return sum(p.numel() for p in model.parameters() if p.requires_grad)
