@@ -14,7 +14,7 @@ from pathlib import Path
 
 from caret.runtime import SMOKE, data_dir, runs_dir
 
-PLANNED = "planned, not yet available: train (CaRET), evaluate (tables)"
+PLANNED = "planned, not yet available: evaluate (tables), bench train, multi-GPU training"
 
 # Frames per split of each generate preset (an explicit --scenes wins).
 DATA_PRESETS = {
@@ -129,6 +129,51 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_generate)
 
 
+def _train(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from caret.dataset import DatasetError
+    from caret.train import PRESETS, CheckpointError, train
+
+    preset = args.preset or ("smoke" if SMOKE else "cpu")
+    config = PRESETS[preset]
+    overrides = {k: v for k, v in {"epochs": args.epochs, "beta": args.beta, "seed": args.seed, "precision": args.precision}.items() if v is not None}
+    model_overrides = {k: v for k, v in {"rotation": args.rotation}.items() if v is not None}
+    if args.no_canonical:
+        model_overrides["canonical"] = False
+    config = dataclasses.replace(config, **overrides, model=dataclasses.replace(config.model, **model_overrides))
+    data = Path(args.data) if args.data else data_dir() / "caret"
+    out = Path(args.out) if args.out else runs_dir() / f"train_{preset}"
+    try:
+        log = train(data, out, config, split=args.split, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)
+    except (DatasetError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    for row in log:
+        terms = "  ".join(f"{k[5:]} {row[k]:.4f}" for k in sorted(row) if k.startswith("loss_"))
+        print(f"epoch {row['epoch']:4d} ({row['stage']}): {terms}  lr {row['lr']:.2e}  {row['frames_per_second']:.1f} frames/s")
+    print(f"checkpoint: {out / 'last.pt'}; log: {out / 'log.jsonl'}")
+    return 0
+
+
+def _add_train(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train", help="train CaRET on a generated dataset (checkpoints every epoch; --resume)")
+    p.add_argument("--data", default=None, help="dataset folder (default: data/caret)")
+    p.add_argument("--split", default="train")
+    p.add_argument("--out", default=None, help="run folder (default: runs/train_<preset>)")
+    p.add_argument("--preset", choices=("smoke", "cpu", "paper"), default=None, help="default: cpu (smoke under CARET_SMOKE)")
+    p.add_argument("--epochs", type=int, default=None)
+    p.add_argument("--beta", type=float, default=None, help="weight of the CanonicalLoss")
+    p.add_argument("--rotation", choices=("quat", "6d", "9d"), default=None)
+    p.add_argument("--no-canonical", action="store_true", help="the baseline without the canonical module")
+    p.add_argument("--precision", choices=("fp32", "bf16"), default=None)
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--stop-after", type=int, default=None, help="stop after this many epochs (resume later)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=_train)
+
+
 def _mosaic(args: argparse.Namespace) -> int:
     import cv2
 
@@ -219,7 +264,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=PLANNED,
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for add in (_add_quickstart, _add_generate, _add_mosaic, _add_stats, _add_bench):
+    for add in (_add_quickstart, _add_generate, _add_train, _add_mosaic, _add_stats, _add_bench):
         add(sub)
     return parser
 

@@ -437,3 +437,21 @@ def plot_visibility(visib_fractions: np.ndarray) -> plt.Figure:
     ax.legend()
     fig.tight_layout()
     return fig
+
+
+# ---- training (notebook 07) ----
+
+
+def plot_training_log(log: list[dict]) -> plt.Figure:
+    """Every loss term of a training log (``caret.train.train``'s return value or its log.jsonl) per epoch."""
+    epochs = [row["epoch"] for row in log]
+    terms = sorted(k for k in log[0] if k.startswith("loss_")) if log else []
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for key in terms:
+        values = [max(row[key], 1e-8) for row in log]
+        ax.plot(epochs, values, label=key[5:], lw=2.5 if key == "loss_total" else 1.2)
+    ax.set(xlabel="epoch", ylabel="loss (mean over the epoch)", yscale="log", title="training")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8, ncol=2)
+    fig.tight_layout()
+    return fig

@@ -126,3 +126,19 @@ def test_atomic_writes_have_ordinary_permissions(tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert path.stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def test_train_command_trains_and_resumes(tmp_path, capsys):
+    assert main(["generate", "--out", str(tmp_path / "d"), "--scenes", "4", "--workers", "1", "--catalog", "1", "1", "1", "--quiet"]) == 0
+    args = ["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "run"), "--preset", "smoke", "--quiet"]
+    assert main(args + ["--stop-after", "1"]) == 0
+    assert "epoch    1" in capsys.readouterr().out
+    assert main(args) == 1 and "--resume" in capsys.readouterr().err
+    assert main(args + ["--resume"]) == 0
+    out = capsys.readouterr().out
+    assert "epoch    2" in out and "total" in out
+    from caret.viz import plot_training_log
+    import json as _json
+
+    log = [_json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert len(plot_training_log(log).axes[0].lines) == 7

@@ -1,0 +1,374 @@
+"""Training CaRET (thesis section 4.3): the full objective, staged training, checkpoints that resume exactly.
+
+One training step (:func:`training_step`):
+
+1. Gather one object per category slot from the batch, sub-sample its points, and rotate them by a random
+   0-15 degree noise rotation ``T_noise_obj`` (section 4.3).
+2. Run the network. The canonical module sees the *noisy* points, so it predicts ``T_canon_noise``.
+3. Build the translation targets from the predicted canonical origin (eq. 4.6-4.7):
+   ``T_cam_canon = T_cam_obj @ inv(T_canon_noise @ T_noise_obj)``; its translation is the origin whose pixel
+   the heatmap must mark and whose depth the z-map must hold (:func:`caret.dataset.dense_targets`).
+4. The objective (eq. 4.17-4.20): ``L_seg + L_z + L_heat + alpha * SceneLoss + beta * CanonicalLoss +
+   gamma * L_reg``. SceneLoss compares the noisy points under the predicted ``T_cam_canon @ T_canon_noise``
+   (rotation from the branch, translation from the targets) with their true camera positions, with SLoss for
+   symmetric and PLoss for the other categories.
+
+Epochs are a fixed number of frames drawn with a generator seeded by ``(seed, epoch)``, so a run resumed from
+the checkpoint of epoch ``e`` continues exactly as an uninterrupted one (on the CPU).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from caret.augment import camera_noise, rotate_points_noise
+from caret.dataset import PoseDataset, dense_targets
+from caret.geometry import apply_transform, invert_transform, make_transform, translation_of
+from caret.io import write_bytes
+from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
+from caret.models import CaRET, CaretConfig
+from caret.runtime import device as default_device
+from caret.runtime import seeded, torch_generator
+
+LOSS_TERMS = ("seg", "z", "heat", "scene", "canonical", "reg", "total")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """A training run. Presets in :data:`PRESETS`; every field can be overridden.
+
+    Attributes:
+        model: the network's sizes and rotation representation (``model.canonical=False``: the baseline).
+        epochs: number of epochs.
+        frames_per_epoch: frames sampled (with replacement) per epoch (the thesis: 1000).
+        batch_size: frames per step.
+        lr: Adam's learning rate, annealed by a cosine over all epochs.
+        alpha, beta, gamma: weights of SceneLoss, CanonicalLoss and the origin regulariser.
+        reg_threshold: squared distance (m^2) from the canonical origin to the object under which L_reg is 0.
+        first_stage_epochs: epochs that train segmentation, z-map and heatmap only (staged training).
+        freeze_canonical_after: epoch after which the canonical module stops learning (``None``: never).
+        point_noise_deg: largest rotational noise on the input points, degrees (0: none).
+        camera_noise: apply Stillleben's camera model to the images.
+        num_points: points per object given to the PointNet.
+        canonical_points: points per object in CanonicalLoss.
+        seed: seeds the initialisation, the sampling and the noise.
+        workers: DataLoader processes.
+        precision: ``"fp32"`` or ``"bf16"`` (autocast of the network; losses stay in float32).
+        channels_last: use the channels-last memory layout for the images and convolutions.
+    """
+
+    model: CaretConfig = CaretConfig()
+    epochs: int = 2
+    frames_per_epoch: int = 8
+    batch_size: int = 4
+    lr: float = 1e-4
+    alpha: float = 1.0
+    beta: float = 0.5
+    gamma: float = 1.0
+    reg_threshold: float = 0.02**2
+    first_stage_epochs: int = 0
+    freeze_canonical_after: int | None = None
+    point_noise_deg: float = 15.0
+    camera_noise: bool = True
+    num_points: int = 256
+    canonical_points: int = 128
+    seed: int = 0
+    workers: int = 0
+    precision: str = "fp32"
+    channels_last: bool = False
+
+    def __post_init__(self):
+        if self.precision not in ("fp32", "bf16"):
+            raise ValueError(f"precision must be 'fp32' or 'bf16', not {self.precision!r}")
+        if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points) < 1:
+            raise ValueError(f"epochs, frames_per_epoch, batch_size and the point counts must be >= 1: {self}")
+
+    def to_json(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, record: dict[str, Any]) -> "TrainConfig":
+        return cls(**{**record, "model": CaretConfig(**record["model"])})
+
+
+PRESETS: dict[str, TrainConfig] = {
+    "smoke": TrainConfig(
+        model=CaretConfig(width=8, refine_channels=16, roi_size=8, branch_channels=8, point_features=32, hidden=32),
+        epochs=2, frames_per_epoch=8, batch_size=4, lr=1e-3, num_points=64, canonical_points=32,
+    ),
+    "cpu": TrainConfig(
+        model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128),
+        epochs=40, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=5, workers=2,
+        num_points=256, canonical_points=96,
+    ),
+    "paper": TrainConfig(  # the thesis's settings (section 4.3, 5.2), for a GPU
+        model=CaretConfig(width=64, refine_channels=256, roi_size=32, branch_channels=128, point_features=512, hidden=512),
+        epochs=1400, frames_per_epoch=1000, batch_size=16, lr=1e-4, beta=0.5, first_stage_epochs=20,
+        freeze_canonical_after=300, point_noise_deg=15.0, workers=8, num_points=512, canonical_points=256,
+    ),
+}  # fmt: skip
+
+
+# ---------------------------------------------------------------------------------------------
+# The objective
+# ---------------------------------------------------------------------------------------------
+
+
+def category_slots(category: Tensor, num_categories: int) -> tuple[Tensor, Tensor]:
+    """For each category, the first object of that category in each sample.
+
+    Args:
+        category: (B, M) class ids (1..N, 0 for padding).
+        num_categories: N.
+
+    Returns:
+        ``index`` (B, N) into the M objects (0 where absent) and ``present`` (B, N) bool.
+    """
+    wanted = torch.arange(1, num_categories + 1, device=category.device)
+    match = category[:, None, :] == wanted[None, :, None]  # (B, N, M)
+    present = match.any(-1)
+    index = match.float().argmax(-1)
+    return index, present
+
+
+def _gather(x: Tensor, index: Tensor) -> Tensor:
+    """``x[b, index[b, n]]`` for (B, M, ...) x and (B, N) index -> (B, N, ...)."""
+    shape = index.shape + x.shape[2:]
+    return x.gather(1, index.reshape(*index.shape, *([1] * (x.dim() - 2))).expand(shape))
+
+
+def _subsample(points: Tensor, count: int, generator: torch.Generator) -> Tensor:
+    """The same random ``count`` of the P points for every object: (..., P, 3) -> (..., count, 3)."""
+    P = points.shape[-2]
+    if count >= P:
+        return points
+    keep = torch.randperm(P, generator=generator)[:count].to(points.device)
+    return points[..., keep, :]
+
+
+@dataclass
+class StepResult:
+    loss: Tensor
+    terms: dict[str, float] = field(default_factory=dict)
+
+
+def training_step(
+    model: CaRET, batch: dict[str, Tensor], config: TrainConfig, generator: torch.Generator, first_stage_only: bool = False
+) -> StepResult:
+    """The loss of one batch (see the module docstring); call ``.loss.backward()`` on the result.
+
+    Args:
+        model: a :class:`caret.models.CaRET`.
+        batch: a collated batch of :class:`caret.dataset.PoseDataset` samples, on the model's device.
+        config: loss weights and noise settings.
+        generator: CPU generator for the point sub-sampling and the noise.
+        first_stage_only: only the segmentation, z-map and heatmap losses (staged training).
+    """
+    N = model.config.num_categories
+    device = batch["image"].device
+    images = batch["image"]
+    if config.camera_noise:
+        images = camera_noise(images.cpu(), generator=generator).to(device)
+    if config.channels_last:
+        images = images.contiguous(memory_format=torch.channels_last)
+    index, present = category_slots(batch["category"], N)
+    points = _subsample(_gather(batch["points"], index), config.num_points, generator)  # (B, N, P, 3), object frames
+    T_cam_obj = _gather(batch["T_cam_obj"], index)  # (B, N, 4, 4)
+    if config.point_noise_deg > 0:
+        noisy, T_noise_obj = rotate_points_noise(points.cpu(), max_angle_deg=config.point_noise_deg, generator=generator)
+        noisy, T_noise_obj = noisy.to(device), T_noise_obj.to(device)
+    else:
+        noisy, T_noise_obj = points, torch.eye(4, device=device).expand(*points.shape[:2], 4, 4)
+
+    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+        out = model(images, noisy)
+    out = {k: v.float() for k, v in out.items()}
+
+    # eq. 4.6-4.7: targets follow the predicted canonical origin (the prediction itself is not trained by them)
+    T_canon_noise = out["T_canon_obj"]
+    T_cam_canon_true = T_cam_obj @ invert_transform(T_canon_noise.detach() @ T_noise_obj)  # (B, N, 4, 4)
+    origins = translation_of(batch["T_cam_obj"]).clone()  # (B, M, 3): other objects keep their own origin
+    b, n = present.nonzero(as_tuple=True)
+    origins[b, index[b, n]] = translation_of(T_cam_canon_true)[b, n]
+    targets = dense_targets(batch["instance_mask"].long(), batch["category"], origins, batch["K"], num_categories=N)
+
+    terms = {
+        "seg": F.cross_entropy(out["seg_logits"], targets["seg"]),
+        "z": (((out["zmap"] - targets["zmap"]) ** 2) * targets["zmask"]).sum() / targets["zmask"].sum().clamp_min(1),
+        "heat": focal_loss(out["heatmap_logits"], targets["heatmap"]),
+    }
+    zero = out["zmap"].sum() * 0
+    if first_stage_only or not bool(present.any()):
+        terms.update(scene=zero, canonical=zero, reg=zero)
+    else:
+        symmetric = _gather(batch["symmetric"], index)
+        T_cam_noise_true = T_cam_obj @ invert_transform(T_noise_obj)
+        T_cam_canon_pred = make_transform(out["R_cam_canon"], translation_of(T_cam_canon_true))
+        T_cam_noise_pred = T_cam_canon_pred @ T_canon_noise
+        sel = present
+        terms["scene"] = scene_loss(T_cam_noise_pred[sel], T_cam_noise_true[sel], noisy[sel], symmetric[sel]).mean()
+        canon_points = _subsample(noisy, config.canonical_points, generator)
+        categories = torch.arange(1, N + 1, device=device).expand_as(present)
+        terms["canonical"] = canonical_loss(canon_points[sel], T_canon_noise[sel], categories[sel])
+        terms["reg"] = origin_surface_penalty(apply_transform(T_canon_noise[sel], canon_points[sel]), config.reg_threshold).mean()
+    loss = terms["seg"] + terms["z"] + terms["heat"] + config.alpha * terms["scene"] + config.beta * terms["canonical"] + config.gamma * terms["reg"]
+    return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
+
+
+# ---------------------------------------------------------------------------------------------
+# Runs, checkpoints, logs
+# ---------------------------------------------------------------------------------------------
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be used: corrupt, or written for another configuration."""
+
+
+def _epoch_generator(seed: int, epoch: int, stream: int) -> torch.Generator:
+    """A generator for one purpose (``stream``) of one epoch: epochs never depend on earlier ones."""
+    return torch_generator((int(seed) * 1_000_003 + int(epoch)) * 16 + int(stream))
+
+
+def _epoch_indices(n: int, config: TrainConfig, epoch: int) -> list[int]:
+    """The frames of an epoch: ``frames_per_epoch`` draws with replacement, from ``(seed, epoch)``."""
+    return torch.randint(n, (config.frames_per_epoch,), generator=_epoch_generator(config.seed, epoch, 0)).tolist()
+
+
+def save_checkpoint(path: Path, model, optimizer, scheduler, epoch: int, config: TrainConfig, log: list[dict]) -> None:
+    """Write everything needed to continue after ``epoch`` epochs, atomically (loadable with weights_only)."""
+    state = {
+        "format": 1,
+        "epoch": epoch,
+        "config": json.dumps(config.to_json(), sort_keys=True),
+        "model": model.state_dict(),
+        "optimizer": optimizer.state_dict(),
+        "scheduler": scheduler.state_dict(),
+        "log": json.dumps(log),
+    }
+    buffer = io.BytesIO()
+    torch.save(state, buffer)
+    write_bytes(path, buffer.getvalue())
+
+
+def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
+    """Read a checkpoint (``weights_only=True``), checking it against ``config`` when given.
+
+    Raises:
+        CheckpointError: for a missing, corrupt or mismatched checkpoint, with what to do.
+    """
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except FileNotFoundError:
+        raise CheckpointError(f"{path} does not exist: train first, or drop --resume") from None
+    except Exception as err:  # torch raises several types for a damaged file
+        raise CheckpointError(f"{path} is not a readable checkpoint ({type(err).__name__}: {err}); delete it, or restore a copy") from None
+    if not isinstance(state, dict) or state.get("format") != 1:
+        raise CheckpointError(f"{path} is not a caret checkpoint of this version")
+    if config is not None and json.loads(state["config"]) != json.loads(json.dumps(config.to_json())):
+        found, asked = json.loads(state["config"]), json.loads(json.dumps(config.to_json()))
+        keys = sorted(k for k in set(found) | set(asked) if found.get(k) != asked.get(k))
+        raise CheckpointError(f"{path} was written for another configuration (differs in {keys}): use the same settings to resume, or another --out")
+    return state
+
+
+def train(
+    data: str | Path,
+    out: str | Path,
+    config: TrainConfig,
+    *,
+    split: str = "train",
+    resume: bool = False,
+    device: torch.device | None = None,
+    progress: bool = True,
+    stop_after: int | None = None,
+) -> list[dict]:
+    """Train CaRET on a stored split; a checkpoint (``out/last.pt``) and a log line (``out/log.jsonl``) per epoch.
+
+    Args:
+        data: dataset folder (:func:`caret.dataset.generate`).
+        out: run folder.
+        config: the run's settings.
+        split: split to train on.
+        resume: continue from ``out/last.pt`` (refused if it was written with another configuration).
+        device: default :func:`caret.runtime.device`.
+        progress: show a progress bar.
+        stop_after: stop once this many epochs are done (the schedule still spans ``config.epochs``), e.g.
+            to split a run into sessions.
+
+    Returns:
+        The log: one dict per epoch with every loss term, the learning rate and the throughput.
+    """
+    out = Path(out)
+    device = device or default_device()
+    dataset = PoseDataset(data, split)
+    with seeded(config.seed):
+        model = CaRET(config.model)
+    model.to(device)
+    if config.channels_last:
+        model.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.epochs)
+    log: list[dict] = []
+    start_epoch = 0
+    checkpoint = out / "last.pt"
+    if resume:
+        state = load_checkpoint(checkpoint, config)
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        scheduler.load_state_dict(state["scheduler"])
+        start_epoch, log = state["epoch"], json.loads(state["log"])
+    elif checkpoint.exists():
+        raise CheckpointError(f"{checkpoint} exists: pass --resume to continue it, or choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.json").write_text(json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n")
+    for epoch in range(start_epoch, min(config.epochs, stop_after or config.epochs)):
+        row = _train_epoch(model, optimizer, dataset, config, epoch, device, progress)
+        row["lr"] = optimizer.param_groups[0]["lr"]
+        scheduler.step()
+        log.append(row)
+        save_checkpoint(checkpoint, model, optimizer, scheduler, epoch + 1, config, log)
+        write_bytes(out / "log.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in log).encode())
+    return log
+
+
+def _train_epoch(model, optimizer, dataset, config: TrainConfig, epoch: int, device, progress: bool) -> dict:
+    model.train()
+    if model.canonical is not None:
+        frozen = config.freeze_canonical_after is not None and epoch >= config.freeze_canonical_after
+        model.canonical.requires_grad_(not frozen)
+    first_stage_only = epoch < config.first_stage_epochs
+    subset = torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch))
+    loader = torch.utils.data.DataLoader(subset, batch_size=config.batch_size, shuffle=False, num_workers=config.workers, drop_last=False)
+    generator = _epoch_generator(config.seed, epoch, 1)
+    sums = {k: 0.0 for k in LOSS_TERMS}
+    steps, frames, began = 0, 0, time.perf_counter()
+    for batch in tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, leave=False):
+        batch = {k: v.to(device) for k, v in batch.items()}
+        result = training_step(model, batch, config, generator, first_stage_only)
+        optimizer.zero_grad(set_to_none=True)
+        result.loss.backward()
+        optimizer.step()
+        for k in LOSS_TERMS:
+            sums[k] += result.terms[k]
+        steps += 1
+        frames += batch["image"].shape[0]
+    seconds = time.perf_counter() - began
+    return {
+        "epoch": epoch + 1,
+        "stage": "first" if first_stage_only else "full",
+        **{f"loss_{k}": v / max(steps, 1) for k, v in sums.items()},
+        "frames_per_second": frames / seconds if seconds > 0 else math.nan,
+        "seconds": seconds,
+    }

@@ -1,0 +1,102 @@
+"""caret.train: the objective, eq. 4.6-4.7 targets, a short run whose loss falls, exact resume, checkpoints."""
+
+import dataclasses
+import json
+
+import pytest
+import torch
+
+from caret.dataset import SplitSpec, generate
+from caret.geometry import invert_transform, make_transform, translation_of
+from caret.models import CaRET
+from caret.rotations import random_rotations
+from caret.scenes import SceneConfig
+from caret.shapes import build_catalog
+from caret.train import PRESETS, CheckpointError, TrainConfig, category_slots, load_checkpoint, train, training_step
+
+SMOKE = dataclasses.replace(PRESETS["smoke"], camera_noise=False)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("train_data")
+    spec = SplitSpec("train", "train", seed=0, frames_per_scene=100, scene=SceneConfig(distractors=1))
+    generate(root, spec, 8, catalog=build_catalog(n_train=2, n_val=1, n_test=1), workers=1, progress=False)
+    return root
+
+
+def test_category_slots():
+    index, present = category_slots(torch.tensor([[2, 1, 0, 4], [3, 3, 1, 0]]), 4)
+    assert index.tolist() == [[1, 0, 0, 3], [2, 0, 0, 0]]
+    assert present.tolist() == [[True, True, False, True], [True, False, True, False]]
+
+
+def test_canonical_targets_follow_the_predicted_origin():
+    """eq. 4.6-4.7: with T_canon_noise and T_noise_obj known, the target origin is T_cam_obj's image of the
+    canonical origin, i.e. inv(T_canon_noise @ T_noise_obj) applied to 0, posed by T_cam_obj."""
+    T_cam_obj = make_transform(random_rotations((), generator=0), torch.tensor([0.05, -0.02, 0.7]))
+    T_noise_obj = make_transform(random_rotations((), generator=1), torch.zeros(3))
+    T_canon_noise = make_transform(random_rotations((), generator=2), torch.tensor([0.03, 0.01, -0.02]))
+    T_cam_canon = T_cam_obj @ invert_transform(T_canon_noise @ T_noise_obj)
+    # a point at the canonical origin, expressed in the object frame, then posed in the camera
+    origin_obj = invert_transform(T_canon_noise @ T_noise_obj)[:3, 3]
+    torch.testing.assert_close(translation_of(T_cam_canon), T_cam_obj[:3, :3] @ origin_obj + T_cam_obj[:3, 3])
+
+
+def test_training_step_terms(data):
+    from caret.dataset import PoseDataset
+
+    batch = torch.utils.data.default_collate([PoseDataset(data, "train")[i] for i in range(3)])
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        model = CaRET(SMOKE.model)
+    result = training_step(model, batch, SMOKE, torch.Generator().manual_seed(0))
+    assert set(result.terms) == {"seg", "z", "heat", "scene", "canonical", "reg", "total"}
+    assert all(torch.isfinite(torch.tensor(v)) for v in result.terms.values())
+    assert result.terms["scene"] > 0 and result.terms["canonical"] > 0
+    first = training_step(model, batch, SMOKE, torch.Generator().manual_seed(0), first_stage_only=True)
+    assert first.terms["scene"] == 0 and first.terms["canonical"] == 0
+    result.loss.backward()
+    assert model.branches[0].head[-1].weight.grad.abs().sum() > 0 and model.canonical.mlp[-1].weight.grad.abs().sum() > 0
+
+
+def test_short_run_loss_falls(data, tmp_path):
+    config = dataclasses.replace(SMOKE, epochs=6, frames_per_epoch=8, batch_size=4, lr=3e-3)
+    log = train(data, tmp_path / "run", config, progress=False)
+    assert len(log) == 6
+    assert log[-1]["loss_total"] < 0.7 * log[0]["loss_total"], [round(r["loss_total"], 3) for r in log]
+    lines = (tmp_path / "run" / "log.jsonl").read_text().splitlines()
+    assert [json.loads(line)["epoch"] for line in lines] == [1, 2, 3, 4, 5, 6]
+
+
+def test_resume_continues_exactly(data, tmp_path):
+    config = dataclasses.replace(SMOKE, epochs=3)
+    straight = train(data, tmp_path / "a", config, progress=False)
+    train(data, tmp_path / "b", config, progress=False, stop_after=1)  # interrupted after epoch 1
+    resumed = train(data, tmp_path / "b", config, progress=False, resume=True)
+    strip = lambda log: [{k: v for k, v in r.items() if k not in ("seconds", "frames_per_second")} for r in log]
+    assert strip(resumed) == strip(straight)
+    a, b = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
+    assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+
+
+def test_checkpoint_errors(data, tmp_path):
+    config = dataclasses.replace(SMOKE, epochs=1)
+    train(data, tmp_path / "run", config, progress=False)
+    with pytest.raises(CheckpointError, match="--resume"):
+        train(data, tmp_path / "run", config, progress=False)
+    with pytest.raises(CheckpointError, match="another configuration.*beta"):
+        train(data, tmp_path / "run", dataclasses.replace(config, beta=0.0), progress=False, resume=True)
+    path = tmp_path / "run" / "last.pt"
+    path.write_bytes(path.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load_checkpoint(path)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_checkpoint(tmp_path / "nothing.pt")
+
+
+def test_config_round_trip_and_validation():
+    for preset in PRESETS.values():
+        assert TrainConfig.from_json(json.loads(json.dumps(preset.to_json()))) == preset
+    with pytest.raises(ValueError, match="precision"):
+        TrainConfig(precision="fp16")
