@@ -39,7 +39,7 @@ def device(prefer: str | None = None) -> torch.device:
 
     Args:
         prefer: ``"cpu"`` or ``"cuda"`` to force one; ``None`` reads ``CARET_DEVICE`` and otherwise
-            picks CUDA when available.
+            picks CUDA when available. Under ``torchrun`` each process takes the GPU of its ``LOCAL_RANK``.
 
     Returns:
         A ``torch.device``.
@@ -49,7 +49,9 @@ def device(prefer: str | None = None) -> torch.device:
     """
     choice = (prefer or os.environ.get("CARET_DEVICE", "")).strip().lower()
     if not choice:
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        choice = "cuda" if torch.cuda.is_available() else "cpu"
+    if choice == "cuda" and "LOCAL_RANK" in os.environ:  # one GPU per process under torchrun
+        choice = f"cuda:{int(os.environ['LOCAL_RANK'])}"
     dev = torch.device(choice)
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise RuntimeError(

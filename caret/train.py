@@ -23,14 +23,17 @@ import dataclasses
 import io
 import json
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import torch
+import torch.distributed as dist
 import torch.nn.functional as F
 from torch import Tensor
+from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
@@ -176,7 +179,8 @@ def training_step(
         generator: CPU generator for the point sub-sampling and the noise.
         first_stage_only: only the segmentation, z-map and heatmap losses (staged training).
     """
-    N = model.config.num_categories
+    net = model.module if isinstance(model, DistributedDataParallel) else model
+    N = net.config.num_categories
     device = batch["image"].device
     images = batch["image"]
     if config.camera_noise:
@@ -230,6 +234,17 @@ def training_step(
 # ---------------------------------------------------------------------------------------------
 # Runs, checkpoints, logs
 # ---------------------------------------------------------------------------------------------
+
+
+def distributed_context() -> tuple[int, int]:
+    """``(rank, world_size)``; joins the process group when launched by ``torchrun`` with several processes
+    (NCCL on CUDA, gloo on the CPU)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return 0, 1
+    if not dist.is_initialized():
+        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+    return dist.get_rank(), dist.get_world_size()
 
 
 class CheckpointError(RuntimeError):
@@ -309,8 +324,12 @@ def train(
 
     Returns:
         The log: one dict per epoch with every loss term, the learning rate and the throughput.
+
+    Under ``torchrun --nproc_per_node K`` (DistributedDataParallel) each process takes every K-th frame of an
+    epoch, so the global batch is ``K * batch_size``; rank 0 writes the checkpoints and the log.
     """
     out = Path(out)
+    rank, world = distributed_context()
     device = device or default_device()
     dataset = PoseDataset(data, split)
     with seeded(config.seed):
@@ -331,32 +350,41 @@ def train(
         start_epoch, log = state["epoch"], json.loads(state["log"])
     elif checkpoint.exists():
         raise CheckpointError(f"{checkpoint} exists: pass --resume to continue it, or choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "config.json").write_text(json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n")
+    if rank == 0:
+        out.mkdir(parents=True, exist_ok=True)
+        write_bytes(out / "config.json", (json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n").encode())
+    runner = model
+    if world > 1:
+        # find_unused_parameters: the first stage and a frozen canonical module leave parameters without gradients
+        runner = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
     for epoch in range(start_epoch, min(config.epochs, stop_after or config.epochs)):
-        row = _train_epoch(model, optimizer, dataset, config, epoch, device, progress)
+        row = _train_epoch(runner, model, optimizer, dataset, config, epoch, device, progress and rank == 0, rank, world)
         row["lr"] = optimizer.param_groups[0]["lr"]
         scheduler.step()
         log.append(row)
-        save_checkpoint(checkpoint, model, optimizer, scheduler, epoch + 1, config, log)
-        write_bytes(out / "log.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in log).encode())
+        if rank == 0:
+            save_checkpoint(checkpoint, model, optimizer, scheduler, epoch + 1, config, log)
+            write_bytes(out / "log.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in log).encode())
+        if world > 1:
+            dist.barrier()
     return log
 
 
-def _train_epoch(model, optimizer, dataset, config: TrainConfig, epoch: int, device, progress: bool) -> dict:
+def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: int, device, progress: bool, rank: int = 0, world: int = 1) -> dict:
+    """One epoch; ``runner`` is ``model`` or its DistributedDataParallel wrapper."""
     model.train()
     if model.canonical is not None:
         frozen = config.freeze_canonical_after is not None and epoch >= config.freeze_canonical_after
         model.canonical.requires_grad_(not frozen)
     first_stage_only = epoch < config.first_stage_epochs
-    subset = torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch))
+    subset = torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch)[rank::world])
     loader = torch.utils.data.DataLoader(subset, batch_size=config.batch_size, shuffle=False, num_workers=config.workers, drop_last=False)
-    generator = _epoch_generator(config.seed, epoch, 1)
+    generator = _epoch_generator(config.seed, epoch, 1 + 2 * rank)
     sums = {k: 0.0 for k in LOSS_TERMS}
     steps, frames, began = 0, 0, time.perf_counter()
     for batch in tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, leave=False):
         batch = {k: v.to(device) for k, v in batch.items()}
-        result = training_step(model, batch, config, generator, first_stage_only)
+        result = training_step(runner, batch, config, generator, first_stage_only)
         optimizer.zero_grad(set_to_none=True)
         result.loss.backward()
         optimizer.step()
@@ -365,10 +393,17 @@ def _train_epoch(model, optimizer, dataset, config: TrainConfig, epoch: int, dev
         steps += 1
         frames += batch["image"].shape[0]
     seconds = time.perf_counter() - began
+    means = torch.tensor([sums[k] / max(steps, 1) for k in LOSS_TERMS] + [float(frames)], dtype=torch.float64)
+    if world > 1:  # the log reports the mean over processes and the frames of all of them
+        means_device = means.to(device)
+        dist.all_reduce(means_device)
+        means = means_device.cpu()
+        means[:-1] /= world
     return {
         "epoch": epoch + 1,
         "stage": "first" if first_stage_only else "full",
-        **{f"loss_{k}": v / max(steps, 1) for k, v in sums.items()},
-        "frames_per_second": frames / seconds if seconds > 0 else math.nan,
+        **{f"loss_{k}": float(v) for k, v in zip(LOSS_TERMS, means[:-1])},
+        "frames_per_second": float(means[-1]) / seconds if seconds > 0 else math.nan,
         "seconds": seconds,
+        "world_size": world,
     }

@@ -100,3 +100,25 @@ def test_config_round_trip_and_validation():
         assert TrainConfig.from_json(json.loads(json.dumps(preset.to_json()))) == preset
     with pytest.raises(ValueError, match="precision"):
         TrainConfig(precision="fp16")
+
+
+def test_two_process_ddp_with_gloo(data, tmp_path):
+    """torchrun with 2 CPU processes (gloo): both train, rank 0 writes one log and one checkpoint."""
+    import os
+    import subprocess
+    import sys
+
+    env = {**os.environ, "CARET_SMOKE": "1", "OMP_NUM_THREADS": "1"}
+    env.pop("CARET_DEVICE", None)
+    done = subprocess.run(
+        [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
+         "-m", "caret", "train", "--data", str(data), "--out", str(tmp_path / "ddp"), "--preset", "smoke", "--quiet"],
+        env=env, capture_output=True, text=True, timeout=600,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    log = [json.loads(line) for line in (tmp_path / "ddp" / "log.jsonl").read_text().splitlines()]
+    assert [r["epoch"] for r in log] == [1, 2] and all(r["world_size"] == 2 for r in log)
+    assert all(torch.isfinite(torch.tensor(r["loss_total"])) for r in log)
+    state = load_checkpoint(tmp_path / "ddp" / "last.pt")
+    assert state["epoch"] == 2
+    assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["config.json", "last.pt", "log.jsonl"]
