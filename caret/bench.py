@@ -106,5 +106,85 @@ def bench_load(frames: int = 64, workers: int = 2, size: int = 256, data: str | 
     )
 
 
-BENCHES: dict[str, Callable[..., str]] = {"rotations": bench_rotations, "generate": bench_generate, "load": bench_load}
+TRAIN_MODES = {
+    "fp32 eager": {"precision": "fp32", "channels_last": False},
+    "fp32 channels-last": {"precision": "fp32", "channels_last": True},
+    "bf16 autocast": {"precision": "bf16", "channels_last": False},
+    "bf16 autocast + channels-last": {"precision": "bf16", "channels_last": True},
+}
+
+
+def _train_mode(args: tuple) -> dict:
+    """In a fresh process: time ``steps`` training steps of the cpu preset in one mode; peak RSS and loss."""
+    import dataclasses
+    import resource
+
+    from caret.dataset import PoseDataset
+    from caret.models import CaRET
+    from caret.runtime import seeded
+    from caret.train import PRESETS, training_step
+
+    root, mode, steps, batch_size = args
+    config = dataclasses.replace(PRESETS["cpu"], camera_noise=False, batch_size=batch_size, **TRAIN_MODES[mode])
+    dataset = PoseDataset(root, "train")
+    batches = [
+        torch.utils.data.default_collate([dataset[(b * batch_size + i) % len(dataset)] for i in range(batch_size)])
+        for b in range(4)
+    ]
+    with seeded(0):
+        model = CaRET(config.model)
+    if config.channels_last:
+        model.to(memory_format=torch.channels_last)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    generator = torch.Generator().manual_seed(0)
+    losses, start = [], None
+    for step in range(steps + 2):
+        if step == 2:  # two warm-up steps
+            start = time.perf_counter()
+        result = training_step(model, batches[step % 4], config, generator)
+        optimizer.zero_grad(set_to_none=True)
+        result.loss.backward()
+        optimizer.step()
+        losses.append(result.terms["total"])
+    seconds = time.perf_counter() - start
+    return {
+        "samples_per_second": steps * batch_size / seconds,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "loss_end": sum(losses[-5:]) / 5,
+    }
+
+
+def bench_train(frames: int = 64, workers: int = 2, size: int = 256, data: str | None = None, steps: int = 30, batch_size: int = 16) -> str:
+    """Training throughput of the cpu preset in fp32 eager and the faster CPU settings, each in a fresh
+    process (same initial weights, same batches, no data loading in the timing), and the mean loss of the
+    last 5 of ``steps`` steps, to check that a faster mode learns as well."""
+    import multiprocessing
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(data) if data else Path(tmp)
+        if not data:
+            _bench_dataset(root, frames, workers, size)
+        context = multiprocessing.get_context("spawn")
+        results = {}
+        for mode in TRAIN_MODES:
+            with context.Pool(1) as pool:
+                results[mode] = pool.apply(_train_mode, ((str(root), mode, steps, batch_size),))
+    base = results["fp32 eager"]["samples_per_second"]
+    lines = [
+        f"train: cpu preset, batch {batch_size}, {steps} timed steps after 2 warm-up, {torch.get_num_threads()} threads",
+        f"{'mode':<32}{'samples/s':>10}{'speed-up':>10}{'peak RSS MB':>13}{'loss, last 5':>14}",
+    ]
+    for mode, r in results.items():
+        lines.append(
+            f"{mode:<32}{r['samples_per_second']:>10.1f}{r['samples_per_second'] / base:>9.2f}x{r['peak_rss_mb']:>13.0f}{r['loss_end']:>14.4f}"
+        )
+    return "\n".join(lines)
+
+
+BENCHES: dict[str, Callable[..., str]] = {
+    "rotations": bench_rotations,
+    "generate": bench_generate,
+    "load": bench_load,
+    "train": bench_train,
+}
 """Benchmark targets by name; the dataset ones take ``frames``, ``workers``, ``size`` and ``data``."""

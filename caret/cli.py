@@ -14,7 +14,7 @@ from pathlib import Path
 
 from caret.runtime import SMOKE, data_dir, runs_dir
 
-PLANNED = "planned, not yet available: evaluate (tables), bench train, multi-GPU training"
+PLANNED = "planned, not yet available: evaluate (tables)"
 
 # Frames per split of each generate preset (an explicit --scenes wins).
 DATA_PRESETS = {

@@ -455,3 +455,65 @@ def plot_training_log(log: list[dict]) -> plt.Figure:
     ax.legend(fontsize=8, ncol=2)
     fig.tight_layout()
     return fig
+
+
+# ---- notebook 04 ----
+
+
+def plot_point_sets(
+    point_sets: Sequence,
+    *,
+    labels: Sequence[str] | None = None,
+    ax=None,
+    title: str | None = None,
+    max_points: int = 300,
+    elev: float = 18.0,
+    azim: float = -60.0,
+) -> plt.Figure:
+    """Several point sets, already in one common frame (e.g. the canonical frame), overlaid in one 3D axes.
+
+    Like :func:`plot_overlay`, but for points that have been mapped by any transform (``T_canon_obj``),
+    with the frame's axes drawn at its origin.
+
+    Args:
+        point_sets: ``(N_k, 3)`` arrays or tensors, metres.
+        labels: one per set (legend entries).
+        ax: 3D axes to draw into (default: a new figure).
+        title: the axes' title.
+        max_points: points drawn per set (the first ones: farthest-point samples are evenly spread).
+        elev, azim: the view, degrees.
+    """
+    if ax is None:
+        fig = plt.figure(figsize=(4.5, 4.5))
+        ax = fig.add_subplot(projection="3d")
+    cmap = plt.get_cmap("tab10")
+    every = []
+    for k, pts in enumerate(point_sets):
+        pts = np.asarray(torch.as_tensor(pts).detach().cpu().double())[:max_points]
+        ax.scatter(*pts.T, s=2, color=cmap(k % 10), label=None if labels is None else labels[k], depthshade=False)
+        every.append(pts)
+    every = np.vstack(every + [np.zeros((1, 3))])
+    draw_frame(ax, length=0.25 * float(np.ptp(every, 0).max()))
+    _set_equal_3d(ax, every)
+    ax.view_init(elev=elev, azim=azim)
+    ax.set(xlabel="x", ylabel="y", zlabel="z")
+    ax.tick_params(labelsize=6)
+    if title:
+        ax.set_title(title, fontsize=9)
+    return ax.figure
+
+
+def plot_curves(curves: dict, *, ax=None, xlabel: str = "step", ylabel: str = "", title: str = "", log: bool = False) -> plt.Figure:
+    """Named curves over steps: ``{label: y}`` or ``{label: (x, y)}``; ``log`` for a log y axis."""
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5.5, 3.2))
+    for label, values in curves.items():
+        x, y = values if isinstance(values, tuple) else (np.arange(len(values)), values)
+        ax.plot(x, np.maximum(np.asarray(y, float), 1e-12) if log else y, label=label)
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+    if log:
+        ax.set_yscale("log")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.figure.tight_layout()
+    return ax.figure
