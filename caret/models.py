@@ -225,7 +225,7 @@ class CanonicalModule(nn.Module):
         _identity_output(self.mlp[-1], config.rotation)
 
     def forward(self, signature: Tensor) -> Tensor:
-        out = self.mlp(signature)
+        out = self.mlp(signature).float()  # the map to SO(3) in float32, also under bf16 autocast
         return make_transform(self.rep.to_matrix(out[..., : self.rep.dim]), out[..., self.rep.dim :])
 
 
@@ -277,7 +277,7 @@ class RotationBranch(nn.Module):
 
     def forward(self, rois: Tensor, signature: Tensor) -> Tensor:
         image = self.image_mlp(self.features(rois))  # (B, hidden)
-        return self.rep.to_matrix(self.head(torch.cat((image, signature), -1)))  # (B, 3, 3)
+        return self.rep.to_matrix(self.head(torch.cat((image, signature), -1)).float())  # (B, 3, 3), float32
 
 
 # ---------------------------------------------------------------------------------------------

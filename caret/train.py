@@ -114,7 +114,7 @@ PRESETS: dict[str, TrainConfig] = {
     "cpu": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128),
         epochs=40, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=5, workers=2,
-        num_points=256, canonical_points=96,
+        num_points=256, canonical_points=96, precision="bf16", channels_last=True,  # fastest here: python -m caret bench train
     ),
     "paper": TrainConfig(  # the thesis's settings (section 4.3, 5.2), for a GPU
         model=CaretConfig(width=64, refine_channels=256, roi_size=32, branch_channels=128, point_features=512, hidden=512),

@@ -62,7 +62,8 @@ def test_fit_recovers_known_transforms_up_to_the_gauge(copies):
     angle = geodesic_angle(fit.T_canon_obj[:, :3, :3].double(), expected[:, :3, :3].double())
     assert float(angle.max()) < np.radians(1.0), angle
     assert (fit.T_canon_obj[:, :3, 3] - expected[:, :3, 3]).norm(dim=-1).max() < 2e-3
-    assert fit.final_loss < 1e-6 < fit.loss[0]
+    identity = float(canonical_loss(points, torch.eye(4).expand(4, 4, 4), cats))
+    assert fit.final_loss < 1e-6 < identity
     assert fit.alignment_error[-1] < 2e-3  # gauge-free error against the known common frame, metres
 
 
@@ -89,11 +90,11 @@ def test_frame_disagreement_is_gauge_free(copies):
 def test_regulariser_keeps_the_origin_near_the_object():
     points, _ = _points("drill", range(3), frames="scattered", n=96)
     cats = torch.zeros(3, dtype=torch.long)
-    kwargs = dict(steps=200, lr=0.01, starts=1, fix_first=False, translation_noise=0.01, seed=1)
+    kwargs = dict(steps=300, lr=0.02, starts=1, fix_first=False, anneal=False, translation_noise=0.01, seed=1)
     free = fit_canonical_transforms(points, cats, reg_weight=0.0, **kwargs)
     held = fit_canonical_transforms(points, cats, reg_weight=1.0, reg_threshold=0.02**2, **kwargs)
     dmin, _ = origin_distances(apply_transform(held.T_canon_obj, points))
-    assert dmin.max() < 0.03 and held.origin_min_distance[-50:].max() < 0.03
+    assert dmin.max() < 0.03 and held.origin_min_distance[-50:].max() < 0.05  # noise kicks it 1 cm a step
     assert free.origin_min_distance[-1] > 0.1  # without the regulariser the origin wanders off
 
 

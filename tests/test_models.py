@@ -90,3 +90,13 @@ def test_config_validation():
         CaretConfig(rotation="euler")
     with pytest.raises(ValueError, match="power of two"):
         CaretConfig(roi_size=12)
+
+
+def test_bf16_autocast_keeps_rotations_float32_and_orthonormal():
+    model = CaRET(TINY)
+    images, points = inputs(batch=1)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(images.contiguous(memory_format=torch.channels_last), points)
+    R = out["R_cam_canon"]
+    assert R.dtype == torch.float32 and out["T_canon_obj"].dtype == torch.float32
+    torch.testing.assert_close(R.transpose(-1, -2) @ R, torch.eye(3).expand_as(R), atol=1e-5, rtol=0)
