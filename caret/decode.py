@@ -108,14 +108,20 @@ def heatmap_peaks(heatmap_logits: Tensor, image_size: tuple[int, int]) -> tuple[
 def mean_depth(zmap: Tensor, masks: Tensor) -> Tensor:
     """The mean predicted z over each category's mask; over the whole map where the mask is empty.
 
+    The mask is brought to the z-map's resolution by area averaging, and only z-map cells that lie wholly
+    inside it are used (cells on the object's border mix object and background); a mask too thin for any
+    such cell falls back to the cells it covers at least half.
+
     Args:
         zmap: (B, N, h, w) predicted z, metres.
-        masks: (B, N, H, W) bool masks at any resolution (resized to the z-map's by nearest neighbour).
+        masks: (B, N, H, W) bool masks at any resolution.
 
     Returns:
         (B, N) depths, metres.
     """
-    small = F.interpolate(masks.float(), size=zmap.shape[-2:], mode="nearest-exact") > 0.5
+    cover = F.interpolate(masks.float(), size=zmap.shape[-2:], mode="area")
+    inner = cover > 0.999
+    small = torch.where(inner.any((-1, -2), keepdim=True), inner, cover > 0.5)
     count = small.sum((-1, -2))
     masked = (zmap * small).sum((-1, -2)) / count.clamp_min(1)
     return torch.where(count > 0, masked, zmap.mean((-1, -2)))

@@ -165,3 +165,27 @@ def pose_errors(T_est: Tensor, T_gt: Tensor) -> tuple[Tensor, Tensor]:
         rotation_error(rotation_of(T_est), rotation_of(T_gt)),
         translation_error(translation_of(T_est), translation_of(T_gt)),
     )
+
+
+def pixel_accuracy_curve(pred_pixels, true_pixels, thresholds) -> Tensor:
+    """Heatmap pixel accuracy (thesis Fig. 5.12): the fraction of predicted pixels within each distance
+    threshold of the true ones.
+
+    A prediction counts as a hit at threshold ``t`` when its Euclidean distance to the true pixel is
+    ``<= t`` (the same rule as :func:`accuracy_curve`), computed in float64.
+
+    Args:
+        pred_pixels: ``(..., 2)`` predicted ``(u, v)`` pixel coordinates (tensor or array).
+        true_pixels: ``(..., 2)`` true ``(u, v)`` pixel coordinates, broadcast against ``pred_pixels``.
+        thresholds: ``(T,)`` distance thresholds, pixels.
+
+    Returns:
+        ``(T,)`` float64 accuracies in [0, 1], non-decreasing in the threshold; all NaN for an empty set.
+    """
+    pred = torch.as_tensor(pred_pixels, dtype=torch.float64)
+    true = torch.as_tensor(true_pixels, dtype=torch.float64)
+    t = torch.as_tensor(thresholds, dtype=torch.float64).reshape(-1)
+    d = (pred - true).norm(dim=-1).reshape(-1, 1)
+    if d.numel() == 0:
+        return torch.full(t.shape, float("nan"), dtype=torch.float64)
+    return (d <= t.reshape(1, -1)).double().mean(0)

@@ -37,7 +37,7 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
-from caret.dataset import PoseDataset, dense_targets
+from caret.dataset import PoseDataset, TargetSizes, dense_targets
 from caret.geometry import apply_transform, invert_transform, make_transform, translation_of
 from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
@@ -206,7 +206,9 @@ def training_step(
     origins = translation_of(batch["T_cam_obj"]).clone()  # (B, M, 3): other objects keep their own origin
     b, n = present.nonzero(as_tuple=True)
     origins[b, index[b, n]] = translation_of(T_cam_canon_true)[b, n]
-    targets = dense_targets(batch["instance_mask"].long(), batch["category"], origins, batch["K"], num_categories=N)
+    H, W = batch["image"].shape[-2:]  # the heads' output sizes follow the image (256 -> 128 / 64 / 32)
+    sizes = TargetSizes(seg=H // 2, zmap=H // 4, heatmap=H // 8)
+    targets = dense_targets(batch["instance_mask"].long(), batch["category"], origins, batch["K"], num_categories=N, sizes=sizes)
 
     terms = {
         "seg": F.cross_entropy(out["seg_logits"], targets["seg"]),

@@ -517,3 +517,32 @@ def plot_curves(curves: dict, *, ax=None, xlabel: str = "step", ylabel: str = ""
     ax.legend(fontsize=8)
     ax.figure.tight_layout()
     return ax.figure
+
+
+# ---- notebook 05 ----
+
+
+def plot_pixel_accuracy(thresholds, curves: dict, *, ax=None, cell: float | None = None, title: str = "heatmap pixel accuracy") -> plt.Figure:
+    """Heatmap pixel accuracy against the pixel-distance threshold (thesis Fig. 5.12).
+
+    Args:
+        thresholds: ``(T,)`` thresholds, image pixels.
+        curves: ``{label: (T,) accuracies}`` (e.g. from :func:`caret.metrics.pixel_accuracy_curve`), or
+            ``{label: ((T,) accuracies, n)}`` to show the number of predictions in the legend.
+        ax: axes to draw into (default: a new figure).
+        cell: the side of one heatmap pixel in image pixels, drawn as a dotted line (quantisation scale).
+        title: axes title.
+    """
+    if ax is None:
+        _, ax = plt.subplots(figsize=(5.5, 3.4))
+    x = np.asarray(thresholds, float)
+    for label, values in curves.items():
+        y, n = values if isinstance(values, tuple) else (values, None)
+        ax.plot(x, 100 * np.asarray(y, float), label=label if n is None else f"{label} (n={n})")
+    if cell is not None:
+        ax.axvline(cell, color="k", ls=":", lw=1, label=f"one heatmap pixel ({cell:g} px)")
+    ax.set(xlabel="threshold (image pixels)", ylabel="accuracy (%)", title=title, ylim=(0, 102), xlim=(x.min(), x.max()))
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=8, loc="lower right")
+    ax.figure.tight_layout()
+    return ax.figure
