@@ -30,7 +30,6 @@ metres.
 
 from __future__ import annotations
 
-import itertools
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -41,25 +40,12 @@ from caret.augment import rotate_points_noise
 from caret.geometry import apply_transform, compose, invert_transform, make_transform
 from caret.losses import canonical_loss, origin_centroid_penalty, origin_surface_penalty, shape_match
 from caret.models import CanonicalModule, CaretConfig, PointNet
-from caret.rotations import geodesic_angle, get_representation, random_rotations
+from caret.rotations import cube_rotations, geodesic_angle, get_representation, random_rotations
 from caret.runtime import seeded, torch_generator
 
 REGULARISERS = ("surface", "centroid")
 """Origin regularisers: ``"surface"`` (eq. 4.9-4.10, :func:`caret.losses.origin_surface_penalty`) and
 ``"centroid"`` (eq. 4.8, :func:`caret.losses.origin_centroid_penalty`)."""
-
-
-def cube_rotations(dtype: torch.dtype = torch.float32) -> Tensor:
-    """The 24 rotations of the cube (signed axis permutations with det +1), identity first: ``(24, 3, 3)``."""
-    mats = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            M = np.zeros((3, 3))
-            M[np.arange(3), perm] = signs
-            if np.linalg.det(M) > 0:
-                mats.append(M)
-    mats.sort(key=lambda M: -np.trace(M))  # the identity (trace 3) first
-    return torch.tensor(np.stack(mats), dtype=dtype)
 
 
 def _regulariser(points_canon: Tensor, kind: str | None, threshold: float) -> Tensor:
@@ -190,7 +176,7 @@ def _best_starts(points: Tensor, starts: int, steps: int, generator: torch.Gener
     B = len(points)
     if starts == 1 or B == 1:  # the authoring frames themselves
         return torch.eye(4, dtype=points.dtype).repeat(B, 1, 1), torch.zeros(B, dtype=torch.long)
-    cube = cube_rotations(points.dtype)
+    cube = _cube_rotations_identity_first(points.dtype)
     extra = max(0, starts - len(cube))
     R0 = cube[:starts] if extra == 0 else torch.cat([cube, random_rotations(extra, generator=generator, dtype=points.dtype)])
     K = len(R0)
@@ -495,3 +481,9 @@ def train_canonical_module(
     if eval_points is not None:
         out["eval_identity"] = np.asarray(identity_loss)
     return net, out
+
+
+def _cube_rotations_identity_first(dtype: torch.dtype) -> Tensor:
+    """:func:`caret.rotations.cube_rotations`, sorted so that the identity (trace 3) is the first start."""
+    R = cube_rotations(dtype)
+    return R[torch.argsort(-R.diagonal(dim1=-2, dim2=-1).sum(-1), stable=True)]

@@ -314,6 +314,24 @@ def random_rotations_up_to(
     return axis_angle_to_matrix(axis * angle).to(dtype)
 
 
+def cube_rotations(dtype: torch.dtype = torch.float32) -> Tensor:
+    """The 24 rotations of the cube: signed axis permutations with det +1, ``(24, 3, 3)``, in a fixed order.
+
+    Typical uses: an authoring frame that only swaps and flips axes ("y up"), and the starts of an
+    alignment search that should not get stuck in a 90- or 180-degree flip.
+    """
+    import itertools
+
+    mats = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((1.0, -1.0), repeat=3):
+            M = torch.zeros(3, 3, dtype=torch.float64)
+            M[torch.arange(3), torch.tensor(perm)] = torch.tensor(signs, dtype=torch.float64)
+            if torch.linalg.det(M) > 0:
+                mats.append(M)
+    return torch.stack(mats).to(dtype)
+
+
 # --------------------------------------------------------------------------------------------
 # Registry
 # --------------------------------------------------------------------------------------------

@@ -43,10 +43,13 @@ from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
+import torch
 import trimesh
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
+
+from caret.rotations import cube_rotations
 
 CATEGORIES: tuple[str, ...] = ("drill", "bottle", "camera", "sprayer")
 """The four categories, in class-id order: ``class_id = CATEGORIES.index(name) + 1`` (0 is background)."""
@@ -583,20 +586,6 @@ def diameter_of(vertices: np.ndarray) -> float:
     return float(pdist(hull_points).max()) if len(hull_points) > 1 else 0.0
 
 
-def _signed_permutations() -> np.ndarray:
-    """The 24 signed permutation matrices with det +1, ``(24, 3, 3)``, in a fixed order."""
-    import itertools
-
-    mats = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((1.0, -1.0), repeat=3):
-            M = np.zeros((3, 3))
-            M[np.arange(3), perm] = signs
-            if np.linalg.det(M) > 0:
-                mats.append(M)
-    return np.stack(mats)
-
-
 def _authoring_rotation(frames: str, rng: np.random.Generator) -> np.ndarray:
     """``R_design_obj`` (columns: the authoring axes in design coordinates), ``(3, 3)`` float64."""
     if frames == "prealigned":
@@ -605,7 +594,7 @@ def _authoring_rotation(frames: str, rng: np.random.Generator) -> np.ndarray:
         angle = math.radians(rng.uniform(0.0, PREALIGNED_MAX_DEG))
         return Rotation.from_rotvec(angle * axis).as_matrix()
     if frames == "permuted":
-        return _signed_permutations()[int(rng.integers(24))]
+        return cube_rotations(torch.float64)[int(rng.integers(24))].numpy()
     return Rotation.random(random_state=rng).as_matrix()
 
 

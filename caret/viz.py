@@ -83,6 +83,18 @@ def plot_gram_schmidt(a1: torch.Tensor, a2: torch.Tensor, frame: torch.Tensor) -
 
 
 # ---- meshes (notebook 02) ----
+
+
+def _finish_point_axes(ax, point_sets: list, elev: float, azim: float, title: str | None) -> None:
+    """Common end of the 3D point plots: the origin's frame, equal axes, the view, labels and title."""
+    every = np.vstack(list(point_sets) + [np.zeros((1, 3))])
+    draw_frame(ax, length=0.25 * float(np.ptp(every, 0).max()))
+    _set_equal_3d(ax, every)
+    ax.view_init(elev=elev, azim=azim)
+    ax.set(xlabel="x", ylabel="y", zlabel="z")
+    ax.tick_params(labelsize=6)
+    if title:
+        ax.set_title(title, fontsize=9)
 # Category meshes in their object or design frames: matplotlib (static, headless), trimesh's HTML viewer
 # (self-contained, no server, no browser needed to write it) and meshcat (interactive, JupyterLab).
 # trimesh and meshcat are imported inside the functions.
@@ -237,14 +249,7 @@ def plot_overlay(
             raise ValueError(f"frame must be 'object' or 'design', got {frame!r}")
         ax.scatter(*pts.T, s=2, color=cmap(k % 10), label=inst.instance_id, depthshade=False)
         every.append(pts)
-    every = np.vstack(every + [np.zeros((1, 3))])
-    draw_frame(ax, length=0.25 * float(np.ptp(every, 0).max()))
-    _set_equal_3d(ax, every)
-    ax.view_init(elev=elev, azim=azim)
-    ax.set(xlabel="x", ylabel="y", zlabel="z")
-    ax.tick_params(labelsize=6)
-    if title:
-        ax.set_title(title, fontsize=9)
+    _finish_point_axes(ax, every, elev, azim, title)
     return fig
 
 
@@ -492,14 +497,7 @@ def plot_point_sets(
         pts = np.asarray(torch.as_tensor(pts).detach().cpu().double())[:max_points]
         ax.scatter(*pts.T, s=2, color=cmap(k % 10), label=None if labels is None else labels[k], depthshade=False)
         every.append(pts)
-    every = np.vstack(every + [np.zeros((1, 3))])
-    draw_frame(ax, length=0.25 * float(np.ptp(every, 0).max()))
-    _set_equal_3d(ax, every)
-    ax.view_init(elev=elev, azim=azim)
-    ax.set(xlabel="x", ylabel="y", zlabel="z")
-    ax.tick_params(labelsize=6)
-    if title:
-        ax.set_title(title, fontsize=9)
+    _finish_point_axes(ax, every, elev, azim, title)
     return ax.figure
 
 

@@ -7,7 +7,6 @@ import torch
 from caret import shapes
 from caret.canonical import (
     apply_canonical_module,
-    cube_rotations,
     fit_canonical_transforms,
     frame_disagreement,
     origin_distances,
@@ -15,7 +14,7 @@ from caret.canonical import (
 )
 from caret.geometry import apply_transform, compose, invert_transform, make_transform
 from caret.losses import canonical_loss
-from caret.rotations import geodesic_angle, random_rotations
+from caret.rotations import cube_rotations, geodesic_angle, random_rotations
 
 
 @pytest.fixture(autouse=True, scope="module")
