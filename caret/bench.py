@@ -126,7 +126,7 @@ def _train_mode(args: tuple) -> dict:
 
     root, mode, steps, batch_size = args
     config = dataclasses.replace(PRESETS["cpu"], camera_noise=False, batch_size=batch_size, **TRAIN_MODES[mode])
-    dataset = PoseDataset(root, "train")
+    dataset = PoseDataset(root, "train", sizes=None)  # as in training: targets come from the step
     batches = [
         torch.utils.data.default_collate([dataset[(b * batch_size + i) % len(dataset)] for i in range(batch_size)])
         for b in range(4)

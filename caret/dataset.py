@@ -733,7 +733,7 @@ def _to_sample(
         visib[j] = visib_fract
     K_t = torch.as_tensor(K, dtype=torch.float32)
     mask = torch.from_numpy(np.where(instance_mask < M, instance_mask, -1).astype(np.int64))
-    targets = dense_targets(mask[None], category[None], T[None, :, :3, 3], K_t[None], sizes=sizes)
+    targets = {} if sizes is None else dense_targets(mask[None], category[None], T[None, :, :3, 3], K_t[None], sizes=sizes)
     return {
         "image": torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float() / 255.0,
         "K": K_t,
@@ -764,11 +764,12 @@ class PoseDataset(torch.utils.data.Dataset):
     Args:
         root: dataset folder.
         split: split folder name.
-        sizes: target sizes.
+        sizes: target sizes; ``None`` leaves out ``seg``, ``zmap``, ``zmask`` and ``heatmap`` (the training
+            step builds them itself, for the predicted canonical origin).
         expect: settings the split must have been written with (see :class:`FrameStore`).
     """
 
-    def __init__(self, root: str | Path, split: str, sizes: TargetSizes = TargetSizes(), expect: dict | None = None):
+    def __init__(self, root: str | Path, split: str, sizes: TargetSizes | None = TargetSizes(), expect: dict | None = None):
         self.store = FrameStore(root, split, expect)
         self.sizes = sizes
         self.max_objects = self.store.spec.scene.per_category * len(CATEGORIES)

@@ -333,7 +333,7 @@ def train(
     out = Path(out)
     rank, world = distributed_context()
     device = device or default_device()
-    dataset = PoseDataset(data, split)
+    dataset = PoseDataset(data, split, sizes=None)  # targets are built in the step, for the predicted origin
     with seeded(config.seed):
         model = CaRET(config.model)
     model.to(device)

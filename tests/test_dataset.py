@@ -210,6 +210,8 @@ def test_pose_dataset_sample(reference):
             assert torch.allclose(s["zmap"][c][s["zmask"][c]], s["T_cam_obj"][j, 2, 3])
     batch = torch.utils.data.default_collate([ds[0], ds[1]])
     assert batch["T_cam_obj"].shape == (2, 4, 4, 4)
+    bare = PoseDataset(reference, "train", sizes=None)[1]  # for training, which builds its own targets
+    assert "heatmap" not in bare and torch.equal(bare["image"], s["image"])
 
 
 def test_dense_targets_known_answers():
