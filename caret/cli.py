@@ -137,7 +137,7 @@ def _train(args: argparse.Namespace) -> int:
 
     preset = args.preset or ("smoke" if SMOKE else "cpu")
     config = PRESETS[preset]
-    overrides = {k: v for k, v in {"epochs": args.epochs, "beta": args.beta, "seed": args.seed, "precision": args.precision}.items() if v is not None}
+    overrides = {k: v for k, v in {"epochs": args.epochs, "beta": args.beta, "point_noise_deg": args.point_noise, "seed": args.seed, "precision": args.precision}.items() if v is not None}
     model_overrides = {k: v for k, v in {"rotation": args.rotation}.items() if v is not None}
     if args.no_canonical:
         model_overrides["canonical"] = False
@@ -165,6 +165,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--beta", type=float, default=None, help="weight of the CanonicalLoss")
     p.add_argument("--rotation", choices=("quat", "6d", "9d"), default=None)
+    p.add_argument("--point-noise", type=float, default=None, metavar="DEG", help="largest rotational noise on the input points (0: none)")
     p.add_argument("--no-canonical", action="store_true", help="the baseline without the canonical module")
     p.add_argument("--precision", choices=("fp32", "bf16"), default=None)
     p.add_argument("--seed", type=int, default=None)
@@ -172,6 +173,36 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stop-after", type=int, default=None, help="stop after this many epochs (resume later)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_train)
+
+
+def _evaluate(args: argparse.Namespace) -> int:
+    from caret.dataset import DatasetError
+    from caret.evaluate import evaluate, format_report, write_report
+    from caret.train import CheckpointError
+
+    data = Path(args.data) if args.data else data_dir() / "caret"
+    out = Path(args.out) if args.out else Path(args.checkpoint).with_name("evaluation.json")
+    try:
+        report = evaluate(args.checkpoint, data, args.splits, batch_size=args.batch_size, limit=args.limit, progress=not args.quiet)
+    except (DatasetError, CheckpointError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    print(f"{args.checkpoint} (epoch {report['epoch']}) on {data}")
+    print(format_report(report))
+    print(f"report: {write_report(report, out)}")
+    return 0
+
+
+def _add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("evaluate", help="per-category ADD / ADD-S AUC and errors of a checkpoint on test splits")
+    p.add_argument("--checkpoint", required=True, help="a training checkpoint (last.pt)")
+    p.add_argument("--data", default=None, help="dataset folder (default: data/caret)")
+    p.add_argument("--splits", nargs="+", default=["test_known", "test"], help="splits to evaluate (default: known, then unknown instances)")
+    p.add_argument("--out", default=None, help="JSON report (default: evaluation.json beside the checkpoint)")
+    p.add_argument("--batch-size", type=int, default=8)
+    p.add_argument("--limit", type=int, default=None, help="only the first LIMIT frames of each split")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=_evaluate)
 
 
 def _mosaic(args: argparse.Namespace) -> int:
@@ -264,7 +295,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=PLANNED,
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for add in (_add_quickstart, _add_generate, _add_train, _add_mosaic, _add_stats, _add_bench):
+    for add in (_add_quickstart, _add_generate, _add_train, _add_evaluate, _add_mosaic, _add_stats, _add_bench):
         add(sub)
     return parser
 

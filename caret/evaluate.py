@@ -1,0 +1,267 @@
+"""Evaluating a trained CaRET on stored test splits (thesis chapter 5).
+
+:func:`predict` runs a model over a split and keeps one row per object that the network had to find (the
+first object of each category in each frame, as in training): the decoded pose, the pose with the
+ground-truth translation substituted (Fig. 5.16), the errors, and the heatmap's pixels. :func:`summarise`
+turns the rows into per-category figures, :func:`evaluate` does both for several splits of one checkpoint,
+and :func:`format_report` prints the tables. ``python -m caret evaluate`` writes the report as JSON.
+
+Conventions:
+
+* ADD and ADD-S use the instance's stored surface points (1024 farthest-point samples, object frame); the
+  AUC runs to 10 cm (PoseCNN), x100; "acc 0.1d" is ADD(-S) below 10% of the diameter, with ADD-S for the
+  symmetric category (the bottle) and ADD for the others.
+* The heatmap's true pixel is the projection of the *canonical* origin ``T_cam_obj @ inv(T_canon_obj)``
+  (the point the network was trained to mark); for the baseline that is the object's own origin.
+* Rotation errors of the symmetric category are reported but mean little: any turn about its axis is right.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+from tqdm.auto import tqdm
+
+from caret import metrics
+from caret.dataset import PoseDataset
+from caret.decode import decode
+from caret.geometry import invert_transform, make_transform, project, translation_of
+from caret.io import write_json
+from caret.models import CaRET
+from caret.runtime import device as default_device
+from caret.shapes import CATEGORIES
+from caret.train import TrainConfig, _gather, category_slots, load_checkpoint
+
+PIXEL_THRESHOLDS = tuple(range(0, 31))
+"""Distance thresholds (px) of the heatmap pixel accuracy curve (Fig. 5.12)."""
+
+ROTATION_BINS = tuple(range(0, 181, 10))
+"""Edges (degrees) of the rotation-error histogram, where 180-degree flips show (Fig. 5.14-5.15)."""
+
+SPLIT_NAMES = {"test_known": "known instances", "test": "unknown instances"}
+
+
+def load_model(checkpoint: str | Path, device: torch.device | None = None) -> tuple[CaRET, TrainConfig, dict]:
+    """The network of a training checkpoint, in eval mode.
+
+    Returns:
+        ``(model, config, state)``: ``state`` holds the epoch and the training log.
+
+    Raises:
+        caret.train.CheckpointError: for a missing, corrupt or foreign file.
+    """
+    state = load_checkpoint(Path(checkpoint))
+    config = TrainConfig.from_json(json.loads(state["config"]))
+    model = CaRET(config.model)
+    model.load_state_dict(state["model"])
+    model.to(device or default_device()).eval()
+    return model, config, state
+
+
+def rows_from_outputs(outputs: dict[str, Tensor], batch: dict[str, Tensor], num_categories: int, first: int = 0) -> dict[str, Tensor]:
+    """Decode one batch of network outputs and compare with its ground truth: the rows of :func:`predict`.
+
+    Args:
+        outputs: CaRET's outputs for the batch (see :class:`caret.models.CaRET`), on the CPU.
+        batch: the collated :class:`caret.dataset.PoseDataset` samples.
+        num_categories: N.
+        first: index of the batch's first frame in the split (for the ``frame`` column).
+    """
+    index, present = category_slots(batch["category"], num_categories)  # (B, N)
+    pick = lambda key: _gather(batch[key], index)  # noqa: E731  (B, M, ...) -> (B, N, ...)
+    res = decode(outputs, batch["K"], tuple(batch["image"].shape[-2:]))
+    T_gt = pick("T_cam_obj").double()
+    T_canon_obj = outputs["T_canon_obj"].double()
+    t_canon_true = translation_of(T_gt @ invert_transform(T_canon_obj))  # (B, N, 3) the true canonical origin
+    T_est = res["T_cam_obj"].double()
+    T_est_gt_t = make_transform(outputs["R_cam_canon"].double(), t_canon_true) @ T_canon_obj
+    b, n = present.nonzero(as_tuple=True)
+    points = pick("points")[b, n]  # all stored points, for the metrics
+    T_est, T_est_gt_t, T_gt = T_est[b, n], T_est_gt_t[b, n], T_gt[b, n]
+    rotation_error, translation_error = metrics.pose_errors(T_est, T_gt)
+    return {
+        "frame": first + b,
+        "category": n + 1,
+        "obj_id": pick("obj_id")[b, n],
+        "symmetric": pick("symmetric")[b, n].bool(),
+        "diameter": pick("diameter")[b, n].double(),
+        "visib_fract": pick("visib_fract")[b, n].double(),
+        "found": res["found"][b, n],
+        "T_gt": T_gt,
+        "T_est": T_est,
+        "T_est_gt_t": T_est_gt_t,
+        "T_canon_obj": T_canon_obj[b, n],
+        "add": metrics.add(T_est, T_gt, points),
+        "adds": metrics.adds(T_est, T_gt, points),
+        "add_gt_t": metrics.add(T_est_gt_t, T_gt, points),
+        "adds_gt_t": metrics.adds(T_est_gt_t, T_gt, points),
+        "rotation_error": torch.rad2deg(rotation_error),
+        "translation_error": translation_error,
+        "pixel": res["pixels"][b, n].double(),
+        "true_pixel": project(t_canon_true[b, n][:, None], batch["K"].double()[b])[:, 0],
+    }
+
+
+@torch.no_grad()
+def predict(
+    model: CaRET,
+    data: PoseDataset,
+    *,
+    num_points: int = 256,
+    batch_size: int = 8,
+    device: torch.device | None = None,
+    progress: bool = False,
+    limit: int | None = None,
+) -> dict[str, Tensor]:
+    """Run ``model`` over a split; one row per (frame, category) whose object is in the frame.
+
+    Args:
+        model: a trained :class:`caret.models.CaRET` (or the baseline).
+        data: the split.
+        num_points: points given to the PointNet: the first ``num_points`` of the stored farthest-point
+            samples, which are themselves a farthest-point sample (deterministic, unlike training's random
+            subsets). Use the training run's ``num_points``.
+        batch_size: frames per forward pass.
+        device: default: the model's.
+        progress: show a progress bar.
+        limit: evaluate only the first ``limit`` frames.
+
+    Returns:
+        Rows (R = objects): ``frame``, ``category`` (1..N), ``obj_id``, ``symmetric``, ``diameter``,
+        ``visib_fract``, ``found`` (a mask was predicted) (R,); ``T_gt``, ``T_est``, ``T_est_gt_t`` (the
+        estimate with the true canonical origin substituted), ``T_canon_obj`` (R, 4, 4); ``add``, ``adds``,
+        ``add_gt_t``, ``adds_gt_t`` (metres), ``rotation_error`` (degrees), ``translation_error`` (metres)
+        (R,); ``pixel``, ``true_pixel`` (R, 2) the decoded and true heatmap pixels.
+    """
+    device = device or next(model.parameters()).device
+    N = model.config.num_categories
+    frames = range(len(data) if limit is None else min(limit, len(data)))
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(data, list(frames)), batch_size=batch_size)
+    rows: dict[str, list[Tensor]] = {}
+    first = 0
+    for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
+        index, _ = category_slots(batch["category"], N)
+        points = _gather(batch["points"], index)[..., :num_points, :].contiguous()  # (B, N, P', 3)
+        outputs = model(batch["image"].to(device), points.to(device))
+        for key, value in rows_from_outputs({k: v.float().cpu() for k, v in outputs.items()}, batch, N, first).items():
+            rows.setdefault(key, []).append(value)
+        first += batch["image"].shape[0]
+    if not rows:
+        raise ValueError(f"{data.store.root}: no frames to evaluate")
+    return {k: torch.cat(v) for k, v in rows.items()}
+
+
+def _figures(rows: dict[str, Tensor], select: Tensor) -> dict[str, Any]:
+    """The figures of one group of rows (a category, or all)."""
+    r = {k: v[select] for k, v in rows.items()}
+    n = int(select.sum())
+    add_s = torch.where(r["symmetric"], r["adds"], r["add"])
+    add_s_gt_t = torch.where(r["symmetric"], r["adds_gt_t"], r["add_gt_t"])
+    median = lambda x: float(x.median()) if x.numel() else math.nan  # noqa: E731
+    histogram = np.histogram(r["rotation_error"].numpy(), bins=ROTATION_BINS)[0]
+    pixel_error = (r["pixel"] - r["true_pixel"]).norm(dim=-1)
+    return {
+        "n": n,
+        "add_auc": metrics.auc(r["add"]),
+        "adds_auc": metrics.auc(r["adds"]),
+        "accuracy_0.1d": metrics.accuracy_under(add_s, r["diameter"]),
+        "median_rotation_deg": median(r["rotation_error"]),
+        "median_translation_cm": median(r["translation_error"]) * 100,
+        "median_pixel_error": median(pixel_error),
+        "found": float(r["found"].double().mean()) if n else math.nan,
+        "flips_over_150deg": float((r["rotation_error"] > 150).double().mean()) if n else math.nan,
+        "gt_translation": {
+            "add_auc": metrics.auc(r["add_gt_t"]),
+            "adds_auc": metrics.auc(r["adds_gt_t"]),
+            "accuracy_0.1d": metrics.accuracy_under(add_s_gt_t, r["diameter"]),
+        },
+        "pixel_accuracy": metrics.pixel_accuracy_curve(r["pixel"], r["true_pixel"], PIXEL_THRESHOLDS).tolist(),
+        "rotation_histogram": histogram.tolist(),
+    }
+
+
+def summarise(rows: dict[str, Tensor], categories: Sequence[str] = CATEGORIES) -> dict[str, Any]:
+    """Per-category figures of :func:`predict`'s rows, plus ``"mean"`` (the mean of the categories' AUCs and
+    accuracies, as the thesis's tables) and ``"all"`` (all objects pooled).
+
+    Each category maps to: ``n``; ``add_auc``, ``adds_auc`` (0-100); ``accuracy_0.1d`` (0-1);
+    ``median_rotation_deg``, ``median_translation_cm``, ``median_pixel_error``; ``found`` and
+    ``flips_over_150deg`` (fractions); ``gt_translation`` (the AUCs and accuracy with the true translation);
+    ``pixel_accuracy`` at :data:`PIXEL_THRESHOLDS`; ``rotation_histogram`` counts in :data:`ROTATION_BINS`.
+    """
+    report: dict[str, Any] = {"categories": {}}
+    for k, name in enumerate(categories, start=1):
+        select = rows["category"] == k
+        if bool(select.any()):
+            report["categories"][name] = _figures(rows, select)
+    report["all"] = _figures(rows, torch.ones_like(rows["category"], dtype=torch.bool))
+    per = list(report["categories"].values())
+    mean = lambda key, sub=None: float(np.mean([(c[sub] if sub else c)[key] for c in per]))  # noqa: E731
+    report["mean"] = {
+        "add_auc": mean("add_auc"),
+        "adds_auc": mean("adds_auc"),
+        "accuracy_0.1d": mean("accuracy_0.1d"),
+        "gt_translation": {key: mean(key, "gt_translation") for key in ("add_auc", "adds_auc", "accuracy_0.1d")},
+    }
+    return report
+
+
+def evaluate(
+    checkpoint: str | Path,
+    data: str | Path,
+    splits: Sequence[str] = ("test_known", "test"),
+    *,
+    batch_size: int = 8,
+    limit: int | None = None,
+    device: torch.device | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Evaluate a checkpoint on stored splits (by default known, then unknown instances).
+
+    Returns:
+        ``{"checkpoint", "epoch", "config", "splits": {split: summarise(...) + {"frames"}}}``.
+
+    Raises:
+        caret.train.CheckpointError: the checkpoint cannot be read.
+        caret.dataset.DatasetError: a split is missing or damaged.
+    """
+    model, config, state = load_model(checkpoint, device)
+    report: dict[str, Any] = {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": config.to_json(), "splits": {}}
+    for split in splits:
+        dataset = PoseDataset(data, split, sizes=None)
+        rows = predict(model, dataset, num_points=config.num_points, batch_size=batch_size, device=device, progress=progress, limit=limit)
+        frames = len(dataset) if limit is None else min(limit, len(dataset))
+        report["splits"][split] = {"frames": frames, **summarise(rows)}
+    return report
+
+
+def format_report(report: dict[str, Any]) -> str:
+    """The report as text tables, one per split, in the layout of the thesis's Tables 5.1 and 5.2."""
+    lines = []
+    head = f"{'category':<10}{'n':>5}{'ADD AUC':>9}{'ADD-S AUC':>11}{'acc.1d':>8}{'rot med':>9}{'t med':>8}{'px med':>8}{'ADD-S|t':>9}"
+    for split, result in report["splits"].items():
+        lines += ["", f"{split} ({SPLIT_NAMES.get(split, split)}, {result['frames']} frames)", head]
+        rows = list(result["categories"].items()) + [("all", result["all"])]
+        for name, c in rows:
+            lines.append(
+                f"{name:<10}{c['n']:>5}{c['add_auc']:>9.1f}{c['adds_auc']:>11.1f}{c['accuracy_0.1d'] * 100:>7.1f}%"
+                f"{c['median_rotation_deg']:>8.1f}°{c['median_translation_cm']:>6.1f}cm{c['median_pixel_error']:>8.1f}"
+                f"{c['gt_translation']['adds_auc']:>9.1f}"
+            )
+        m = result["mean"]
+        lines.append(f"{'mean':<10}{'':>5}{m['add_auc']:>9.1f}{m['adds_auc']:>11.1f}{m['accuracy_0.1d'] * 100:>7.1f}%{'':>25}{m['gt_translation']['adds_auc']:>9.1f}")
+    lines += ["", "AUC to 10 cm (x100); acc.1d: ADD(-S) < 10% of the diameter; medians of rotation (deg), translation,",
+              "and heatmap pixel error; ADD-S|t: ADD-S AUC with the ground-truth translation substituted (Fig. 5.16)."]  # fmt: skip
+    return "\n".join(lines).lstrip("\n")
+
+
+def write_report(report: dict[str, Any], path: str | Path) -> Path:
+    """Write the report as JSON, atomically."""
+    write_json(Path(path), report)
+    return Path(path)

@@ -1,0 +1,134 @@
+"""caret.evaluate: oracle outputs decode to the true poses, the summaries' known answers, the CLI end to end."""
+
+import dataclasses
+import json
+import math
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from caret.cli import main
+from caret.dataset import PoseDataset, SplitSpec, TargetSizes, dense_targets, generate
+from caret.evaluate import ROTATION_BINS, evaluate, format_report, predict, rows_from_outputs, summarise
+from caret.geometry import invert_transform, make_transform, translation_of
+from caret.rotations import random_rotations
+from caret.scenes import SceneConfig
+from caret.shapes import CATEGORIES, build_catalog
+from caret.train import PRESETS, _gather, category_slots, train
+
+N = len(CATEGORIES)
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("evaluate_data")
+    spec = SplitSpec("test_known", "train", seed=7, frames_per_scene=100, scene=SceneConfig(width=128, height=128, focal=140.0, distractors=0))
+    generate(root, spec, 4, catalog=build_catalog(n_train=2, n_val=1, n_test=1), workers=1, progress=False)
+    return root
+
+
+def _batch(root):
+    data = PoseDataset(root, "test_known", sizes=None)
+    return torch.utils.data.default_collate([data[i] for i in range(len(data))])
+
+
+def _oracle_outputs(batch, T_canon_obj):
+    """Network outputs made from the ground truth, for a given canonical transform per (frame, category)."""
+    index, _ = category_slots(batch["category"], N)
+    T_cam_obj = _gather(batch["T_cam_obj"], index).double()
+    T_cam_canon = T_cam_obj @ invert_transform(T_canon_obj)
+    origins = translation_of(batch["T_cam_obj"]).double().clone()
+    origins.scatter_(1, index[..., None].expand(-1, -1, 3), translation_of(T_cam_canon))
+    H = batch["image"].shape[-1]
+    targets = dense_targets(batch["instance_mask"].long(), batch["category"], origins, batch["K"].double(), num_categories=N, sizes=TargetSizes(H // 2, H // 4, H // 8))
+    return {
+        "seg_logits": F.one_hot(targets["seg"], N + 1).permute(0, 3, 1, 2).float() * 10,
+        "zmap": targets["zmap"].float(),
+        "heatmap_logits": targets["heatmap"].float() * 20 - 10,
+        "T_canon_obj": T_canon_obj.float(),
+        "R_cam_canon": T_cam_canon[..., :3, :3].float(),
+    }
+
+
+def test_oracle_outputs_give_the_true_poses(data):
+    batch = _batch(data)
+    B = batch["image"].shape[0]
+    generator = torch.Generator().manual_seed(0)
+    # a known canonical transform per (frame, category): a rotation and a 2 cm shift of the origin
+    T_canon_obj = make_transform(random_rotations(B * N, generator=generator, dtype=torch.float64).reshape(B, N, 3, 3), torch.full((B, N, 3), 0.02, dtype=torch.float64))
+    rows = rows_from_outputs(_oracle_outputs(batch, T_canon_obj), batch, N)
+    assert len(rows["category"]) == int(category_slots(batch["category"], N)[1].sum()) > 0
+    # rotation and the substituted translation are exact
+    assert rows["rotation_error"].max() < 0.01
+    assert torch.allclose(rows["T_est_gt_t"], rows["T_gt"], atol=1e-5)
+    assert rows["adds_gt_t"].max() < 1e-5 and rows["add_gt_t"].max() < 1e-5
+    # the heatmap peak is within its cell (8 px on 128 px with a 16-cell map) of the projected canonical origin
+    visible = rows["visib_fract"] > 0.3
+    inside = ((rows["true_pixel"] > 0) & (rows["true_pixel"] < 127)).all(-1)
+    pixel_error = (rows["pixel"] - rows["true_pixel"]).norm(dim=-1)
+    assert pixel_error[visible & inside].max() <= 8 * math.sqrt(2) / 2 + 1, pixel_error
+    report = summarise(rows)
+    assert report["all"]["gt_translation"]["adds_auc"] > 99.9
+    assert sum(report["all"]["rotation_histogram"]) == len(rows["category"])
+
+
+def test_summaries_known_answers():
+    n = 10
+    eye = torch.eye(4, dtype=torch.float64).expand(n, 4, 4)
+    rows = {
+        "category": torch.tensor([1] * 5 + [2] * 5),
+        "symmetric": torch.tensor([False] * 5 + [True] * 5),
+        "diameter": torch.full((n,), 0.2, dtype=torch.float64),
+        "found": torch.ones(n, dtype=torch.bool),
+        # category 1: every ADD 1 cm (below 0.1 d = 2 cm); category 2: ADD 5 cm but ADD-S 1 cm. With n = 5, VOCap's
+        # step rule gives AUC = 100 * (d * 1/5 + (0.1 - d) * 1) / 0.1: 92 for d = 1 cm, 60 for d = 5 cm
+        "add": torch.tensor([0.01] * 5 + [0.05] * 5, dtype=torch.float64),
+        "adds": torch.full((n,), 0.01, dtype=torch.float64),
+        "add_gt_t": torch.zeros(n, dtype=torch.float64),
+        "adds_gt_t": torch.zeros(n, dtype=torch.float64),
+        "rotation_error": torch.tensor([5.0] * 5 + [175.0] * 5, dtype=torch.float64),
+        "translation_error": torch.full((n,), 0.03, dtype=torch.float64),
+        "pixel": torch.zeros(n, 2, dtype=torch.float64),
+        "true_pixel": torch.tensor([[3.0, 4.0]] * n, dtype=torch.float64),  # 5 px off
+        "T_est": eye,
+    }
+    report = summarise(rows)
+    drill, bottle = report["categories"]["drill"], report["categories"]["bottle"]
+    assert drill["n"] == bottle["n"] == 5
+    assert drill["add_auc"] == pytest.approx(92.0) and bottle["add_auc"] == pytest.approx(60.0)
+    assert drill["accuracy_0.1d"] == 1.0 and bottle["accuracy_0.1d"] == 1.0  # ADD-S for the symmetric category
+    assert drill["flips_over_150deg"] == 0.0 and bottle["flips_over_150deg"] == 1.0
+    assert bottle["rotation_histogram"][-1] == 5 and len(bottle["rotation_histogram"]) == len(ROTATION_BINS) - 1
+    assert drill["median_translation_cm"] == pytest.approx(3.0) and drill["median_pixel_error"] == pytest.approx(5.0)
+    assert drill["pixel_accuracy"][4] == 0.0 and drill["pixel_accuracy"][5] == 1.0
+    assert report["mean"]["add_auc"] == pytest.approx(76.0)
+    assert set(report["categories"]) == {"drill", "bottle"}  # absent categories are left out, not reported as 0
+
+
+def test_evaluate_checkpoint_and_cli(data, tmp_path, capsys):
+    config = dataclasses.replace(PRESETS["smoke"], epochs=1, frames_per_epoch=4, camera_noise=False)
+    train(data, tmp_path / "run", config, split="test_known", progress=False)
+    checkpoint = tmp_path / "run" / "last.pt"
+    report = evaluate(checkpoint, data, ["test_known"])
+    split = report["splits"]["test_known"]
+    assert split["frames"] == 4 and report["epoch"] == 1
+    assert split["all"]["n"] == sum(c["n"] for c in split["categories"].values()) > 0
+    table = format_report(report)
+    assert "test_known" in table and all(name in table for name in split["categories"])
+    # the rows do not depend on the batch size
+    from caret.evaluate import load_model
+
+    model, _, _ = load_model(checkpoint, torch.device("cpu"))
+    data_split = PoseDataset(data, "test_known", sizes=None)
+    a = predict(model, data_split, num_points=config.num_points, batch_size=1)
+    b = predict(model, data_split, num_points=config.num_points, batch_size=4)
+    assert torch.allclose(a["adds"], b["adds"], atol=1e-5) and torch.equal(a["frame"], b["frame"])
+
+    out = tmp_path / "report.json"
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "test_known", "--out", str(out), "--quiet"]) == 0
+    assert json.loads(out.read_text())["splits"]["test_known"]["all"]["n"] == split["all"]["n"]
+    assert "ADD-S AUC" in capsys.readouterr().out
+    assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--quiet"]) == 1
+    assert "does not exist" in capsys.readouterr().err
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "nosuchsplit", "--quiet"]) == 1
