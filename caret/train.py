@@ -331,7 +331,8 @@ def train(
             to split a run into sessions.
 
     Returns:
-        The log: one dict per epoch with every loss term, the learning rate and the throughput.
+        The log: one dict per epoch with every loss term, the learning rate, the throughput, and
+        ``canonical_poses`` (:func:`canonical_poses` of the split's instances after the epoch).
 
     Under ``torchrun --nproc_per_node K`` (DistributedDataParallel) each process takes every K-th frame of an
     epoch, so the global batch is ``K * batch_size``; rank 0 writes the checkpoints and the log.
@@ -358,6 +359,7 @@ def train(
         start_epoch, log = state["epoch"], json.loads(state["log"])
     elif checkpoint.exists():
         raise CheckpointError(f"{checkpoint} exists: pass --resume to continue it, or choose another --out")
+    known = _training_models(dataset)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
         write_bytes(out / "config.json", (json.dumps(config.to_json(), indent=2, sort_keys=True) + "\n").encode())
@@ -368,6 +370,7 @@ def train(
     for epoch in range(start_epoch, min(config.epochs, stop_after or config.epochs)):
         row = _train_epoch(runner, model, optimizer, dataset, config, epoch, device, progress and rank == 0, rank, world)
         row["lr"] = optimizer.param_groups[0]["lr"]
+        row["canonical_poses"] = canonical_poses(model, known, config.num_points)
         scheduler.step()
         log.append(row)
         if rank == 0:
@@ -376,6 +379,30 @@ def train(
         if world > 1:
             dist.barrier()
     return log
+
+
+def _training_models(dataset: PoseDataset) -> dict[int, Tensor]:
+    """The object models that appear in a split's frames (the known instances): ``{obj_id: (P, 3) points}``."""
+    store = dataset.store
+    seen = sorted({a.obj_id for i in range(len(store)) for a in store.annotations(i)})
+    return {k: torch.from_numpy(store.models[k].points) for k in seen if store.models[k].class_id > 0}
+
+
+@torch.no_grad()
+def canonical_poses(model: CaRET, points: dict[int, Tensor], num_points: int) -> dict[str, list]:
+    """``T_canon_obj`` that the canonical module gives each instance (its first ``num_points`` points, no
+    noise), as nested lists keyed by ``obj_id`` (for the log: the learned canonical pose over epochs,
+    thesis Fig. 5.5-5.7). Empty for the baseline."""
+    if model.canonical is None or not points:
+        return {}
+    was_training = model.training
+    model.eval()
+    device = next(model.parameters()).device
+    ids = list(points)
+    cloud = torch.stack([points[k][:num_points] for k in ids]).to(device)  # (I, P, 3)
+    T = model.canonical(model.pointnet(cloud)).cpu()
+    model.train(was_training)
+    return {str(k): [[round(float(x), 5) for x in row] for row in T[i]] for i, k in enumerate(ids)}
 
 
 def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: int, device, progress: bool, rank: int = 0, world: int = 1) -> dict:

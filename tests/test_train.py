@@ -6,7 +6,7 @@ import json
 import pytest
 import torch
 
-from caret.dataset import SplitSpec, generate
+from caret.dataset import PoseDataset, SplitSpec, generate
 from caret.geometry import invert_transform, make_transform, translation_of
 from caret.models import CaRET
 from caret.rotations import random_rotations
@@ -67,6 +67,14 @@ def test_short_run_loss_falls(data, tmp_path):
     assert log[-1]["loss_total"] < 0.7 * log[0]["loss_total"], [round(r["loss_total"], 3) for r in log]
     lines = (tmp_path / "run" / "log.jsonl").read_text().splitlines()
     assert [json.loads(line)["epoch"] for line in lines] == [1, 2, 3, 4, 5, 6]
+    # the canonical pose of every known instance, after every epoch: rigid, and moving as the module learns
+    store = PoseDataset(data, "train", sizes=None).store
+    known = {str(a.obj_id) for i in range(len(store)) for a in store.annotations(i) if store.models[a.obj_id].class_id > 0}
+    assert set(log[0]["canonical_poses"]) == set(log[-1]["canonical_poses"]) == known
+    T = torch.tensor([log[-1]["canonical_poses"][k] for k in sorted(known)], dtype=torch.float64)
+    assert torch.allclose(T[:, :3, :3] @ T[:, :3, :3].mT, torch.eye(3, dtype=torch.float64).expand(len(known), 3, 3), atol=1e-4)
+    T0 = torch.tensor([log[0]["canonical_poses"][k] for k in sorted(known)], dtype=torch.float64)
+    assert not torch.allclose(T0, T)
 
 
 def test_resume_continues_exactly(data, tmp_path):
