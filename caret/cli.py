@@ -7,6 +7,7 @@ subsystems join the same way: ``generate`` (the dataset), ``train`` and ``evalua
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import time
@@ -205,6 +206,56 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_evaluate)
 
 
+def _code_version() -> str:
+    """The git commit of the working tree (``-dirty`` with uncommitted changes), else the package version."""
+    import subprocess
+
+    from caret import __version__
+
+    try:
+        root = Path(__file__).resolve().parent.parent
+        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip()
+        return commit + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return f"caret {__version__}"
+
+
+def _export(args: argparse.Namespace) -> int:
+    import datetime
+
+    from caret.io import write_json
+    from caret.train import CheckpointError, export_weights, load_checkpoint
+
+    metadata = {
+        "source": str(args.checkpoint),
+        "command": args.command_line or "",
+        "code_version": _code_version(),
+        "exported": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+    }
+    if args.notes:
+        metadata["notes"] = args.notes
+    try:
+        state = load_checkpoint(Path(args.checkpoint))
+        metadata.update(epoch=state["epoch"], config=json.loads(state["config"]))
+        path = export_weights(args.checkpoint, args.out, metadata)
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    sidecar = write_json(path.with_suffix(".json"), metadata)
+    print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB: bf16 weights, config, log) and its metadata {sidecar}")
+    return 0
+
+
+def _add_export(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("export", help="a small bf16 weights file (config, log, metadata) to ship from a training checkpoint")
+    p.add_argument("--checkpoint", required=True, help="a training checkpoint (last.pt)")
+    p.add_argument("--out", required=True, help="file to write, e.g. data/checkpoints/caret_cpu.pt")
+    p.add_argument("--command-line", default=None, help="the command that trained it, for the metadata")
+    p.add_argument("--notes", default=None, help="free text for the metadata (data, seed, wall time)")
+    p.set_defaults(run=_export)
+
+
 def _mosaic(args: argparse.Namespace) -> int:
     import cv2
 
@@ -295,7 +346,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=PLANNED,
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for add in (_add_quickstart, _add_generate, _add_train, _add_evaluate, _add_mosaic, _add_stats, _add_bench):
+    for add in (_add_quickstart, _add_generate, _add_train, _add_evaluate, _add_export, _add_mosaic, _add_stats, _add_bench):
         add(sub)
     return parser
 

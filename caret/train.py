@@ -285,8 +285,27 @@ def save_checkpoint(path: Path, model, optimizer, scheduler, epoch: int, config:
     write_bytes(path, buffer.getvalue())
 
 
+def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | None = None) -> Path:
+    """A small file to ship from a training checkpoint: the weights in bfloat16 (half the bytes; the
+    network trains under bf16 autocast anyway), the config, the log and ``metadata`` (command, code
+    version, evaluation), without the optimizer. :func:`load_checkpoint` reads it; ``--resume`` refuses it.
+
+    Evaluate the exported file, not the checkpoint: its weights are rounded.
+    """
+    state = load_checkpoint(Path(checkpoint))
+    weights = {k: v.to(torch.bfloat16) if v.is_floating_point() else v for k, v in state["model"].items()}
+    exported = {"format": 1, "kind": "weights", "epoch": state["epoch"], "config": state["config"], "model": weights,
+                "log": state["log"], "metadata": json.dumps(metadata or {}, sort_keys=True)}  # fmt: skip
+    buffer = io.BytesIO()
+    torch.save(exported, buffer)
+    return write_bytes(Path(out), buffer.getvalue())
+
+
 def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
     """Read a checkpoint (``weights_only=True``), checking it against ``config`` when given.
+
+    Reads training checkpoints and the files of :func:`export_weights` (``state["kind"] == "weights"``,
+    weights in bfloat16: ``load_state_dict`` converts them to the model's dtype).
 
     Raises:
         CheckpointError: for a missing, corrupt or mismatched checkpoint, with what to do.
@@ -353,6 +372,8 @@ def train(
     checkpoint = out / "last.pt"
     if resume:
         state = load_checkpoint(checkpoint, config)
+        if state.get("kind") == "weights":
+            raise CheckpointError(f"{checkpoint} holds exported weights without the optimizer: it cannot be resumed")
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])

@@ -15,7 +15,7 @@ from caret.geometry import invert_transform, make_transform, translation_of
 from caret.rotations import random_rotations
 from caret.scenes import SceneConfig
 from caret.shapes import CATEGORIES, build_catalog
-from caret.train import PRESETS, _gather, category_slots, train
+from caret.train import PRESETS, CheckpointError, _gather, category_slots, train
 
 N = len(CATEGORIES)
 
@@ -132,3 +132,24 @@ def test_evaluate_checkpoint_and_cli(data, tmp_path, capsys):
     assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--quiet"]) == 1
     assert "does not exist" in capsys.readouterr().err
     assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "nosuchsplit", "--quiet"]) == 1
+
+
+def test_exported_weights(data, tmp_path):
+    config = dataclasses.replace(PRESETS["smoke"], epochs=1, frames_per_epoch=4, camera_noise=False)
+    train(data, tmp_path / "run", config, split="test_known", progress=False)
+    shipped = tmp_path / "shipped" / "model.pt"
+    assert main(["export", "--checkpoint", str(tmp_path / "run" / "last.pt"), "--out", str(shipped), "--command-line", "python -m caret train"]) == 0
+    meta = json.loads(shipped.with_suffix(".json").read_text())
+    assert meta["command"] == "python -m caret train" and meta["epoch"] == 1 and meta["config"]["seed"] == config.seed
+    assert shipped.stat().st_size < 0.6 * (tmp_path / "run" / "last.pt").stat().st_size  # no optimizer, bf16
+    from caret.evaluate import load_model
+
+    full, _, _ = load_model(tmp_path / "run" / "last.pt", torch.device("cpu"))
+    small, _, _ = load_model(shipped, torch.device("cpu"))
+    a, b = full.state_dict(), small.state_dict()
+    assert all(b[k].dtype == a[k].dtype and torch.allclose(a[k], b[k], rtol=1e-2, atol=1e-3) for k in a)
+    # a weights file cannot be resumed
+    (tmp_path / "again").mkdir()
+    (tmp_path / "again" / "last.pt").write_bytes(shipped.read_bytes())
+    with pytest.raises(CheckpointError, match="cannot be resumed"):
+        train(data, tmp_path / "again", config, split="test_known", progress=False, resume=True)
