@@ -35,6 +35,7 @@ from caret.geometry import invert_transform, make_transform, project, translatio
 from caret.io import write_json
 from caret.models import CaRET
 from caret.runtime import device as default_device
+from caret.runtime import repo_root
 from caret.shapes import CATEGORIES
 from caret.train import TrainConfig, _gather, category_slots, load_checkpoint
 
@@ -45,6 +46,10 @@ ROTATION_BINS = tuple(range(0, 181, 10))
 """Edges (degrees) of the rotation-error histogram, where 180-degree flips show (Fig. 5.14-5.15)."""
 
 SPLIT_NAMES = {"test_known": "known instances", "test": "unknown instances"}
+
+SHIPPED_CHECKPOINT = repo_root() / "data" / "checkpoints" / "caret_cpu.pt"
+"""The `cpu`-scale CaRET committed with the project (``python -m caret export``); its metadata and
+evaluation lie beside it (``caret_cpu.json``, ``caret_cpu.evaluation.json``)."""
 
 
 def load_model(checkpoint: str | Path, device: torch.device | None = None) -> tuple[CaRET, TrainConfig, dict]:

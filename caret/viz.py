@@ -9,6 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import matplotlib.colors as mcolors
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
@@ -372,6 +373,36 @@ def draw_pose_axes(rgb: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, length
     origin = tuple(int(round(c)) for c in uv[0])
     for end, colour in zip(uv[1:], ((255, 0, 0), (0, 200, 0), (0, 80, 255))):
         cv2.line(out, origin, tuple(int(round(c)) for c in end), colour, thickness, cv2.LINE_AA)
+    return out
+
+
+def overlay_predictions(rgb: np.ndarray, K: np.ndarray, T_est: np.ndarray, points: np.ndarray, categories: Sequence[str], T_gt: np.ndarray | None = None) -> np.ndarray:
+    """A copy of ``rgb`` with each object's model points projected under its *estimated* pose, in its
+    category's colour, the estimated frame's axes, and (when ``T_gt`` is given) a white cross on the true origin.
+
+    Args:
+        rgb: (H, W, 3) uint8.
+        K: (3, 3) intrinsics.
+        T_est: (n, 4, 4) estimated ``T_cam_obj``, metres.
+        points: (n, P, 3) object-frame model points.
+        categories: n category names (for the colours).
+        T_gt: optional (n, 4, 4) true poses.
+    """
+    import cv2
+
+    out = np.ascontiguousarray(rgb).copy()
+    H, W = out.shape[:2]
+    for k, category in enumerate(categories):
+        colour = tuple(int(255 * c) for c in mcolors.to_rgb(CATEGORY_COLOURS.get(category, "white")))
+        cam = np.asarray(points[k], float) @ T_est[k][:3, :3].T + T_est[k][:3, 3]
+        cam = cam[cam[:, 2] > 1e-3]
+        uv = np.rint(cam[:, :2] / cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]).astype(int)
+        uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)]
+        out[uv[:, 1], uv[:, 0]] = colour
+        out = draw_pose_axes(out, T_est[k], K, length=0.04)
+        if T_gt is not None and T_gt[k][2, 3] > 1e-3:
+            u, v = (T_gt[k][:2, 3] / T_gt[k][2, 3]) * K[[0, 1], [0, 1]] + K[:2, 2]
+            cv2.drawMarker(out, (int(round(u)), int(round(v))), (255, 255, 255), cv2.MARKER_CROSS, 7, 1)
     return out
 
 

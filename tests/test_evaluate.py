@@ -153,3 +153,21 @@ def test_exported_weights(data, tmp_path):
     (tmp_path / "again" / "last.pt").write_bytes(shipped.read_bytes())
     with pytest.raises(CheckpointError, match="cannot be resumed"):
         train(data, tmp_path / "again", config, split="test_known", progress=False, resume=True)
+
+
+def test_overlay_predictions_marks_the_projected_points():
+    import numpy as np
+    from matplotlib.colors import to_rgb
+
+    from caret.viz import CATEGORY_COLOURS, overlay_predictions
+
+    rgb = np.zeros((64, 64, 3), np.uint8)
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    T = np.eye(4)[None].copy()
+    T[0, :3, 3] = [0.0, 0.0, 0.5]
+    points = np.array([[[0.1, 0.0, 0.0], [0.0, -0.1, 0.0]]])  # project to (42, 32) and (32, 22)
+    out = overlay_predictions(rgb, K, T, points, ["bottle"])
+    colour = np.array([int(255 * c) for c in to_rgb(CATEGORY_COLOURS["bottle"])])
+    assert (out[32, 42] == colour).all() and (out[22, 32] == colour).all()
+    assert rgb.sum() == 0  # the input is not drawn on
+    assert out[5, 5].sum() == 0  # far from the object, nothing is drawn
