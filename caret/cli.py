@@ -15,7 +15,7 @@ from pathlib import Path
 
 from caret.runtime import SMOKE, data_dir, runs_dir
 
-PLANNED = "planned, not yet available: evaluate (tables)"
+EPILOG = "Start with: python -m caret quickstart (then the notebooks, in order)."
 
 # Frames per split of each generate preset (an explicit --scenes wins).
 DATA_PRESETS = {
@@ -25,15 +25,15 @@ DATA_PRESETS = {
 }
 
 
-def _quickstart(args: argparse.Namespace) -> int:
+def _race(args: argparse.Namespace) -> int:
     from caret.io import write_bytes, write_json
     from caret.race import RaceConfig, race_table, run_race
     from caret.viz import plot_error_histograms, plot_race, save_figure
 
     steps = args.steps if args.steps is not None else (20 if SMOKE else 600)
     config = RaceConfig(steps=steps, eval_every=max(1, steps // 20), seed=args.seed)
-    out = Path(args.out) if args.out else runs_dir() / "quickstart"
-    print(f"caret quickstart: the rotation race (quat / 6d / 9d), {steps} steps each, seed {args.seed}")
+    out = Path(args.out) if args.out else runs_dir() / "race"
+    print(f"caret race: the rotation race (quat / 6d / 9d), {steps} steps each, seed {args.seed}")
     start = time.perf_counter()
     results = run_race(config, progress=not args.quiet)
     table = race_table(results)
@@ -62,10 +62,35 @@ def _quickstart(args: argparse.Namespace) -> int:
     return 0
 
 
-def _add_quickstart(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("quickstart", help="the first thing to run: a small rotation race, a table and a figure")
+def _add_race(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("race", help="the rotation race of notebook 01 (quat / 6d / 9d): a table and figures")
     p.add_argument("--steps", type=int, default=None, help="training steps per representation (default 600; 20 under CARET_SMOKE)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="output folder (default: runs/race)")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(run=_race)
+
+
+def _quickstart(args: argparse.Namespace) -> int:
+    from caret.quickstart import QuickstartConfig, run_quickstart
+    from caret.train import CheckpointError
+
+    config = QuickstartConfig(test_frames=args.frames, train=args.train, workers=args.workers, smoke=SMOKE)
+    out = Path(args.out) if args.out else runs_dir() / "quickstart"
+    print(f"caret quickstart: render test frames, {'train a short run' if args.train else 'load the shipped checkpoint'}, evaluate, report -> {out}")
+    try:
+        run_quickstart(out, config, progress=not args.quiet)
+    except CheckpointError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _add_quickstart(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("quickstart", help="the first thing to run: render test frames, load (or --train) a model, evaluate, write a report")
+    p.add_argument("--train", action="store_true", help="train a short cpu run (about 5 minutes) instead of loading the shipped checkpoint")
+    p.add_argument("--frames", type=int, default=48, help="frames of each test split")
+    p.add_argument("--workers", type=int, default=2, help="rendering processes")
     p.add_argument("--out", default=None, help="output folder (default: runs/quickstart)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(run=_quickstart)
@@ -343,10 +368,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m caret",
         description="CaRET: category-level 6D object pose estimation with a learned canonical frame.",
-        epilog=PLANNED,
+        epilog=EPILOG,
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for add in (_add_quickstart, _add_generate, _add_train, _add_evaluate, _add_export, _add_mosaic, _add_stats, _add_bench):
+    for add in (_add_quickstart, _add_race, _add_generate, _add_train, _add_evaluate, _add_export, _add_mosaic, _add_stats, _add_bench):
         add(sub)
     return parser
 

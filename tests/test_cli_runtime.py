@@ -17,7 +17,7 @@ def test_help_lists_subcommands(capsys):
         build_parser().parse_args(["--help"])
     assert exit_info.value.code == 0
     out = capsys.readouterr().out
-    assert "quickstart" in out and "bench" in out
+    assert all(name in out for name in ("quickstart", "race", "generate", "train", "evaluate", "export", "bench"))
 
 
 def test_no_subcommand_prints_help_and_fails(capsys):
@@ -25,10 +25,10 @@ def test_no_subcommand_prints_help_and_fails(capsys):
     assert "SUBCOMMAND" in capsys.readouterr().out
 
 
-def test_quickstart_smoke_writes_table_and_figures(tmp_path):
+def test_race_smoke_writes_table_and_figures(tmp_path):
     env = dict(os.environ, CARET_SMOKE="1")
     done = subprocess.run(
-        [sys.executable, "-m", "caret", "quickstart", "--quiet", "--out", str(tmp_path)],
+        [sys.executable, "-m", "caret", "race", "--quiet", "--out", str(tmp_path)],
         env=env, capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr
@@ -37,6 +37,25 @@ def test_quickstart_smoke_writes_table_and_figures(tmp_path):
     assert (tmp_path / "race.png").stat().st_size > 1000
     record = json.loads((tmp_path / "race.json").read_text())
     assert set(record["results"]) == {"quat", "6d", "9d"} and record["config"]["steps"] == 20
+
+
+@pytest.mark.parametrize("train", [False, True], ids=["shipped", "train"])
+def test_quickstart_smoke_end_to_end(tmp_path, train):
+    from caret.evaluate import SHIPPED_CHECKPOINT
+
+    if not train and not SHIPPED_CHECKPOINT.exists():
+        pytest.fail(f"{SHIPPED_CHECKPOINT} is missing: it is committed with the repository")
+    env = dict(os.environ, CARET_SMOKE="1")
+    args = [sys.executable, "-m", "caret", "quickstart", "--quiet", "--out", str(tmp_path)] + (["--train"] if train else [])
+    done = subprocess.run(args, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert "ADD-S AUC" in done.stdout and "test_known" in done.stdout and "test (unknown" in done.stdout
+    report = (tmp_path / "report.md").read_text()
+    assert "ADD-S AUC" in report and "overlays.png" in report
+    assert (tmp_path / "overlays.png").stat().st_size > 5000
+    evaluation = json.loads((tmp_path / "evaluation.json").read_text())
+    assert set(evaluation["splits"]) == {"test_known", "test"}
+    assert evaluation["checkpoint"].endswith("run/last.pt" if train else "caret_cpu.pt")
 
 
 def test_bench_rotations_prints_figures(capsys, monkeypatch):
