@@ -270,3 +270,45 @@ def write_report(report: dict[str, Any], path: str | Path) -> Path:
     """Write the report as JSON, atomically."""
     write_json(Path(path), report)
     return Path(path)
+
+
+# The thesis's Tables 5.1 (known instances) and 5.2 (unknown instances): AUC x100 after 1400 GPU epochs.
+THESIS_MODELS = ("beta 0.5, noise", "beta 0, no noise", "baseline")
+THESIS_AUC = {
+    "test_known": {
+        "add": {"drill": (70.57, 70.85, 70.00), "bottle": (56.68, 58.88, 57.68), "camera": (67.45, 66.47, 64.51), "sprayer": (70.07, 67.59, 66.55)},
+        "adds": {"drill": (84.18, 84.39, 84.27), "bottle": (86.71, 86.62, 86.59), "camera": (84.50, 83.64, 83.98), "sprayer": (84.59, 83.76, 83.25)},
+    },
+    "test": {
+        "add": {"drill": (51.39, 40.21, 49.52), "bottle": (28.61, 22.30, 29.26), "camera": (53.89, 48.41, 50.92), "sprayer": (15.14, 14.10, 15.66)},
+        "adds": {"drill": (78.32, 72.71, 75.13), "bottle": (59.98, 55.74, 60.80), "camera": (80.00, 78.15, 78.96), "sprayer": (50.20, 48.27, 50.80)},
+    },
+}  # fmt: skip
+
+
+def comparison_table(reports: dict[str, dict], split: str, metric: str = "adds") -> str:
+    """Ours next to the thesis's, in the layout of Tables 5.1 / 5.2: one row per category, for each of the
+    thesis's three models (``reports`` maps names in :data:`THESIS_MODELS` to :func:`evaluate` reports; a
+    missing model shows as ``-``) our AUC and the thesis's.
+
+    Args:
+        reports: ``{model name: report}``.
+        split: ``"test_known"`` (Table 5.1) or ``"test"`` (Table 5.2).
+        metric: ``"add"`` or ``"adds"``.
+    """
+    key = {"add": "add_auc", "adds": "adds_auc"}[metric]
+    head = f"{'':<9}" + "".join(f"{name:>22}" for name in THESIS_MODELS)
+    lines = [f"{'ADD' if metric == 'add' else 'ADD-S'} AUC, {SPLIT_NAMES.get(split, split)}: ours / thesis", head]
+    for category, thesis in THESIS_AUC[split][metric].items():
+        cells = []
+        for name, theirs in zip(THESIS_MODELS, thesis):
+            ours = reports.get(name, {}).get("splits", {}).get(split, {}).get("categories", {}).get(category, {}).get(key)
+            cells.append(f"{('-' if ours is None else f'{ours:.1f}'):>13} / {theirs:5.1f}")
+        lines.append(f"{category:<9}" + "".join(f"{c:>22}" for c in cells))
+    cells = []
+    for k, name in enumerate(THESIS_MODELS):
+        ours = reports.get(name, {}).get("splits", {}).get(split, {}).get("mean", {}).get(key)
+        theirs = float(np.mean([t[k] for t in THESIS_AUC[split][metric].values()]))
+        cells.append(f"{('-' if ours is None else f'{ours:.1f}'):>13} / {theirs:5.1f}")
+    lines.append(f"{'mean':<9}" + "".join(f"{c:>22}" for c in cells))
+    return "\n".join(lines)

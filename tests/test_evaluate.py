@@ -171,3 +171,15 @@ def test_overlay_predictions_marks_the_projected_points():
     assert (out[32, 42] == colour).all() and (out[22, 32] == colour).all()
     assert rgb.sum() == 0  # the input is not drawn on
     assert out[5, 5].sum() == 0  # far from the object, nothing is drawn
+
+
+def test_comparison_table_places_ours_beside_the_thesis():
+    from caret.evaluate import THESIS_AUC, comparison_table
+
+    categories = {c: {"adds_auc": 10.0 + k, "add_auc": 1.0} for k, c in enumerate(CATEGORIES)}
+    report = {"splits": {"test": {"categories": categories, "mean": {"adds_auc": 11.5, "add_auc": 1.0}}}}
+    table = comparison_table({"baseline": report}, "test").splitlines()
+    drill = next(line for line in table if line.startswith("drill"))
+    assert drill.split()[1:4] == ["-", "/", f"{THESIS_AUC['test']['adds']['drill'][0]:.1f}"]  # no beta 0.5 report
+    assert drill.split()[-3:] == ["10.0", "/", f"{THESIS_AUC['test']['adds']['drill'][2]:.1f}"]
+    assert table[-1].split()[-3] == "11.5"
