@@ -250,9 +250,11 @@ def format_report(report: dict[str, Any]) -> str:
     """The report as text tables, one per split, in the layout of the thesis's Tables 5.1 and 5.2."""
     lines = []
     head = f"{'category':<10}{'n':>5}{'ADD AUC':>9}{'ADD-S AUC':>11}{'acc.1d':>8}{'rot med':>9}{'t med':>8}{'px med':>8}{'ADD-S|t':>9}"
-    for split, result in report["splits"].items():
+    order = {name: k for k, name in enumerate(SPLIT_NAMES)}  # known, then unknown (JSON files sort their keys)
+    for split, result in sorted(report["splits"].items(), key=lambda item: order.get(item[0], len(order))):
         lines += ["", f"{split} ({SPLIT_NAMES.get(split, split)}, {result['frames']} frames)", head]
-        rows = list(result["categories"].items()) + [("all", result["all"])]
+        categories = sorted(result["categories"].items(), key=lambda item: CATEGORIES.index(item[0]) if item[0] in CATEGORIES else len(CATEGORIES))
+        rows = categories + [("all", result["all"])]
         for name, c in rows:
             lines.append(
                 f"{name:<10}{c['n']:>5}{c['add_auc']:>9.1f}{c['adds_auc']:>11.1f}{c['accuracy_0.1d'] * 100:>7.1f}%"

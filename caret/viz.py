@@ -406,6 +406,27 @@ def overlay_predictions(rgb: np.ndarray, K: np.ndarray, T_est: np.ndarray, point
     return out
 
 
+def plot_rotation_histograms(histograms: dict[str, Sequence[int]], bins: Sequence[float], *, ax=None, title: str = "rotation error") -> plt.Figure:
+    """Rotation-error histograms side by side (the thesis's Fig. 5.14-5.15: flips pile up near 180 degrees).
+
+    Args:
+        histograms: ``{label: counts}``, one count per bin.
+        bins: the bins' edges, degrees (``len(counts) + 1``).
+    """
+    if ax is None:
+        _, ax = plt.subplots(figsize=(6, 3.2))
+    edges = np.asarray(bins, float)
+    width = np.diff(edges) / (len(histograms) + 1)
+    for k, (label, counts) in enumerate(histograms.items()):
+        counts = np.asarray(counts, float)
+        ax.bar(edges[:-1] + (k + 0.5) * width, counts / max(counts.sum(), 1), width=width, align="edge", label=f"{label} (n={int(counts.sum())})")
+    ax.set(xlabel="rotation error (degrees)", ylabel="fraction of objects", title=title, xticks=edges[::3])
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.figure.tight_layout()
+    return ax.figure
+
+
 def _labels(labels: np.ndarray, background: int) -> np.ndarray:
     """Label image as floats with the background as NaN, so that it is drawn white in every panel."""
     labels = np.asarray(labels, float)
