@@ -17,6 +17,10 @@ from caret.runtime import SMOKE, data_dir, runs_dir
 
 EPILOG = "Start with: python -m caret quickstart (then the notebooks, in order)."
 
+# AUC points by which a shipped checkpoint's re-checked figures may differ from the recorded ones: the frames and
+# the inference are deterministic on one machine; other CPUs round differently. A real regression moves them by 10s.
+CHECK_TOLERANCE = 2.0
+
 # Frames per split of each generate preset (an explicit --scenes wins).
 DATA_PRESETS = {
     "smoke": {"train": 8, "val": 4, "test": 4},
@@ -264,6 +268,15 @@ def _export(args: argparse.Namespace) -> int:
         state = load_checkpoint(Path(args.checkpoint))
         metadata.update(epoch=state["epoch"], config=json.loads(state["config"]))
         path = export_weights(args.checkpoint, args.out, metadata)
+        if not args.no_check:
+            import tempfile
+
+            from caret.evaluate import check_figures
+
+            with tempfile.TemporaryDirectory() as workdir:
+                metadata["check"] = {**check_figures(path, workdir), "tolerance": CHECK_TOLERANCE}
+            print(f"check figures (tests/test_shipped_checkpoint.py): {metadata['check']}")
+            path = export_weights(args.checkpoint, args.out, metadata)
     except CheckpointError as err:
         print(f"error: {err}", file=sys.stderr)
         return 1
@@ -278,6 +291,7 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="file to write, e.g. data/checkpoints/caret_cpu.pt")
     p.add_argument("--command-line", default=None, help="the command that trained it, for the metadata")
     p.add_argument("--notes", default=None, help="free text for the metadata (data, seed, wall time)")
+    p.add_argument("--no-check", action="store_true", help="do not record the figures that the staleness test checks")
     p.set_defaults(run=_export)
 
 

@@ -314,3 +314,27 @@ def comparison_table(reports: dict[str, dict], split: str, metric: str = "adds")
         cells.append(f"{('-' if ours is None else f'{ours:.1f}'):>13} / {theirs:5.1f}")
     lines.append(f"{'mean':<9}" + "".join(f"{c:>22}" for c in cells))
     return "\n".join(lines)
+
+
+CHECK_SEED = 7000
+"""Seed of the small known-instance split on which a shipped checkpoint's figures are recorded and
+re-checked (``tests/test_shipped_checkpoint.py``); no training or test set uses it."""
+
+
+def check_figures(checkpoint: str | Path, workdir: str | Path, *, seed: int = CHECK_SEED, frames: int = 16, workers: int = 1) -> dict[str, float]:
+    """Render ``frames`` new frames of the known instances (default catalog, seed ``seed``) into ``workdir``
+    and evaluate ``checkpoint`` on them: the figures recorded beside a shipped checkpoint, so that a test can
+    tell when a change of the generator, the decoding or the model has left it stale.
+
+    Returns:
+        ``{"seed", "frames", "n", "add_auc", "adds_auc"}`` (means over the categories, x100).
+    """
+    from caret.dataset import SplitSpec, generate
+    from caret.scenes import SceneConfig
+    from caret.shapes import build_catalog
+
+    spec = SplitSpec("check", "train", seed=seed, frames_per_scene=1000, scene=SceneConfig())
+    generate(Path(workdir), spec, frames, catalog=build_catalog(), workers=workers, progress=False)
+    model, config, _ = load_model(checkpoint, torch.device("cpu"))
+    summary = summarise(predict(model, PoseDataset(workdir, "check", sizes=None), num_points=config.num_points))
+    return {"seed": seed, "frames": frames, "n": summary["all"]["n"], "add_auc": summary["mean"]["add_auc"], "adds_auc": summary["mean"]["adds_auc"]}
