@@ -110,6 +110,8 @@ def rows_from_outputs(outputs: dict[str, Tensor], batch: dict[str, Tensor], num_
         "translation_error": translation_error,
         "pixel": res["pixels"][b, n].double(),
         "true_pixel": project(t_canon_true[b, n][:, None], batch["K"].double()[b])[:, 0],
+        "t_cam_canon": res["t_cam_canon"][b, n].double(),
+        "true_t_cam_canon": t_canon_true[b, n],
     }
 
 
@@ -142,7 +144,8 @@ def predict(
         ``visib_fract``, ``found`` (a mask was predicted) (R,); ``T_gt``, ``T_est``, ``T_est_gt_t`` (the
         estimate with the true canonical origin substituted), ``T_canon_obj`` (R, 4, 4); ``add``, ``adds``,
         ``add_gt_t``, ``adds_gt_t`` (metres), ``rotation_error`` (degrees), ``translation_error`` (metres)
-        (R,); ``pixel``, ``true_pixel`` (R, 2) the decoded and true heatmap pixels.
+        (R,); ``pixel``, ``true_pixel`` (R, 2) the decoded and true heatmap pixels; ``t_cam_canon``,
+        ``true_t_cam_canon`` (R, 3) the decoded and true canonical origins in the camera (the depth is ``[:, 2]``).
     """
     device = device or next(model.parameters()).device
     N = model.config.num_categories
