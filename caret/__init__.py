@@ -3,11 +3,15 @@
 The library behind the notebooks and ``python -m caret``. Modules, lowest first (a lower module never
 imports a higher one):
 
-* :mod:`caret.runtime`: smoke flag, device, seeds, paths.
+* :mod:`caret.runtime`: smoke flag, device, seeds, paths; :mod:`caret.io`: atomic writes.
 * :mod:`caret.rotations`, :mod:`caret.geometry`: pure math on tensors.
 * :mod:`caret.metrics`, :mod:`caret.losses`: ADD / ADD-S / AUC; PLoss, SLoss, CanonicalLoss, focal loss.
-* :mod:`caret.race`: the rotation-representation race of notebook 01.
-* :mod:`caret.viz`: figures; :mod:`caret.cli`: the command line.
+* :mod:`caret.shapes`, :mod:`caret.scenes`, :mod:`caret.dataset`, :mod:`caret.augment`: category meshes,
+  pybullet scenes, the BOP-layout dataset, augmentation.
+* :mod:`caret.models`, :mod:`caret.decode`, :mod:`caret.train`: CaRET / CaRE / the baseline, decoding, training.
+* :mod:`caret.evaluate`: the thesis's tables for a checkpoint; :mod:`caret.quickstart`: the end-to-end first run.
+* :mod:`caret.race`, :mod:`caret.canonical`, :mod:`caret.care`: the experiments of notebooks 01, 04 and 06.
+* :mod:`caret.viz`: figures; :mod:`caret.bench`: speed; :mod:`caret.cli`: the command line.
 """
 
 from caret.runtime import SMOKE, data_dir, device, repo_root, runs_dir

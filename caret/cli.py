@@ -259,7 +259,7 @@ def _export(args: argparse.Namespace) -> int:
     metadata = {
         "source": str(args.checkpoint),
         "command": args.command_line or "",
-        "code_version": _code_version(),
+        "code_version": args.code_version or _code_version(),
         "exported": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
     }
     if args.notes:
@@ -291,6 +291,7 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="file to write, e.g. data/checkpoints/caret_cpu.pt")
     p.add_argument("--command-line", default=None, help="the command that trained it, for the metadata")
     p.add_argument("--notes", default=None, help="free text for the metadata (data, seed, wall time)")
+    p.add_argument("--code-version", default=None, help="the commit that trained it (default: this checkout's)")
     p.add_argument("--no-check", action="store_true", help="do not record the figures that the staleness test checks")
     p.set_defaults(run=_export)
 

@@ -9,9 +9,9 @@ One training step (:func:`training_step`):
    ``T_cam_canon = T_cam_obj @ inv(T_canon_noise @ T_noise_obj)``; its translation is the origin whose pixel
    the heatmap must mark and whose depth the z-map must hold (:func:`caret.dataset.dense_targets`).
 4. The objective (eq. 4.17-4.20): ``L_seg + L_z + L_heat + alpha * SceneLoss + beta * CanonicalLoss +
-   gamma * L_reg``, the terms in m^2 (all but segmentation and heatmap) times ``metric_loss_scale``. SceneLoss compares the noisy points under the predicted ``T_cam_canon @ T_canon_noise``
-   (rotation from the branch, translation from the targets) with their true camera positions, with SLoss for
-   symmetric and PLoss for the other categories.
+   gamma * L_reg`` (the terms in m^2 times ``metric_loss_scale``, 1 in every preset). SceneLoss compares the
+   noisy points under the predicted ``T_cam_canon @ T_canon_noise`` (rotation from the branch, translation from
+   the targets) with their true camera positions, with SLoss for symmetric and PLoss for the other categories.
 
 Epochs are a fixed number of frames drawn with a generator seeded by ``(seed, epoch)``, so a run resumed from
 the checkpoint of epoch ``e`` continues exactly as an uninterrupted one (on the CPU).
@@ -60,9 +60,9 @@ class TrainConfig:
         lr: Adam's learning rate, annealed by a cosine over all epochs.
         alpha, beta, gamma: weights of SceneLoss, CanonicalLoss and the origin regulariser.
         metric_loss_scale: multiplies the terms measured in m^2 (z-map, SceneLoss, CanonicalLoss, origin
-            regulariser) against the unitless segmentation and heatmap losses: 100 measures them in dm^2.
-            The thesis does not state its units; at 1 (metres) the z-map's few 1e-2 m^2 barely move the
-            shared backbone next to the heatmap's ~1 at CPU scale (``docs/training.md``).
+            regulariser) against the unitless segmentation and heatmap losses (100: decimetres). The thesis
+            does not state its units. At `cpu` scale 100 gave a better z-map but a worse heatmap and worse
+            poses than 1 (``docs/training.md``), so every preset keeps 1.
         reg_threshold: squared distance (m^2) from the canonical origin to the object under which L_reg is 0.
         first_stage_epochs: epochs that train segmentation, z-map and heatmap only (staged training).
         freeze_canonical_after: epoch after which the canonical module stops learning (``None``: never).
@@ -118,7 +118,7 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     "cpu": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128),
-        epochs=40, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=5, workers=2, metric_loss_scale=100.0,
+        epochs=40, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=5, workers=2,
         num_points=256, canonical_points=96, precision="bf16", channels_last=True,  # fastest here: python -m caret bench train
     ),
     "paper": TrainConfig(  # the thesis's settings (section 4.3, 5.2), for a GPU

@@ -596,3 +596,55 @@ def plot_pixel_accuracy(thresholds, curves: dict, *, ax=None, cell: float | None
     ax.legend(fontsize=8, loc="lower right")
     ax.figure.tight_layout()
     return ax.figure
+
+
+# ---- notebook 06 ----
+
+
+def plot_rotation_predictions(
+    images,
+    K,
+    T_true,
+    T_pred,
+    points,
+    *,
+    titles: Sequence[str] | None = None,
+    columns: int = 4,
+    max_points: int = 60,
+) -> plt.Figure:
+    """Rotation estimates over their images: the object's points projected at the true pose (green) and at
+    the estimated one (red), one panel per image (CaRE, notebook 06).
+
+    Args:
+        images: ``(M, H, W, 3)`` uint8 (array or tensor).
+        K: ``(3, 3)`` intrinsics.
+        T_true: ``(M, 4, 4)`` true ``T_cam_obj``.
+        T_pred: ``(M, 4, 4)`` estimated ``T_cam_obj`` (e.g. :func:`caret.care.pivot_poses` of a rotation estimate).
+        points: ``(M, N, 3)`` each object's points in its authoring frame, metres.
+        titles: one per panel.
+        columns: panels per row.
+        max_points: points drawn per object (the first ones: farthest-point samples are evenly spread).
+    """
+    images = np.asarray(torch.as_tensor(images).cpu())
+    K = np.asarray(torch.as_tensor(K, dtype=torch.float64).cpu())
+    T_true = np.asarray(torch.as_tensor(T_true, dtype=torch.float64).cpu())
+    T_pred = np.asarray(torch.as_tensor(T_pred, dtype=torch.float64).cpu())
+    points = np.asarray(torch.as_tensor(points, dtype=torch.float64).cpu())[:, :max_points]
+    M, H, W = images.shape[:3]
+    rows = -(-M // columns)
+    fig, axes = plt.subplots(rows, columns, figsize=(2.4 * columns, 2.5 * rows), squeeze=False)
+    for k, ax in enumerate(axes.flat):
+        ax.axis("off")
+        if k >= M:
+            continue
+        ax.imshow(images[k])
+        for T, colour in ((T_true[k], "tab:green"), (T_pred[k], "tab:red")):
+            x = points[k] @ T[:3, :3].T + T[:3, 3]
+            uv = x[:, :2] / x[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+            ax.scatter(uv[:, 0], uv[:, 1], s=7, color=colour, alpha=0.8, linewidths=0)
+        ax.set(xlim=(-0.5, W - 0.5), ylim=(H - 0.5, -0.5))
+        if titles is not None:
+            ax.set_title(titles[k], fontsize=8)
+    fig.suptitle("green: true pose, red: estimate (the centre kept at its known place)", fontsize=9)
+    fig.tight_layout()
+    return fig
