@@ -100,6 +100,9 @@ class TrainConfig:
     def __post_init__(self):
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', not {self.precision!r}")
+        if self.channels_last and self.model.width == 8:
+            # torch 2.13's CPU backward of the 1x1 stride-2 shortcut with 8 channels aborts on channels-last input
+            raise ValueError("channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width")
         if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points) < 1:
             raise ValueError(f"epochs, frames_per_epoch, batch_size and the point counts must be >= 1: {self}")
 

@@ -104,6 +104,8 @@ def test_checkpoint_errors(data, tmp_path):
 
 
 def test_config_round_trip_and_validation():
+    with pytest.raises(ValueError, match="channels_last"):
+        dataclasses.replace(PRESETS["smoke"], channels_last=True)
     for preset in PRESETS.values():
         assert TrainConfig.from_json(json.loads(json.dumps(preset.to_json()))) == preset
     with pytest.raises(ValueError, match="precision"):
