@@ -341,3 +341,23 @@ def check_figures(checkpoint: str | Path, workdir: str | Path, *, seed: int = CH
     model, config, _ = load_model(checkpoint, torch.device("cpu"))
     summary = summarise(predict(model, PoseDataset(workdir, "check", sizes=None), num_points=config.num_points))
     return {"seed": seed, "frames": frames, "n": summary["all"]["n"], "add_auc": summary["mean"]["add_auc"], "adds_auc": summary["mean"]["adds_auc"]}
+
+
+def frame_overlay(store, rows: dict[str, Tensor], frame: int, pose_key: str = "T_est") -> np.ndarray:
+    """Frame ``frame`` of a split with :func:`predict`'s poses drawn on it (:func:`caret.viz.overlay_predictions`).
+
+    Args:
+        store: the split's :class:`caret.dataset.FrameStore` (``PoseDataset.store``).
+        rows: :func:`predict`'s rows for that split.
+        frame: the frame's index in the split.
+        pose_key: ``"T_est"`` (the predictions) or ``"T_est_gt_t"`` (with the true translation).
+
+    Returns:
+        (H, W, 3) uint8.
+    """
+    from caret.viz import overlay_predictions
+
+    sel = (rows["frame"] == frame).nonzero().flatten()
+    names = [CATEGORIES[int(c) - 1] for c in rows["category"][sel]]
+    points = [store.models[int(k)].points for k in rows["obj_id"][sel]]
+    return overlay_predictions(store.rgb(frame), store.K(frame), rows[pose_key][sel].numpy(), points, names, rows["T_gt"][sel].numpy())

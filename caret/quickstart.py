@@ -18,11 +18,11 @@ from pathlib import Path
 import torch
 
 from caret import viz
-from caret.dataset import FrameStore, PoseDataset, SplitSpec, generate
-from caret.evaluate import SHIPPED_CHECKPOINT, format_report, load_model, predict, summarise, write_report
+from caret.dataset import PoseDataset, SplitSpec, generate
+from caret.evaluate import SHIPPED_CHECKPOINT, format_report, frame_overlay, load_model, predict, summarise, write_report
 from caret.io import write_bytes
 from caret.scenes import SceneConfig
-from caret.shapes import CATEGORIES, build_catalog
+from caret.shapes import build_catalog
 from caret.train import PRESETS, CheckpointError, train
 
 
@@ -106,13 +106,7 @@ def _overlay_figure(data: Path, split: str, dataset: PoseDataset, rows: dict, co
     """A mosaic of the first frames with the predictions drawn (:func:`caret.viz.overlay_predictions`)."""
     import matplotlib.pyplot as plt
 
-    store: FrameStore = dataset.store
-    images = []
-    for f in range(min(count, len(store))):
-        sel = (rows["frame"] == f).nonzero().flatten()
-        names = [CATEGORIES[int(c) - 1] for c in rows["category"][sel]]
-        points = [store.models[int(k)].points for k in rows["obj_id"][sel]]
-        images.append(viz.overlay_predictions(store.rgb(f), store.K(f), rows["T_est"][sel].numpy(), points, names, rows["T_gt"][sel].numpy()))
+    images = [frame_overlay(dataset.store, rows, f) for f in range(min(count, len(dataset)))]
     fig, ax = plt.subplots(figsize=(12, 3.2 * -(-len(images) // 4)))
     ax.imshow(viz.image_mosaic(images, columns=4))
     ax.set_axis_off()
