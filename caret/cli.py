@@ -220,6 +220,13 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(f"{args.checkpoint} (epoch {report['epoch']}) on {data}")
     print(format_report(report))
     print(f"report: {write_report(report, out)}")
+    if args.figures:
+        from caret.evaluate import write_figures
+        from caret.train import load_checkpoint
+
+        log = json.loads(load_checkpoint(Path(args.checkpoint))["log"])
+        paths = write_figures(report, args.figures, log, prefix=args.figure_prefix)
+        print("figures:", ", ".join(str(p) for p in paths))
     return 0
 
 
@@ -231,6 +238,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="JSON report (default: evaluation.json beside the checkpoint)")
     p.add_argument("--batch-size", type=int, default=8)
     p.add_argument("--limit", type=int, default=None, help="only the first LIMIT frames of each split")
+    p.add_argument("--figures", default=None, metavar="DIR", help="also write pixel accuracy, rotation-error and training-log figures here")
+    p.add_argument("--figure-prefix", default="", help="prefix of the figures' file names")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_evaluate)
 

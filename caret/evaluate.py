@@ -361,3 +361,33 @@ def frame_overlay(store, rows: dict[str, Tensor], frame: int, pose_key: str = "T
     names = [CATEGORIES[int(c) - 1] for c in rows["category"][sel]]
     points = [store.models[int(k)].points for k in rows["obj_id"][sel]]
     return overlay_predictions(store.rgb(frame), store.K(frame), rows[pose_key][sel].numpy(), points, names, rows["T_gt"][sel].numpy())
+
+
+def write_figures(report: dict[str, Any], out: str | Path, log: list[dict] | None = None, prefix: str = "") -> list[Path]:
+    """The report's figures as PNG files in ``out``: heatmap pixel accuracy per split (Fig. 5.12), rotation-error
+    histograms per category and split (Fig. 5.14-5.15), and the training log when given.
+
+    Returns:
+        The paths written.
+    """
+    import matplotlib.pyplot as plt
+
+    from caret import viz
+
+    out = Path(out)
+    order = sorted(report["splits"], key=lambda s: list(SPLIT_NAMES).index(s) if s in SPLIT_NAMES else len(SPLIT_NAMES))
+    curves = {SPLIT_NAMES.get(s, s): (report["splits"][s]["all"]["pixel_accuracy"], report["splits"][s]["all"]["n"]) for s in order}
+    fig = viz.plot_pixel_accuracy(PIXEL_THRESHOLDS, curves, cell=256 / 32)
+    paths = [viz.save_figure(fig, out / f"{prefix}pixel_accuracy.png")]
+    plt.close(fig)
+    fig, axes = plt.subplots(1, len(CATEGORIES), figsize=(4 * len(CATEGORIES), 3.2), squeeze=False)
+    for ax, category in zip(axes[0], CATEGORIES):
+        histograms = {SPLIT_NAMES.get(s, s): report["splits"][s]["categories"][category]["rotation_histogram"] for s in order if category in report["splits"][s]["categories"]}
+        viz.plot_rotation_histograms(histograms, ROTATION_BINS, ax=ax, title=category)
+    paths.append(viz.save_figure(fig, out / f"{prefix}rotation_errors.png"))
+    plt.close(fig)
+    if log:
+        fig = viz.plot_training_log(log)
+        paths.append(viz.save_figure(fig, out / f"{prefix}training_log.png"))
+        plt.close(fig)
+    return paths

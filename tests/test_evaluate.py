@@ -126,7 +126,9 @@ def test_evaluate_checkpoint_and_cli(data, tmp_path, capsys):
     assert torch.allclose(a["adds"], b["adds"], atol=1e-5) and torch.equal(a["frame"], b["frame"])
 
     out = tmp_path / "report.json"
-    assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "test_known", "--out", str(out), "--quiet"]) == 0
+    figures = tmp_path / "figures"
+    assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "test_known", "--out", str(out), "--quiet", "--figures", str(figures), "--figure-prefix", "m_"]) == 0
+    assert sorted(p.name for p in figures.iterdir()) == ["m_pixel_accuracy.png", "m_rotation_errors.png", "m_training_log.png"]
     assert json.loads(out.read_text())["splits"]["test_known"]["all"]["n"] == split["all"]["n"]
     assert "ADD-S AUC" in capsys.readouterr().out
     assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--quiet"]) == 1
