@@ -92,7 +92,7 @@ def _quickstart(args: argparse.Namespace) -> int:
 
 def _add_quickstart(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("quickstart", help="the first thing to run: render test frames, load (or --train) a model, evaluate, write a report")
-    p.add_argument("--train", action="store_true", help="train a short cpu run (about 5 minutes) instead of loading the shipped checkpoint")
+    p.add_argument("--train", action="store_true", help="train a short cpu run (3-4 minutes on 2 cores) instead of loading the shipped checkpoint")
     p.add_argument("--frames", type=int, default=48, help="frames of each test split")
     p.add_argument("--workers", type=int, default=2, help="rendering processes")
     p.add_argument("--out", default=None, help="output folder (default: runs/quickstart)")
