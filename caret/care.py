@@ -69,7 +69,8 @@ from caret.io import write_bytes, write_json
 from caret.losses import canonical_loss, ploss
 from caret.metrics import accuracy_under, add, rotation_error
 from caret.models import CaRE, CaretConfig
-from caret.runtime import data_dir, runs_dir, seeded, torch_generator
+from caret.rotations import axis_angle_to_matrix
+from caret.runtime import data_dir, epoch_generator, runs_dir, seeded
 from caret.runtime import device as default_device
 from caret.scenes import SceneConfig, SceneRenderer, look_at
 from caret.shapes import build_catalog
@@ -411,10 +412,7 @@ def pivot_poses(R_cam_obj: Tensor, centres: Tensor, position: Tensor) -> Tensor:
 
 def rotation_about_optical_axis(angles: Tensor) -> Tensor:
     """``R_z(angle)``: rotations of the camera frame about its optical axis (z), ``(...,) -> (..., 3, 3)``."""
-    c, s = torch.cos(angles), torch.sin(angles)
-    zero, one = torch.zeros_like(angles), torch.ones_like(angles)
-    rows = (c, -s, zero, s, c, zero, zero, zero, one)
-    return torch.stack(rows, -1).unflatten(-1, (3, 3))
+    return axis_angle_to_matrix(angles[..., None] * angles.new_tensor([0.0, 0.0, 1.0]))
 
 
 def rotate_images(images: Tensor, angles: Tensor, K: Tensor) -> Tensor:
@@ -609,11 +607,6 @@ LOG_KEYS = (
 """Per-epoch entries of a training log (besides ``epoch``, ``lr``, ``seconds``); epoch 0 has the evaluations only."""
 
 
-def _generator(seed: int, epoch: int, stream: int) -> torch.Generator:
-    """A generator for one purpose (``stream``) of one epoch: epochs never depend on earlier ones."""
-    return torch_generator((int(seed) * 1_000_003 + int(epoch)) * 16 + int(stream))
-
-
 def _subset(count: int, total: int, generator: torch.Generator) -> Tensor:
     """``count`` random indices of ``total`` (all of them, in order, when ``count >= total``)."""
     if count >= total:
@@ -775,8 +768,8 @@ def train_care(
     for epoch in range(config.epochs):
         began = time.perf_counter()
         model.train()
-        order = torch.randperm(len(train_data), generator=_generator(config.seed, epoch, 0))
-        generator = _generator(config.seed, epoch, 1)
+        order = torch.randperm(len(train_data), generator=epoch_generator(config.seed, epoch, 0))
+        generator = epoch_generator(config.seed, epoch, 1)
         sums = {"ploss": 0.0, "canonical": 0.0, "canonical_centred": 0.0}
         lr = optimizer.param_groups[0]["lr"]
         batches = order.split(config.batch_size)

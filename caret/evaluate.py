@@ -220,6 +220,31 @@ def summarise(rows: dict[str, Tensor], categories: Sequence[str] = CATEGORIES) -
     return report
 
 
+def evaluate_splits(
+    model: CaRET,
+    config: TrainConfig,
+    data: str | Path,
+    splits: Sequence[str],
+    *,
+    batch_size: int = 8,
+    limit: int | None = None,
+    device: torch.device | None = None,
+    progress: bool = False,
+) -> tuple[dict[str, Any], dict[str, dict[str, Tensor]]]:
+    """:func:`predict` and :func:`summarise` on each split of a dataset folder.
+
+    Returns:
+        ``({split: summarise(...) + {"frames"}}, {split: rows})``.
+    """
+    summaries, rows_of = {}, {}
+    for split in splits:
+        dataset = PoseDataset(data, split, sizes=None)
+        rows = predict(model, dataset, num_points=config.num_points, batch_size=batch_size, device=device, progress=progress, limit=limit)
+        frames = len(dataset) if limit is None else min(limit, len(dataset))
+        summaries[split], rows_of[split] = {"frames": frames, **summarise(rows)}, rows
+    return summaries, rows_of
+
+
 def evaluate(
     checkpoint: str | Path,
     data: str | Path,
@@ -240,13 +265,8 @@ def evaluate(
         caret.dataset.DatasetError: a split is missing or damaged.
     """
     model, config, state = load_model(checkpoint, device)
-    report: dict[str, Any] = {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": config.to_json(), "splits": {}}
-    for split in splits:
-        dataset = PoseDataset(data, split, sizes=None)
-        rows = predict(model, dataset, num_points=config.num_points, batch_size=batch_size, device=device, progress=progress, limit=limit)
-        frames = len(dataset) if limit is None else min(limit, len(dataset))
-        report["splits"][split] = {"frames": frames, **summarise(rows)}
-    return report
+    summaries, _ = evaluate_splits(model, config, data, splits, batch_size=batch_size, limit=limit, device=device, progress=progress)
+    return {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": config.to_json(), "splits": summaries}
 
 
 def format_report(report: dict[str, Any]) -> str:
@@ -339,7 +359,7 @@ def check_figures(checkpoint: str | Path, workdir: str | Path, *, seed: int = CH
     spec = SplitSpec("check", "train", seed=seed, frames_per_scene=1000, scene=SceneConfig())
     generate(Path(workdir), spec, frames, catalog=build_catalog(), workers=workers, progress=False)
     model, config, _ = load_model(checkpoint, torch.device("cpu"))
-    summary = summarise(predict(model, PoseDataset(workdir, "check", sizes=None), num_points=config.num_points))
+    summary = evaluate_splits(model, config, workdir, ["check"])[0]["check"]
     return {"seed": seed, "frames": frames, "n": summary["all"]["n"], "add_auc": summary["mean"]["add_auc"], "adds_auc": summary["mean"]["adds_auc"]}
 
 

@@ -19,7 +19,7 @@ import torch
 
 from caret import viz
 from caret.dataset import PoseDataset, SplitSpec, generate
-from caret.evaluate import SHIPPED_CHECKPOINT, format_report, frame_overlay, load_model, predict, summarise, write_report
+from caret.evaluate import SHIPPED_CHECKPOINT, evaluate_splits, format_report, frame_overlay, load_model, write_report
 from caret.io import write_bytes
 from caret.scenes import SceneConfig
 from caret.shapes import build_catalog
@@ -85,15 +85,10 @@ def run_quickstart(out: str | Path, config: QuickstartConfig = QuickstartConfig(
             raise CheckpointError(f"{checkpoint} is missing (it ships with the repository: restore it with git checkout), or pass --train")
     log(f"[{time.perf_counter() - began:5.0f} s] evaluating {checkpoint}")
     model, train_config, state = load_model(checkpoint, torch.device("cpu"))
-    report = {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": train_config.to_json(), "splits": {}}
-    example = None
-    for split in ("test_known", "test"):
-        dataset = PoseDataset(data, split, sizes=None)
-        rows = predict(model, dataset, num_points=train_config.num_points, progress=progress)
-        report["splits"][split] = {"frames": len(dataset), **summarise(rows)}
-        example = example or (split, dataset, rows)
+    summaries, rows_of = evaluate_splits(model, train_config, data, ("test_known", "test"), progress=progress)
+    report = {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": train_config.to_json(), "splits": summaries}
     write_report(report, out / "evaluation.json")
-    figure = _overlay_figure(data, *example)
+    figure = _overlay_figure(data, "test_known", PoseDataset(data, "test_known", sizes=None), rows_of["test_known"])
     table = format_report(report)
     seconds = time.perf_counter() - began
     write_bytes(out / "report.md", _report_markdown(checkpoint, state["epoch"], table, figure.name, seconds, config).encode())

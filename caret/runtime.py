@@ -70,6 +70,12 @@ def torch_generator(seed: int | torch.Generator, device: str | torch.device = "c
     return gen
 
 
+def epoch_generator(seed: int, epoch: int, stream: int) -> torch.Generator:
+    """A CPU generator for one purpose (``stream``) of one training epoch, from ``(seed, epoch, stream)`` alone,
+    so that no epoch depends on the ones before it (runs resume exactly)."""
+    return torch_generator((int(seed) * 1_000_003 + int(epoch)) * 16 + int(stream))
+
+
 @contextmanager
 def seeded(seed: int) -> Iterator[None]:
     """Run a block under a fixed global torch seed, then restore the global RNG state.

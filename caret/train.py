@@ -43,7 +43,7 @@ from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
 from caret.models import CaRET, CaretConfig
 from caret.runtime import device as default_device
-from caret.runtime import seeded, torch_generator
+from caret.runtime import epoch_generator, seeded
 
 LOSS_TERMS = ("seg", "z", "heat", "scene", "canonical", "reg", "total")
 
@@ -262,14 +262,9 @@ class CheckpointError(RuntimeError):
     """A checkpoint that cannot be used: corrupt, or written for another configuration."""
 
 
-def _epoch_generator(seed: int, epoch: int, stream: int) -> torch.Generator:
-    """A generator for one purpose (``stream``) of one epoch: epochs never depend on earlier ones."""
-    return torch_generator((int(seed) * 1_000_003 + int(epoch)) * 16 + int(stream))
-
-
 def _epoch_indices(n: int, config: TrainConfig, epoch: int) -> list[int]:
     """The frames of an epoch: ``frames_per_epoch`` draws with replacement, from ``(seed, epoch)``."""
-    return torch.randint(n, (config.frames_per_epoch,), generator=_epoch_generator(config.seed, epoch, 0)).tolist()
+    return torch.randint(n, (config.frames_per_epoch,), generator=epoch_generator(config.seed, epoch, 0)).tolist()
 
 
 def save_checkpoint(path: Path, model, optimizer, scheduler, epoch: int, config: TrainConfig, log: list[dict]) -> None:
@@ -438,7 +433,7 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
     first_stage_only = epoch < config.first_stage_epochs
     subset = torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch)[rank::world])
     loader = torch.utils.data.DataLoader(subset, batch_size=config.batch_size, shuffle=False, num_workers=config.workers, drop_last=False)
-    generator = _epoch_generator(config.seed, epoch, 1 + 2 * rank)
+    generator = epoch_generator(config.seed, epoch, 1 + 2 * rank)
     sums = {k: 0.0 for k in LOSS_TERMS}
     steps, frames, began = 0, 0, time.perf_counter()
     for batch in tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, leave=False):
