@@ -388,6 +388,41 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_bench)
 
 
+def _rotation_ladder(args: argparse.Namespace) -> int:
+    from caret.crop_rotation import CropRotationConfig, LadderConfig, run_ladder
+
+    branch = CropRotationConfig(
+        crop_size=args.crop_size, width=args.width, hypotheses=args.hypotheses, masked=not args.no_mask,
+        allocentric=not args.egocentric, inplane_deg=args.inplane, jitter=not args.no_jitter,
+    )  # fmt: skip
+    config = LadderConfig(branch=branch, seconds=args.seconds, batch_size=args.batch_size, lr=args.lr, train_frames=args.frames, seed=args.seed)
+    out = Path(args.out) if args.out else runs_dir() / "rotation_ladder.json"
+    result = run_ladder(args.data, config, train_split=args.split, test_split=args.test_split, out=out)
+    print(f"wrote {out} ({result['samples_per_second']} samples/s)")
+    return 0
+
+
+def _add_rotation_ladder(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("rotation-ladder", help="train the crop rotation branch for a time budget; per-category errors on fit and test objects")
+    p.add_argument("--data", required=True, help="a dataset folder written by generate")
+    p.add_argument("--split", default="train")
+    p.add_argument("--test-split", default="test_known")
+    p.add_argument("--frames", type=int, default=2000, help="first frames of the training split to use")
+    p.add_argument("--seconds", type=float, default=300.0, help="wall-clock training budget")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--crop-size", type=int, default=64)
+    p.add_argument("--width", type=int, default=32)
+    p.add_argument("--hypotheses", type=int, default=1)
+    p.add_argument("--inplane", type=float, default=180.0, help="in-plane roll augmentation, degrees (0: none)")
+    p.add_argument("--no-mask", action="store_true", help="RGB crops without the object's mask")
+    p.add_argument("--egocentric", action="store_true", help="affine crops and camera-frame labels")
+    p.add_argument("--no-jitter", action="store_true", help="crops at the exact boxes")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", default=None, help="JSON log (default: runs/rotation_ladder.json)")
+    p.set_defaults(run=_rotation_ladder)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="python -m caret",
@@ -395,7 +430,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for add in (_add_quickstart, _add_race, _add_generate, _add_train, _add_evaluate, _add_export, _add_mosaic, _add_stats, _add_bench):
+    for add in (_add_quickstart, _add_race, _add_generate, _add_train, _add_evaluate, _add_export, _add_mosaic, _add_stats, _add_bench, _add_rotation_ladder):
         add(sub)
     return parser
 
