@@ -389,13 +389,15 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
 
 def _rotation_ladder(args: argparse.Namespace) -> int:
-    from caret.crop_rotation import CropRotationConfig, LadderConfig, run_ladder
+    from caret.crop_rotation import CropRotationConfig
+    from caret.ladder import LadderConfig, run_ladder
 
     branch = CropRotationConfig(
-        crop_size=args.crop_size, width=args.width, hypotheses=args.hypotheses, masked=not args.no_mask,
+        crop_size=args.crop_size, width=args.width, hypotheses=args.hypotheses, bins=args.bins, masked=not args.no_mask,
         allocentric=not args.egocentric, inplane_deg=args.inplane, jitter=not args.no_jitter,
     )  # fmt: skip
-    config = LadderConfig(branch=branch, seconds=args.seconds, batch_size=args.batch_size, lr=args.lr, train_frames=args.frames, seed=args.seed)
+    config = LadderConfig(branch=branch, seconds=args.seconds, batch_size=args.batch_size, lr=args.lr, train_frames=args.frames, seed=args.seed,
+                           eval_every_s=args.eval_every)  # fmt: skip
     out = Path(args.out) if args.out else runs_dir() / "rotation_ladder.json"
     result = run_ladder(args.data, config, train_split=args.split, test_split=args.test_split, out=out)
     print(f"wrote {out} ({result['samples_per_second']} samples/s)")
@@ -409,11 +411,13 @@ def _add_rotation_ladder(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--test-split", default="test_known")
     p.add_argument("--frames", type=int, default=2000, help="first frames of the training split to use")
     p.add_argument("--seconds", type=float, default=300.0, help="wall-clock training budget")
+    p.add_argument("--eval-every", type=float, default=60.0, help="seconds between evaluations")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=1e-3)
     p.add_argument("--crop-size", type=int, default=64)
     p.add_argument("--width", type=int, default=32)
     p.add_argument("--hypotheses", type=int, default=1)
+    p.add_argument("--bins", type=int, default=0, help="anchor rotations scored by cross-entropy, each with a residual (0: plain regression)")
     p.add_argument("--inplane", type=float, default=180.0, help="in-plane roll augmentation, degrees (0: none)")
     p.add_argument("--no-mask", action="store_true", help="RGB crops without the object's mask")
     p.add_argument("--egocentric", action="store_true", help="affine crops and camera-frame labels")

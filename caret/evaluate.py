@@ -156,7 +156,7 @@ def predict(
     for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
         index, _ = category_slots(batch["category"], N)
         points = _gather(batch["points"], index)[..., :num_points, :].contiguous()  # (B, N, P', 3)
-        outputs = model(batch["image"].to(device), points.to(device))
+        outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device))
         for key, value in rows_from_outputs({k: v.float().cpu() for k, v in outputs.items()}, batch, N, first).items():
             rows.setdefault(key, []).append(value)
         first += batch["image"].shape[0]

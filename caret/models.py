@@ -22,7 +22,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from caret.decode import boxes_from_masks, category_masks
+from caret.blocks import BasicBlock, conv3x3
+from caret.crop_rotation import CropRotationConfig, CropRotationNet, make_crops
+from caret.crops import crop_to_camera
+from caret.decode import boxes_from_masks, category_masks, scale_boxes
 from caret.geometry import make_transform
 from caret.losses import FOCAL_PRIOR_BIAS
 from caret.rotations import get_representation
@@ -43,6 +46,11 @@ class CaretConfig:
         hidden: width of the MLPs.
         canonical: learn ``T_canon_obj``; ``False`` is the baseline.
         initial_depth: the z-map head's initial output, metres (about the cameras' distance).
+        rotation_input: ``"roi"`` (the thesis): the rotation branches read RoI-aligned backbone features;
+            ``"crop"``: one crop rotation branch (:mod:`caret.crop_rotation`) reads a perspective zoom-in crop
+            of the image around each object's box, masked by its segmentation, and predicts the allocentric
+            rotation (docs/training.md, the rotation ladder).
+        crop: the crop branch's sizes (used when ``rotation_input == "crop"``).
     """
 
     num_categories: int = 4
@@ -55,9 +63,17 @@ class CaretConfig:
     hidden: int = 256
     canonical: bool = True
     initial_depth: float = 0.7
+    rotation_input: str = "roi"
+    crop: CropRotationConfig = CropRotationConfig()
 
     def __post_init__(self):
         get_representation(self.rotation)  # raises with the valid names
+        if isinstance(self.crop, dict):  # read back from JSON
+            object.__setattr__(self, "crop", CropRotationConfig(**self.crop))
+        if self.rotation_input not in ("roi", "crop"):
+            raise ValueError(f"rotation_input must be 'roi' or 'crop', not {self.rotation_input!r}")
+        if self.rotation_input == "crop" and self.rotation != "6d":
+            raise ValueError("the crop rotation branch predicts 6D rotations: use rotation='6d' with rotation_input='crop'")
         if self.roi_size < 4 or self.roi_size & (self.roi_size - 1):
             raise ValueError(f"roi_size must be a power of two >= 4, got {self.roi_size}")
         if min(self.num_categories, self.width, self.refine_channels, self.branch_channels, self.point_features, self.hidden) < 1:
@@ -69,34 +85,13 @@ class CaretConfig:
 # ---------------------------------------------------------------------------------------------
 
 
-def _conv(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
-    return nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False)
-
-
-class BasicBlock(nn.Module):
-    """ResNet's basic block: two 3 x 3 convolutions with batch norm and a (projected) shortcut."""
-
-    def __init__(self, cin: int, cout: int, stride: int = 1):
-        super().__init__()
-        self.conv1, self.bn1 = _conv(cin, cout, stride), nn.BatchNorm2d(cout)
-        self.conv2, self.bn2 = _conv(cout, cout), nn.BatchNorm2d(cout)
-        self.shortcut = (
-            nn.Identity() if stride == 1 and cin == cout
-            else nn.Sequential(nn.Conv2d(cin, cout, 1, stride=stride, bias=False), nn.BatchNorm2d(cout))
-        )  # fmt: skip
-
-    def forward(self, x: Tensor) -> Tensor:
-        y = F.relu(self.bn1(self.conv1(x)))
-        return F.relu(self.bn2(self.conv2(y)) + self.shortcut(x))
-
-
 class Encoder(nn.Module):
     """A small ResNet: ``(B, 3, H, W) ->`` features at 1/4, 1/8, 1/16 and 1/32 of the input size."""
 
     def __init__(self, width: int):
         super().__init__()
         w = width
-        self.stem = nn.Sequential(_conv(3, w, 2), nn.BatchNorm2d(w), nn.ReLU(inplace=True))  # 1/2
+        self.stem = nn.Sequential(conv3x3(3, w, 2), nn.BatchNorm2d(w), nn.ReLU(inplace=True))  # 1/2
         self.stages = nn.ModuleList(
             [
                 nn.Sequential(BasicBlock(w, w, 2), BasicBlock(w, w)),  # 1/4
@@ -306,7 +301,12 @@ class CaRET(nn.Module):
         nn.init.constant_(self.heat_head[-1].bias, FOCAL_PRIOR_BIAS)
         self.pointnet = PointNet(config.point_features)
         self.canonical = CanonicalModule(config) if config.canonical else None
-        self.branches = nn.ModuleList(RotationBranch(config, c) for _ in range(n))
+        if config.rotation_input == "crop":
+            self.crop_branch = CropRotationNet(replace(config.crop, num_categories=n, signature_features=config.point_features))
+            self.branches = nn.ModuleList()
+        else:
+            self.crop_branch = None
+            self.branches = nn.ModuleList(RotationBranch(config, c) for _ in range(n))
 
     def first_stage(self, images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Backbone features (B, C, H/4, W/4) and the segmentation, z-map and heatmap outputs."""
@@ -314,7 +314,9 @@ class CaRET(nn.Module):
         seg = F.interpolate(self.seg_head(features), scale_factor=2, mode="bilinear", align_corners=False)
         return features, {"seg_logits": seg, "zmap": self.z_head(features), "heatmap_logits": self.heat_head(features)}
 
-    def forward(self, images: Tensor, points: Tensor, rois: Tensor | None = None) -> dict[str, Tensor]:
+    def forward(
+        self, images: Tensor, points: Tensor, rois: Tensor | None = None, *, K: Tensor | None = None, crops: tuple[Tensor, Tensor] | None = None
+    ) -> dict[str, Tensor]:
         """Run both stages.
 
         Args:
@@ -322,24 +324,77 @@ class CaRET(nn.Module):
             points: (B, N, P, 3) each category slot's surface points in its object frame (after any noise).
             rois: optional (B, N, 4) boxes as edge fractions (e.g. from ground-truth masks during staged
                 training); by default they come from the predicted segmentation.
+            K: (B, 3, 3) intrinsics; needed by the crop branch when ``crops`` is not given.
+            crops: crop branch only: ``(crops (B, N, C, S, S), R_crop_cam (B, N, 3, 3))`` made by the caller
+                (training: ground-truth masks and jittered boxes, :func:`crop_inputs`); by default they are cut
+                at the boxes of the predicted segmentation.
 
         Returns:
-            The dict described in the class docstring.
+            The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N, H, 3, 3)
+            (its hypotheses), ``score`` (B, N, H) and ``R_crop_cam`` (B, N, 3, 3).
         """
         features, out = self.first_stage(images)
-        if rois is None:
-            masks = category_masks(out["seg_logits"].detach())
-            boxes, _ = boxes_from_masks(masks)
-            rois = normalised_boxes(boxes, masks.shape[-1], masks.shape[-2])
         signature = self.pointnet(points)  # (B, N, F)
         B, N = signature.shape[:2]
         if self.canonical is not None:
             T_canon_obj = self.canonical(signature)
         else:
             T_canon_obj = torch.eye(4, device=images.device, dtype=signature.dtype).expand(B, N, 4, 4)
-        patches = roi_align(features, rois, self.config.roi_size)  # (B, N, C, S, S)
-        R = torch.stack([branch(patches[:, k], signature[:, k]) for k, branch in enumerate(self.branches)], 1)
-        return {**out, "signature": signature, "T_canon_obj": T_canon_obj, "rois": rois, "R_cam_canon": R}
+        if self.crop_branch is not None:
+            if crops is None:
+                if K is None:
+                    raise ValueError("CaRET with rotation_input='crop' needs K (or crops) in forward")
+                masks = category_masks(out["seg_logits"].detach())
+                crops = crop_inputs(images, masks, K, self.config.crop)
+            patches, R_crop_cam = crops
+            category = torch.arange(N, device=images.device).expand(B, N)
+            rotation = self.crop_branch(patches.flatten(0, 1), category.flatten(), signature.flatten(0, 1))
+            R_crop_canon = rotation["R"].unflatten(0, (B, N))  # (B, N, H, 3, 3)
+            score = rotation["score"].unflatten(0, (B, N))
+            best = R_crop_canon.gather(2, score.argmax(-1)[..., None, None, None].expand(B, N, 1, 3, 3))[:, :, 0]
+            R = crop_to_camera(best, R_crop_cam)
+            extra = {"R_crop_canon": R_crop_canon, "score": score, "R_crop_cam": R_crop_cam}
+            if rois is None:
+                rois = torch.zeros(B, N, 4, device=images.device)  # unused by the crop branch
+        else:
+            if rois is None:
+                masks = category_masks(out["seg_logits"].detach())
+                boxes, _ = boxes_from_masks(masks)
+                rois = normalised_boxes(boxes, masks.shape[-1], masks.shape[-2])
+            patches = roi_align(features, rois, self.config.roi_size)  # (B, N, C, S, S)
+            R = torch.stack([branch(patches[:, k], signature[:, k]) for k, branch in enumerate(self.branches)], 1)
+            extra = {}
+        return {**out, "signature": signature, "T_canon_obj": T_canon_obj, "rois": rois, "R_cam_canon": R, **extra}
+
+
+def crop_inputs(
+    images: Tensor, masks: Tensor, K: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None
+) -> tuple[Tensor, Tensor]:
+    """The crop branch's inputs from per-category masks: one crop per (image, category).
+
+    Args:
+        images: (B, 3, H, W) float in [0, 1].
+        masks: (B, N, h, w) bool per-category masks at any resolution that divides the image's (the predicted
+            segmentation at H/2, or ground truth at H); at most one object per category.
+        K: (B, 3, 3).
+        config: crop settings. generator: augmentation (jittered boxes, roll) when given.
+
+    Returns:
+        ``crops`` (B, N, C, S, S) and ``R_crop_cam`` (B, N, 3, 3). An empty mask gives a crop of the whole image.
+    """
+    B, N, h, w = masks.shape
+    H, W = images.shape[-2:]
+    boxes, _ = boxes_from_masks(masks)
+    boxes = scale_boxes(boxes, W / w)  # (B, N, 4) image pixels
+    labels = (masks * torch.arange(1, N + 1, device=masks.device)[:, None, None]).amax(1)  # (B, h, w) 0 = none
+    if (h, w) != (H, W):
+        labels = F.interpolate(labels[:, None].float(), size=(H, W), mode="nearest")[:, 0].long()
+    frame = torch.arange(B, device=images.device).repeat_interleave(N)
+    gt = torch.arange(1, N + 1, device=images.device).repeat(B)
+    patches, R_crop_cam = make_crops(
+        images.permute(0, 2, 3, 1), labels, frame, gt, boxes.flatten(0, 1), K.repeat_interleave(N, 0), config, generator
+    )  # fmt: skip
+    return patches.unflatten(0, (B, N)), R_crop_cam.unflatten(0, (B, N))
 
 
 class CaRE(nn.Module):

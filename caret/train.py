@@ -38,10 +38,11 @@ from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets
-from caret.geometry import apply_transform, invert_transform, make_transform, translation_of
+from caret.crop_rotation import hypothesis_loss
+from caret.geometry import apply_transform, invert_transform, make_transform, rotation_of, translation_of
 from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
-from caret.models import CaRET, CaretConfig
+from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import epoch_generator, seeded
 
@@ -74,6 +75,9 @@ class TrainConfig:
         workers: DataLoader processes.
         precision: ``"fp32"`` or ``"bf16"`` (autocast of the network; losses stay in float32).
         channels_last: use the channels-last memory layout for the images and convolutions.
+        rotation_loss: ``"scene"`` (the thesis): SceneLoss in m^2, weighted by ``alpha``; ``"diameter"``: the
+            point distance in units of the object's diameter, not squared, over the crop branch's hypotheses
+            (:func:`caret.crop_rotation.hypothesis_loss`; needs ``model.rotation_input == "crop"``).
     """
 
     model: CaretConfig = CaretConfig()
@@ -96,8 +100,13 @@ class TrainConfig:
     workers: int = 0
     precision: str = "fp32"
     channels_last: bool = False
+    rotation_loss: str = "scene"
 
     def __post_init__(self):
+        if self.rotation_loss not in ("scene", "diameter"):
+            raise ValueError(f"rotation_loss must be 'scene' or 'diameter', not {self.rotation_loss!r}")
+        if self.rotation_loss == "diameter" and self.model.rotation_input != "crop":
+            raise ValueError("rotation_loss='diameter' trains the crop branch's hypotheses: set model.rotation_input='crop'")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', not {self.precision!r}")
         if self.channels_last and self.model.width == 8:
@@ -111,7 +120,7 @@ class TrainConfig:
 
     @classmethod
     def from_json(cls, record: dict[str, Any]) -> "TrainConfig":
-        return cls(**{**record, "model": CaretConfig(**record["model"])})
+        return cls(**{**record, "model": CaretConfig(**record["model"])})  # CaretConfig reads its nested crop dict
 
 
 PRESETS: dict[str, TrainConfig] = {
@@ -204,8 +213,12 @@ def training_step(
     else:
         noisy, T_noise_obj = points, torch.eye(4, device=device).expand(*points.shape[:2], 4, 4)
 
+    crops = None
+    if net.config.rotation_input == "crop":  # ground-truth masks, jittered boxes, rolled crops
+        owner = (batch["instance_mask"].long()[:, None] == index[..., None, None]) & present[..., None, None]  # (B, N, H, W)
+        crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator)
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
-        out = model(images, noisy)
+        out = model(images, noisy, crops=crops)
     out = {k: v.float() for k, v in out.items()}
 
     # eq. 4.6-4.7: targets follow the predicted canonical origin (the prediction itself is not trained by them)
@@ -232,13 +245,23 @@ def training_step(
         T_cam_canon_pred = make_transform(out["R_cam_canon"], translation_of(T_cam_canon_true))
         T_cam_noise_pred = T_cam_canon_pred @ T_canon_noise
         sel = present
-        terms["scene"] = scene_loss(T_cam_noise_pred[sel], T_cam_noise_true[sel], noisy[sel], symmetric[sel]).mean()
+        if config.rotation_loss == "diameter":  # in the crop camera: every hypothesis @ R_canon_noise vs the truth
+            R_crop_noise_pred = out["R_crop_canon"] @ rotation_of(T_canon_noise)[:, :, None]  # (B, N, H, 3, 3)
+            R_crop_noise_true = out["R_crop_cam"] @ rotation_of(T_cam_noise_true)  # (B, N, 3, 3)
+            diameter = _gather(batch["diameter"], index)
+            hypotheses = {"R": R_crop_noise_pred[sel], "score": out["score"][sel]}
+            terms["scene"] = hypothesis_loss(hypotheses, R_crop_noise_true[sel], noisy[sel], diameter[sel], symmetric[sel], net.config.crop.wta_epsilon)
+        else:
+            terms["scene"] = scene_loss(T_cam_noise_pred[sel], T_cam_noise_true[sel], noisy[sel], symmetric[sel]).mean()
         canon_points = _subsample(noisy, config.canonical_points, generator)
         categories = torch.arange(1, N + 1, device=device).expand_as(present)
         terms["canonical"] = canonical_loss(canon_points[sel], T_canon_noise[sel], categories[sel])
         terms["reg"] = origin_surface_penalty(apply_transform(T_canon_noise[sel], canon_points[sel]), config.reg_threshold).mean()
-    metric = terms["z"] + config.alpha * terms["scene"] + config.beta * terms["canonical"] + config.gamma * terms["reg"]  # m^2
-    loss = terms["seg"] + terms["heat"] + config.metric_loss_scale * metric
+    metric = terms["z"] + config.beta * terms["canonical"] + config.gamma * terms["reg"]  # m^2
+    rotation = config.alpha * terms["scene"]
+    if config.rotation_loss == "scene":
+        metric, rotation = metric + rotation, 0.0  # SceneLoss is in m^2 too
+    loss = terms["seg"] + terms["heat"] + rotation + config.metric_loss_scale * metric
     return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
 
 

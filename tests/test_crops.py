@@ -159,8 +159,8 @@ def test_make_crops_centre_on_the_box_in_both_modes():
     boxes = torch.tensor([[40.0, 60.0, 79.0, 89.0]], dtype=torch.float64).expand(n, 4) + torch.rand(n, 1, generator=gen, dtype=torch.float64) * 120
     centre, _ = boxes_to_centres(boxes)
     rows = torch.arange(256, dtype=torch.float64)
-    # channel 0 holds u, channel 1 holds v (times 255, as make_crops divides uint8 images by 255): a crop shows where it looks
-    images = torch.stack((rows[None, :].expand(256, 256), rows[:, None].expand(256, 256), torch.zeros(256, 256, dtype=torch.float64)), -1)[None] * 255
+    # channel 0 holds u, channel 1 holds v (a float bank: make_crops keeps its values): a crop shows where it looks
+    images = torch.stack((rows[None, :].expand(256, 256), rows[:, None].expand(256, 256), torch.zeros(256, 256, dtype=torch.float64)), -1)[None]
     owners = torch.zeros(1, 256, 256, dtype=torch.int8)
     frame, gt = torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.long)
     for allocentric in (True, False):
