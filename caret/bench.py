@@ -115,7 +115,7 @@ TRAIN_MODES = {
 
 
 def _train_mode(args: tuple) -> dict:
-    """In a fresh process: time ``steps`` training steps of the cpu preset in one mode; peak RSS and loss."""
+    """In a fresh process: time ``steps`` training steps of a preset in one mode; peak RSS and loss."""
     import dataclasses
     import resource
 
@@ -124,8 +124,8 @@ def _train_mode(args: tuple) -> dict:
     from caret.runtime import seeded
     from caret.train import PRESETS, training_step
 
-    root, mode, steps, batch_size = args
-    config = dataclasses.replace(PRESETS["cpu"], camera_noise=False, batch_size=batch_size, **TRAIN_MODES[mode])
+    root, mode, steps, batch_size, preset = args
+    config = dataclasses.replace(PRESETS[preset], camera_noise=False, batch_size=batch_size, **TRAIN_MODES[mode])
     dataset = PoseDataset(root, "train", sizes=None)  # as in training: targets come from the step
     batches = [
         torch.utils.data.default_collate([dataset[(b * batch_size + i) % len(dataset)] for i in range(batch_size)])
@@ -154,8 +154,10 @@ def _train_mode(args: tuple) -> dict:
     }
 
 
-def bench_train(frames: int = 64, workers: int = 2, size: int = 256, data: str | None = None, steps: int = 30, batch_size: int = 16) -> str:
-    """Training throughput of the cpu preset in fp32 eager and the faster CPU settings, each in a fresh
+def bench_train(
+    frames: int = 64, workers: int = 2, size: int = 256, data: str | None = None, steps: int = 30, batch_size: int = 16, preset: str = "cpu"
+) -> str:
+    """Training throughput of a preset (the cpu one by default) in fp32 eager and the faster CPU settings, each in a fresh
     process (same initial weights, same batches, no data loading in the timing), and the mean loss of the
     last 5 of ``steps`` steps, to check that a faster mode learns as well."""
     import multiprocessing
@@ -168,10 +170,10 @@ def bench_train(frames: int = 64, workers: int = 2, size: int = 256, data: str |
         results = {}
         for mode in TRAIN_MODES:
             with context.Pool(1) as pool:
-                results[mode] = pool.apply(_train_mode, ((str(root), mode, steps, batch_size),))
+                results[mode] = pool.apply(_train_mode, ((str(root), mode, steps, batch_size, preset),))
     base = results["fp32 eager"]["samples_per_second"]
     lines = [
-        f"train: cpu preset, batch {batch_size}, {steps} timed steps after 2 warm-up, {torch.get_num_threads()} threads",
+        f"train: {preset} preset, batch {batch_size}, {steps} timed steps after 2 warm-up, {torch.get_num_threads()} threads",
         f"{'mode':<32}{'samples/s':>10}{'speed-up':>10}{'peak RSS MB':>13}{'loss, last 5':>14}",
     ]
     for mode, r in results.items():

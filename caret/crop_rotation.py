@@ -151,6 +151,15 @@ def bin_loss(out: dict[str, Tensor], anchors: Tensor, R_true: Tensor, points: Te
     return F.cross_entropy(out["score"], target) + point_distance(R_near, R_true, points, diameter, symmetric).mean()
 
 
+def branch_loss(net: "CropRotationNet", out: dict[str, Tensor], R_true: Tensor, points: Tensor, diameter: Tensor,
+                symmetric: Tensor, axis: Tensor) -> Tensor:  # fmt: skip
+    """The crop branch's training loss for its config: :func:`bin_loss` with anchors, else :func:`hypothesis_loss`."""
+    config = net.config
+    if config.bins:
+        return bin_loss(out, net.anchors, R_true, points, diameter, symmetric, axis, config.bin_sigma_deg)
+    return hypothesis_loss(out, R_true, points, diameter, symmetric, config.wta_epsilon)
+
+
 def anchor_spacing_deg(anchors: Tensor) -> Tensor:
     """Median angle from each anchor to its nearest neighbour, degrees."""
     K = anchors.shape[0]

@@ -28,7 +28,7 @@ import json
 import multiprocessing
 import os
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
 from typing import Any, Iterable, Sequence
@@ -451,6 +451,7 @@ class ModelInfo:
     symmetric: bool
     diameter: float  # metres
     points: np.ndarray  # (P, 3) float32, metres, object frame
+    symmetry_axis: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0], np.float32))  # (3,) unit, object frame
 
 
 _END_MARKS = {".jpg": b"\xff\xd9", ".png": b"IEND\xaeB`\x82"}
@@ -527,9 +528,11 @@ class FrameStore:
                 points = np.load(path)
             except (OSError, ValueError) as err:
                 raise DatasetError(f"{path} is missing or broken ({err}): rerun generate to rewrite the models") from None
+            symmetries = info[key].get("symmetries_continuous") or [{"axis": [0.0, 0.0, 1.0]}]
             models[int(key)] = ModelInfo(
-                int(key), c["instance_id"], c["category"], c["class_id"], c["symmetric"], info[key]["diameter"] / 1000.0, points
-            )
+                int(key), c["instance_id"], c["category"], c["class_id"], c["symmetric"], info[key]["diameter"] / 1000.0, points,
+                np.asarray(symmetries[0]["axis"], np.float32),
+            )  # fmt: skip
         return models
 
     def _index_scene(self, scene_dir: Path):
@@ -720,6 +723,8 @@ def _to_sample(
     T = torch.eye(4).repeat(M, 1, 1)
     points = torch.zeros(M, P, 3)
     symmetric = torch.zeros(M, dtype=torch.bool)
+    axis = torch.zeros(M, 3)
+    axis[:, 2] = 1
     diameter = torch.zeros(M)
     obj_id = torch.zeros(M, dtype=torch.long)
     visib = torch.zeros(M)
@@ -728,6 +733,7 @@ def _to_sample(
         T[j] = torch.as_tensor(T_cam_obj, dtype=torch.float32)
         points[j, : model.points.shape[0]] = torch.from_numpy(model.points)
         symmetric[j] = model.symmetric
+        axis[j] = torch.from_numpy(model.symmetry_axis)
         diameter[j] = model.diameter
         obj_id[j] = model.obj_id
         visib[j] = visib_fract
@@ -742,6 +748,7 @@ def _to_sample(
         "T_cam_obj": T,
         "points": points,
         "symmetric": symmetric,
+        "symmetry_axis": axis,
         "diameter": diameter,
         "obj_id": obj_id,
         "visib_fract": visib,
@@ -756,7 +763,8 @@ class PoseDataset(torch.utils.data.Dataset):
 
     Each item is a dict of tensors (objects padded to ``max_objects``; ``valid`` says which are real):
     ``image`` (3, H, W) float32 in [0, 1]; ``K`` (3, 3); ``category`` (M,) class ids; ``T_cam_obj``
-    (M, 4, 4); ``points`` (M, P, 3) object-frame surface points, metres; ``symmetric``, ``diameter``,
+    (M, 4, 4); ``points`` (M, P, 3) object-frame surface points, metres; ``symmetry_axis`` (M, 3) (object frame; z
+    where there is no symmetry); ``symmetric``, ``diameter``,
     ``obj_id``, ``visib_fract`` (M,); ``instance_mask`` (H, W) int16 (-1 = none); ``seg`` (128, 128); ``zmap``,
     ``zmask`` (N, 64, 64); ``heatmap`` (N, 32, 32). Images are not augmented here: the training step does
     that on whole batches (:mod:`caret.augment`).

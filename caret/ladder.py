@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from caret.crop_rotation import CropRotationConfig, CropRotationNet, bin_loss, hypothesis_loss, make_crops, rotation_errors_deg
+from caret.crop_rotation import CropRotationConfig, CropRotationNet, branch_loss, make_crops, rotation_errors_deg
 from caret.crops import camera_to_crop, crop_to_camera
 from caret.dataset import FrameStore
 from caret.io import read_json, write_json
@@ -167,11 +167,7 @@ def run_ladder(root: str | Path, config: LadderConfig, train_split: str = "train
         with torch.autocast("cpu", dtype=torch.bfloat16):
             out_ = model(crops.contiguous(memory_format=torch.channels_last), train.category[index])
         R_true = camera_to_crop(train.R_cam_obj[index], R_crop_cam)
-        if config.branch.bins:
-            loss = bin_loss(out_, model.anchors, R_true, train.points[index], train.diameter[index], train.symmetric[index],
-                            train.axis[index], config.branch.bin_sigma_deg)  # fmt: skip
-        else:
-            loss = hypothesis_loss(out_, R_true, train.points[index], train.diameter[index], train.symmetric[index], config.branch.wta_epsilon)
+        loss = branch_loss(model, out_, R_true, train.points[index], train.diameter[index], train.symmetric[index], train.axis[index])
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -325,13 +325,14 @@ class CaRET(nn.Module):
             rois: optional (B, N, 4) boxes as edge fractions (e.g. from ground-truth masks during staged
                 training); by default they come from the predicted segmentation.
             K: (B, 3, 3) intrinsics; needed by the crop branch when ``crops`` is not given.
-            crops: crop branch only: ``(crops (B, N, C, S, S), R_crop_cam (B, N, 3, 3))`` made by the caller
-                (training: ground-truth masks and jittered boxes, :func:`crop_inputs`); by default they are cut
-                at the boxes of the predicted segmentation.
+            crops: crop branch only: ``(crops (B, N * k, C, S, S), R_crop_cam (B, N * k, 3, 3))`` made by the
+                caller, ``k`` crops per category slot (training: ground-truth masks, jittered boxes and rolls,
+                :func:`crop_inputs`); by default one per slot, cut at the boxes of the predicted segmentation.
 
         Returns:
-            The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N, H, 3, 3)
-            (its hypotheses), ``score`` (B, N, H) and ``R_crop_cam`` (B, N, 3, 3).
+            The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N * k, H, 3, 3)
+            (its hypotheses for every crop), ``score`` (B, N * k, H) and ``R_crop_cam`` (B, N * k, 3, 3);
+            ``R_cam_canon`` is read from the first crop of each slot.
         """
         features, out = self.first_stage(images)
         signature = self.pointnet(points)  # (B, N, F)
@@ -346,13 +347,14 @@ class CaRET(nn.Module):
                     raise ValueError("CaRET with rotation_input='crop' needs K (or crops) in forward")
                 masks = category_masks(out["seg_logits"].detach())
                 crops = crop_inputs(images, masks, K, self.config.crop)
-            patches, R_crop_cam = crops
-            category = torch.arange(N, device=images.device).expand(B, N)
-            rotation = self.crop_branch(patches.flatten(0, 1), category.flatten(), signature.flatten(0, 1))
-            R_crop_canon = rotation["R"].unflatten(0, (B, N))  # (B, N, H, 3, 3)
-            score = rotation["score"].unflatten(0, (B, N))
-            best = R_crop_canon.gather(2, score.argmax(-1)[..., None, None, None].expand(B, N, 1, 3, 3))[:, :, 0]
-            R = crop_to_camera(best, R_crop_cam)
+            patches, R_crop_cam = crops  # (B, N * k, ...): k crops of each category slot, slot-major
+            k = patches.shape[1] // N
+            category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
+            rotation = self.crop_branch(patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1))
+            R_crop_canon = rotation["R"].unflatten(0, (B, N * k))  # (B, N * k, H, 3, 3)
+            score = rotation["score"].unflatten(0, (B, N * k))
+            best = R_crop_canon.gather(2, score.argmax(-1)[..., None, None, None].expand(B, N * k, 1, 3, 3))[:, :, 0]
+            R = crop_to_camera(best, R_crop_cam)[:, ::k]  # the first crop of each slot
             extra = {"R_crop_canon": R_crop_canon, "score": score, "R_crop_cam": R_crop_cam}
             if rois is None:
                 rois = torch.zeros(B, N, 4, device=images.device)  # unused by the crop branch
@@ -368,9 +370,9 @@ class CaRET(nn.Module):
 
 
 def crop_inputs(
-    images: Tensor, masks: Tensor, K: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None
+    images: Tensor, masks: Tensor, K: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None, repeats: int = 1
 ) -> tuple[Tensor, Tensor]:
-    """The crop branch's inputs from per-category masks: one crop per (image, category).
+    """The crop branch's inputs from per-category masks: ``repeats`` crops per (image, category).
 
     Args:
         images: (B, 3, H, W) float in [0, 1].
@@ -378,9 +380,11 @@ def crop_inputs(
             segmentation at H/2, or ground truth at H); at most one object per category.
         K: (B, 3, 3).
         config: crop settings. generator: augmentation (jittered boxes, roll) when given.
+        repeats: k, crops of each object (each with its own augmentation): more rotation samples per frame.
 
     Returns:
-        ``crops`` (B, N, C, S, S) and ``R_crop_cam`` (B, N, 3, 3). An empty mask gives a crop of the whole image.
+        ``crops`` (B, N * k, C, S, S) and ``R_crop_cam`` (B, N * k, 3, 3), slot-major (the k crops of slot 0
+        first). An empty mask gives a crop of the whole image.
     """
     B, N, h, w = masks.shape
     H, W = images.shape[-2:]
@@ -389,12 +393,12 @@ def crop_inputs(
     labels = (masks * torch.arange(1, N + 1, device=masks.device)[:, None, None]).amax(1)  # (B, h, w) 0 = none
     if (h, w) != (H, W):
         labels = F.interpolate(labels[:, None].float(), size=(H, W), mode="nearest")[:, 0].long()
-    frame = torch.arange(B, device=images.device).repeat_interleave(N)
-    gt = torch.arange(1, N + 1, device=images.device).repeat(B)
-    patches, R_crop_cam = make_crops(
-        images.permute(0, 2, 3, 1), labels, frame, gt, boxes.flatten(0, 1), K.repeat_interleave(N, 0), config, generator
-    )  # fmt: skip
-    return patches.unflatten(0, (B, N)), R_crop_cam.unflatten(0, (B, N))
+    k = repeats
+    frame = torch.arange(B, device=images.device).repeat_interleave(N * k)
+    gt = torch.arange(1, N + 1, device=images.device).repeat_interleave(k).repeat(B)
+    boxes = boxes.repeat_interleave(k, 1).flatten(0, 1)
+    patches, R_crop_cam = make_crops(images.permute(0, 2, 3, 1), labels, frame, gt, boxes, K.repeat_interleave(N * k, 0), config, generator)
+    return patches.unflatten(0, (B, N * k)), R_crop_cam.unflatten(0, (B, N * k))
 
 
 class CaRE(nn.Module):

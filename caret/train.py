@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets
-from caret.crop_rotation import hypothesis_loss
+from caret.crop_rotation import CropRotationConfig, branch_loss
 from caret.geometry import apply_transform, invert_transform, make_transform, rotation_of, translation_of
 from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
@@ -75,9 +75,11 @@ class TrainConfig:
         workers: DataLoader processes.
         precision: ``"fp32"`` or ``"bf16"`` (autocast of the network; losses stay in float32).
         channels_last: use the channels-last memory layout for the images and convolutions.
+        crop_repeats: crops of each object per step for the crop branch, each with its own jitter and roll
+            (1: one; the thesis has no crops).
         rotation_loss: ``"scene"`` (the thesis): SceneLoss in m^2, weighted by ``alpha``; ``"diameter"``: the
             point distance in units of the object's diameter, not squared, over the crop branch's hypotheses
-            (:func:`caret.crop_rotation.hypothesis_loss`; needs ``model.rotation_input == "crop"``).
+            (:func:`caret.crop_rotation.branch_loss`; needs ``model.rotation_input == "crop"``).
     """
 
     model: CaretConfig = CaretConfig()
@@ -101,6 +103,7 @@ class TrainConfig:
     precision: str = "fp32"
     channels_last: bool = False
     rotation_loss: str = "scene"
+    crop_repeats: int = 1
 
     def __post_init__(self):
         if self.rotation_loss not in ("scene", "diameter"):
@@ -112,7 +115,7 @@ class TrainConfig:
         if self.channels_last and self.model.width == 8:
             # torch 2.13's CPU backward of the 1x1 stride-2 shortcut with 8 channels aborts on channels-last input
             raise ValueError("channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width")
-        if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points) < 1:
+        if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
             raise ValueError(f"epochs, frames_per_epoch, batch_size and the point counts must be >= 1: {self}")
 
     def to_json(self) -> dict[str, Any]:
@@ -132,6 +135,14 @@ PRESETS: dict[str, TrainConfig] = {
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128),
         epochs=40, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=5, workers=2,
         num_points=256, canonical_points=96, precision="bf16", channels_last=True,  # fastest here: python -m caret bench train
+    ),
+    # the cpu preset with the rotation ladder's recipe (docs/training.md): the rotation from a crop branch on
+    # masked, allocentric zoom-in crops with 512 anchors + residuals, trained in units of the diameter
+    "cpu_crop": TrainConfig(
+        model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
+                          rotation_input="crop", crop=CropRotationConfig(bins=512)),
+        epochs=40, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2,  # crops come from
+        num_points=256, canonical_points=96, precision="bf16", channels_last=True, rotation_loss="diameter", crop_repeats=2,  # true masks
     ),
     "paper": TrainConfig(  # the thesis's settings (section 4.3, 5.2), for a GPU
         model=CaretConfig(width=64, refine_channels=256, roi_size=32, branch_channels=128, point_features=512, hidden=512),
@@ -216,7 +227,7 @@ def training_step(
     crops = None
     if net.config.rotation_input == "crop":  # ground-truth masks, jittered boxes, rolled crops
         owner = (batch["instance_mask"].long()[:, None] == index[..., None, None]) & present[..., None, None]  # (B, N, H, W)
-        crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator)
+        crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator, repeats=config.crop_repeats)
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
         out = model(images, noisy, crops=crops)
     out = {k: v.float() for k, v in out.items()}
@@ -245,12 +256,16 @@ def training_step(
         T_cam_canon_pred = make_transform(out["R_cam_canon"], translation_of(T_cam_canon_true))
         T_cam_noise_pred = T_cam_canon_pred @ T_canon_noise
         sel = present
-        if config.rotation_loss == "diameter":  # in the crop camera: every hypothesis @ R_canon_noise vs the truth
-            R_crop_noise_pred = out["R_crop_canon"] @ rotation_of(T_canon_noise)[:, :, None]  # (B, N, H, 3, 3)
-            R_crop_noise_true = out["R_crop_cam"] @ rotation_of(T_cam_noise_true)  # (B, N, 3, 3)
-            diameter = _gather(batch["diameter"], index)
-            hypotheses = {"R": R_crop_noise_pred[sel], "score": out["score"][sel]}
-            terms["scene"] = hypothesis_loss(hypotheses, R_crop_noise_true[sel], noisy[sel], diameter[sel], symmetric[sel], net.config.crop.wta_epsilon)
+        if config.rotation_loss == "diameter":  # in the crop camera, on the points in the canonical frame
+            k = config.crop_repeats
+            each = lambda x: x.repeat_interleave(k, 1)  # noqa: E731  (B, N, ...) -> (B, N * k, ...), slot-major
+            R_crop_canon_true = out["R_crop_cam"] @ each(rotation_of(T_cam_canon_true))  # (B, N * k, 3, 3)
+            canon_points = each(apply_transform(T_canon_noise, noisy))  # (B, N * k, P, 3)
+            diameter, axis = _gather(batch["diameter"], index), _gather(batch["symmetry_axis"], index)
+            axis = (rotation_of(T_canon_noise.detach() @ T_noise_obj) @ axis[..., None])[..., 0]  # the canonical frame
+            s = each(sel)
+            hypotheses = {"R": out["R_crop_canon"][s], "score": out["score"][s]}
+            terms["scene"] = branch_loss(net.crop_branch, hypotheses, R_crop_canon_true[s], canon_points[s], each(diameter)[s], each(symmetric)[s], each(axis)[s])
         else:
             terms["scene"] = scene_loss(T_cam_noise_pred[sel], T_cam_noise_true[sel], noisy[sel], symmetric[sel]).mean()
         canon_points = _subsample(noisy, config.canonical_points, generator)

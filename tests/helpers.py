@@ -13,3 +13,23 @@ def ring_cylinder(n_around: int = 36, n_along: int = 5, radius: float = 0.03, he
     ring = torch.stack((radius * torch.cos(phi), radius * torch.sin(phi)), -1)  # (A, 2)
     xy = ring[None].expand(n_along, -1, -1)
     return torch.cat((xy, z[:, None, None].expand(-1, n_around, 1)), -1).reshape(-1, 3)
+
+
+def small_dataset(root, frames: int, seed: int, split: str = "train", instances: str = "train", distractors: int = 1, size: int = 128):
+    """Render a tiny dataset (2 training instances per category, ``size`` x ``size`` frames) into ``root``."""
+    from caret.dataset import SplitSpec, generate
+    from caret.scenes import SceneConfig
+    from caret.shapes import build_catalog
+
+    scene = SceneConfig(width=size, height=size, focal=140.0 * size / 128, distractors=distractors)
+    spec = SplitSpec(split, instances, seed=seed, frames_per_scene=4, scene=scene)
+    generate(root, spec, frames, catalog=build_catalog(n_train=2, n_val=1, n_test=1), workers=1, progress=False)
+    return root
+
+
+def first_batch(root, split: str = "train", count: int = 2) -> dict:
+    """The first ``count`` samples of a split, collated (no dataset-side targets)."""
+    from caret.dataset import PoseDataset
+
+    data = PoseDataset(root, split, sizes=None)
+    return torch.utils.data.default_collate([data[i] for i in range(count)])

@@ -5,16 +5,14 @@ from dataclasses import replace
 import pytest
 import torch
 
-from caret.crop_rotation import CropRotationConfig, CropRotationNet, hypothesis_loss, point_distance
+from caret.crop_rotation import CropRotationConfig, hypothesis_loss, point_distance
 from caret.crops import crop_to_camera
-from caret.dataset import PoseDataset, SplitSpec, generate
 from caret.geometry import intrinsics_matrix
 from caret.ladder import LadderConfig, load_objects, run_ladder
 from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.rotations import random_rotations
-from caret.scenes import SceneConfig
-from caret.shapes import build_catalog
 from caret.train import PRESETS, TrainConfig, training_step
+from tests.helpers import first_batch, small_dataset
 
 SMALL_CROP = CropRotationConfig(crop_size=32, width=8, hidden=32)
 CONFIG = replace(PRESETS["smoke"].model, rotation_input="crop", crop=SMALL_CROP)
@@ -22,10 +20,7 @@ CONFIG = replace(PRESETS["smoke"].model, rotation_input="crop", crop=SMALL_CROP)
 
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
-    root = tmp_path_factory.mktemp("tiny")
-    spec = SplitSpec("train", "train", seed=21, frames_per_scene=4, scene=SceneConfig(width=128, height=128, focal=140.0, distractors=1))
-    generate(root, spec, 4, catalog=build_catalog(n_train=2, n_val=1, n_test=1), workers=1, progress=False)
-    return root
+    return small_dataset(tmp_path_factory.mktemp("tiny"), frames=4, seed=21)
 
 
 def test_caret_with_the_crop_branch_outputs_camera_rotations():
@@ -60,8 +55,7 @@ def test_crop_config_round_trips_through_json():
 
 
 def test_training_step_trains_the_crop_branch_and_the_canonical_module(tiny):
-    data = PoseDataset(tiny, "train", sizes=None)
-    batch = torch.utils.data.default_collate([data[i] for i in range(2)])
+    batch = first_batch(tiny)
     config = replace(PRESETS["smoke"], model=CONFIG, rotation_loss="diameter")
     torch.manual_seed(0)
     model = CaRET(CONFIG)
@@ -100,3 +94,52 @@ def test_a_short_run_fits_a_tiny_set(tiny):
     after = sum(v["median"] for v in last.values()) / len(last)
     assert before > 60 and after < 0.5 * before, (first, last)
     assert result["log"][-1]["samples"] == 250 * 16
+
+
+def test_training_step_with_anchor_bins(tiny):
+    batch = first_batch(tiny)
+    assert batch["symmetry_axis"].shape == batch["T_cam_obj"].shape[:2] + (3,)
+    model_config = replace(CONFIG, crop=replace(SMALL_CROP, bins=64))
+    config = replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter")
+    torch.manual_seed(0)
+    model = CaRET(model_config)
+    result = training_step(model, batch, config, torch.Generator().manual_seed(0))
+    assert torch.isfinite(result.loss) and result.terms["scene"] > 0
+    result.loss.backward()
+    assert model.crop_branch.head.weight.grad.abs().sum() > 0
+
+
+def test_anchors_cover_so3_and_soft_labels_peak_at_the_truth():
+    from caret.crop_rotation import anchor_rotations, anchor_spacing_deg, bin_loss
+
+    anchors = anchor_rotations(128)
+    assert torch.equal(anchors, anchor_rotations(128))
+    assert torch.allclose(anchors @ anchors.transpose(-1, -2), torch.eye(3).expand(128, 3, 3), atol=1e-5)
+    spacing = float(anchor_spacing_deg(anchors))
+    assert 25 < spacing < 60  # 128 rotations spread evenly are about 40 degrees apart
+    # a score that puts the mass on the anchor nearest the truth costs less than one on the farthest
+    R_true = random_rotations(4, generator=3)
+    cosine = torch.einsum("kij,bij->bk", anchors, R_true)
+    points, ones, no = torch.randn(4, 30, 3), torch.ones(4), torch.zeros(4, dtype=torch.bool)
+    axis = torch.tensor([[0.0, 0.0, 1.0]]).expand(4, 3)
+    R = anchors.expand(4, 128, 3, 3)
+    good = bin_loss({"R": R, "score": cosine * 20}, anchors, R_true, points, ones, no, axis, 0.0)
+    bad = bin_loss({"R": R, "score": -cosine * 20}, anchors, R_true, points, ones, no, axis, 0.0)
+    assert good < bad
+
+
+def test_several_crops_per_object(tiny):
+    batch = first_batch(tiny)
+    config = replace(PRESETS["smoke"], model=CONFIG, rotation_loss="diameter", crop_repeats=3)
+    torch.manual_seed(0)
+    model = CaRET(CONFIG)
+    result = training_step(model, batch, config, torch.Generator().manual_seed(0))
+    assert torch.isfinite(result.loss)
+    images, K = batch["image"], batch["K"]
+    masks = torch.zeros(2, CONFIG.num_categories, 128, 128, dtype=torch.bool)
+    masks[..., 30:90, 20:100] = True
+    crops, R_crop_cam = crop_inputs(images, masks, K, SMALL_CROP, torch.Generator().manual_seed(1), repeats=3)
+    assert crops.shape[:2] == (2, 3 * CONFIG.num_categories)
+    assert not torch.allclose(R_crop_cam[:, 0], R_crop_cam[:, 1])  # each crop its own roll
+    out = model.eval()(images, torch.randn(2, CONFIG.num_categories, 64, 3) * 0.05, crops=(crops, R_crop_cam))
+    assert out["R_cam_canon"].shape == (2, CONFIG.num_categories, 3, 3) and out["R_crop_canon"].shape[1] == 3 * CONFIG.num_categories

@@ -22,11 +22,10 @@ from caret.crops import (
     sample_at,
     sample_frames,
 )
-from caret.dataset import FrameStore, SplitSpec, generate
+from caret.dataset import FrameStore
 from caret.geometry import apply_transform, intrinsics_matrix, project
 from caret.rotations import random_rotations
-from caret.scenes import SceneConfig
-from caret.shapes import build_catalog
+from tests.helpers import small_dataset
 
 K = intrinsics_matrix(280.0, 280.0, 127.5, 127.5, dtype=torch.float64)
 
@@ -114,10 +113,7 @@ def test_boxes_and_jitter():
 
 @pytest.fixture(scope="module")
 def rendered(tmp_path_factory):
-    root = tmp_path_factory.mktemp("crops")
-    spec = SplitSpec("train", "train", seed=11, frames_per_scene=4, scene=SceneConfig(width=128, height=128, focal=140.0, distractors=1))
-    generate(root, spec, 3, catalog=build_catalog(n_train=2, n_val=1, n_test=1), workers=1, progress=False)
-    return root
+    return small_dataset(tmp_path_factory.mktemp("crops"), frames=3, seed=11)
 
 
 def test_object_coordinates_lie_on_the_posed_model(rendered):
