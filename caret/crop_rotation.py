@@ -91,6 +91,7 @@ class CropRotationNet(nn.Module):
         self.head = nn.Linear(config.hidden + config.signature_features, N * H * 7)
         if config.bins:
             self.register_buffer("anchors", anchor_rotations(config.bins), persistent=False)  # (H, 3, 3), deterministic
+            self.bin_sigma_deg = config.bin_sigma_deg or float(anchor_spacing_deg(self.anchors))  # once, not per step
             with torch.no_grad():  # residuals start at the identity: 6D (1, 0, 0, 0, 1, 0) plus small outputs
                 self.head.weight.view(N, H, 7, -1)[..., :6, :].mul_(0.01)
                 self.head.bias.view(N, H, 7)[..., :6] = torch.tensor([1.0, 0, 0, 0, 1, 0])
@@ -138,13 +139,11 @@ def bin_loss(out: dict[str, Tensor], anchors: Tensor, R_true: Tensor, points: Te
     Args:
         out: the net's ``R`` (B, K, 3, 3) and ``score`` (B, K). anchors: (K, 3, 3). R_true: (B, 3, 3).
         points: (B, P, 3). diameter, symmetric: (B,). axis: (B, 3) object-frame symmetry axes.
-        sigma_deg: soft-label width; 0 for the anchors' median nearest-neighbour angle.
+        sigma_deg: soft-label width, degrees (> 0).
     """
     B, K = out["score"].shape
     angle = rotation_errors_deg(anchors.expand(B, K, 3, 3).flatten(0, 1), R_true.repeat_interleave(K, 0),
                                 symmetric.repeat_interleave(K), axis.repeat_interleave(K, 0)).reshape(B, K).float()  # fmt: skip
-    if sigma_deg <= 0:
-        sigma_deg = float(anchor_spacing_deg(anchors))
     target = torch.softmax(-(angle**2) / (2 * sigma_deg**2), -1)
     nearest = angle.argmin(-1)
     R_near = out["R"][torch.arange(B, device=nearest.device), nearest]
@@ -156,7 +155,7 @@ def branch_loss(net: "CropRotationNet", out: dict[str, Tensor], R_true: Tensor, 
     """The crop branch's training loss for its config: :func:`bin_loss` with anchors, else :func:`hypothesis_loss`."""
     config = net.config
     if config.bins:
-        return bin_loss(out, net.anchors, R_true, points, diameter, symmetric, axis, config.bin_sigma_deg)
+        return bin_loss(out, net.anchors, R_true, points, diameter, symmetric, axis, net.bin_sigma_deg)
     return hypothesis_loss(out, R_true, points, diameter, symmetric, config.wta_epsilon)
 
 

@@ -84,7 +84,7 @@ def load_objects(root: str | Path, split: str, max_frames: int, min_visib: float
 
 
 @torch.no_grad()
-def predict(model: CropRotationNet, objects: ObjectSet, batch_size: int = 256, precision: str = "bf16") -> Tensor:
+def predict_rotations(model: CropRotationNet, objects: ObjectSet, batch_size: int = 256, precision: str = "bf16") -> Tensor:
     """``R_cam_obj`` (O, 3, 3) predicted from un-augmented crops at the objects' boxes."""
     was_training = model.training
     model.eval()
@@ -101,7 +101,7 @@ def predict(model: CropRotationNet, objects: ObjectSet, batch_size: int = 256, p
 
 def error_summary(model: CropRotationNet, objects: ObjectSet) -> dict[str, dict[str, float]]:
     """Per category: median error (deg; bottle: axis), % under 30 deg, % over 150 deg (flips), n."""
-    errors = rotation_errors_deg(predict(model, objects), objects.R_cam_obj, objects.symmetric, objects.axis)
+    errors = rotation_errors_deg(predict_rotations(model, objects), objects.R_cam_obj, objects.symmetric, objects.axis)
     summary = {}
     for c, name in enumerate(CATEGORIES):
         e = errors[objects.category == c]

@@ -351,11 +351,9 @@ class CaRET(nn.Module):
             k = patches.shape[1] // N
             category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
             rotation = self.crop_branch(patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1))
-            R_crop_canon = rotation["R"].unflatten(0, (B, N * k))  # (B, N * k, H, 3, 3)
-            score = rotation["score"].unflatten(0, (B, N * k))
-            best = R_crop_canon.gather(2, score.argmax(-1)[..., None, None, None].expand(B, N * k, 1, 3, 3))[:, :, 0]
+            best = CropRotationNet.best(rotation).unflatten(0, (B, N * k))  # (B, N * k, 3, 3)
             R = crop_to_camera(best, R_crop_cam)[:, ::k]  # the first crop of each slot
-            extra = {"R_crop_canon": R_crop_canon, "score": score, "R_crop_cam": R_crop_cam}
+            extra = {"R_crop_canon": rotation["R"].unflatten(0, (B, N * k)), "score": rotation["score"].unflatten(0, (B, N * k)), "R_crop_cam": R_crop_cam}
             if rois is None:
                 rois = torch.zeros(B, N, 4, device=images.device)  # unused by the crop branch
         else:

@@ -123,8 +123,8 @@ def test_anchors_cover_so3_and_soft_labels_peak_at_the_truth():
     points, ones, no = torch.randn(4, 30, 3), torch.ones(4), torch.zeros(4, dtype=torch.bool)
     axis = torch.tensor([[0.0, 0.0, 1.0]]).expand(4, 3)
     R = anchors.expand(4, 128, 3, 3)
-    good = bin_loss({"R": R, "score": cosine * 20}, anchors, R_true, points, ones, no, axis, 0.0)
-    bad = bin_loss({"R": R, "score": -cosine * 20}, anchors, R_true, points, ones, no, axis, 0.0)
+    good = bin_loss({"R": R, "score": cosine * 20}, anchors, R_true, points, ones, no, axis, spacing)
+    bad = bin_loss({"R": R, "score": -cosine * 20}, anchors, R_true, points, ones, no, axis, spacing)
     assert good < bad
 
 
