@@ -191,7 +191,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", default=None, help="dataset folder (default: data/caret)")
     p.add_argument("--split", default="train")
     p.add_argument("--out", default=None, help="run folder (default: runs/train_<preset>)")
-    p.add_argument("--preset", choices=("smoke", "cpu", "cpu_crop", "paper"), default=None, help="default: cpu (smoke under CARET_SMOKE)")
+    p.add_argument("--preset", choices=("smoke", "cpu", "cpu_roi", "paper"), default=None, help="default: cpu (smoke under CARET_SMOKE)")
     p.add_argument("--epochs", type=int, default=None)
     p.add_argument("--beta", type=float, default=None, help="weight of the CanonicalLoss")
     p.add_argument("--rotation", choices=("quat", "6d", "9d"), default=None)
@@ -386,7 +386,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--workers", type=int, default=2, help="generate/load: processes")
     p.add_argument("--size", type=int, default=256, help="generate/load: image size")
     p.add_argument("--data", default=None, help="load: an existing dataset folder (default: write a temporary one)")
-    p.add_argument("--preset", choices=("cpu", "cpu_crop", "paper"), default="cpu", help="train: the training preset to time")
+    p.add_argument("--preset", choices=("cpu", "cpu_roi", "paper"), default="cpu", help="train: the training preset to time")
     p.set_defaults(run=_bench)
 
 

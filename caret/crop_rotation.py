@@ -47,6 +47,8 @@ class CropRotationConfig:
             head then scores every anchor (cross-entropy against soft labels around the truth) and predicts a
             residual rotation per anchor; the hypotheses are ``anchor @ residual`` (``hypotheses`` is unused).
         bin_sigma_deg: width of the soft labels, degrees (0: the anchors' median nearest-neighbour angle).
+        translation: also predict where the object's origin lies, as the crop sees it
+            (:func:`caret.crops.encode_translation`: offset from the crop's centre and scale-invariant depth).
     """
 
     crop_size: int = 64
@@ -63,6 +65,7 @@ class CropRotationConfig:
     signature_features: int = 0
     bins: int = 0
     bin_sigma_deg: float = 0.0
+    translation: bool = False
 
     def __post_init__(self):
         if self.crop_size < 16 or self.crop_size % 16:
@@ -73,7 +76,8 @@ class CropRotationConfig:
 
 class CropRotationNet(nn.Module):
     """``crops (B, C, S, S)``, ``category (B,)`` class index 0..N-1 (and ``signature (B, F)`` when the config
-    has ``signature_features``) -> ``R`` (B, H, 3, 3) the rotations the crops show and ``score`` (B, H)."""
+    has ``signature_features``) -> ``R`` (B, H, 3, 3) the rotations the crops show and ``score`` (B, H); with
+    ``translation``, also ``t_code`` (B, 3), the origin's ``(du, dv, log rho)`` in the crop."""
 
     def __init__(self, config: CropRotationConfig = CropRotationConfig()):
         super().__init__()
@@ -89,6 +93,7 @@ class CropRotationNet(nn.Module):
         H, N = config.bins or config.hypotheses, config.num_categories
         self.image_mlp = nn.Sequential(nn.Flatten(), nn.Linear(c * side * side, config.hidden), nn.ReLU(inplace=True))
         self.head = nn.Linear(config.hidden + config.signature_features, N * H * 7)
+        self.translation_head = nn.Linear(config.hidden + config.signature_features, N * 3) if config.translation else None
         if config.bins:
             self.register_buffer("anchors", anchor_rotations(config.bins), persistent=False)  # (H, 3, 3), deterministic
             self.bin_sigma_deg = config.bin_sigma_deg or float(anchor_spacing_deg(self.anchors))  # once, not per step
@@ -107,7 +112,11 @@ class CropRotationNet(nn.Module):
         if self.config.bins:
             with torch.autocast(crops.device.type, enabled=False):
                 R = self.anchors @ R  # anchor @ residual, float32
-        return {"R": R, "score": out[..., 6]}
+        result = {"R": R, "score": out[..., 6]}
+        if self.translation_head is not None:
+            code = self.translation_head(features).float().reshape(B, self.config.num_categories, 3)
+            result["t_code"] = code[torch.arange(B, device=crops.device), category]
+        return result
 
     @staticmethod
     def best(out: dict[str, Tensor]) -> Tensor:
@@ -183,7 +192,7 @@ def make_crops(
         generator: CPU generator for the augmentation (jitter, roll); ``None``: no augmentation.
 
     Returns:
-        ``crops`` (B, 3 or 4, S, S) and ``R_crop_cam`` (B, 3, 3).
+        ``crops`` (B, 3 or 4, S, S), ``R_crop_cam`` (B, 3, 3) and ``K_crop`` (B, 3, 3), the crops' camera.
     """
     centre, side = boxes_to_centres(boxes.to(K.dtype))
     side = side * config.context
@@ -207,7 +216,7 @@ def make_crops(
     if config.masked:
         mask = (sample_frames(owners[..., None], frame, pixels, mode="nearest")[:, 0] == gt[:, None, None]).to(crops.dtype)
         crops = torch.cat((crops * mask[:, None], mask[:, None]), 1)
-    return crops, R_crop_cam
+    return crops, R_crop_cam, K_crop
 
 
 def point_distance(R_pred: Tensor, R_true: Tensor, points: Tensor, diameter: Tensor, symmetric: Tensor) -> Tensor:

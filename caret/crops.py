@@ -197,6 +197,55 @@ def crop_to_camera(R_crop_obj: Tensor, R_crop_cam: Tensor) -> Tensor:
     return R_crop_cam.transpose(-1, -2) @ R_crop_obj
 
 
+def object_extent(points: Tensor) -> Tensor:
+    """A rotation-invariant size of each object: twice the RMS distance of its points from their centroid.
+
+    It sets the scale of :func:`encode_translation`'s depth; any size works if training and testing use the
+    same one, and this one needs only the model's points (the mesh is an input of the method).
+
+    Args:
+        points: ``(..., P, 3)`` surface points in any frame, metres.
+
+    Returns:
+        ``(...)`` metres.
+    """
+    centred = points - points.mean(-2, keepdim=True)
+    return 2 * centred.square().sum(-1).mean(-1).sqrt()
+
+
+def encode_translation(t_cam: Tensor, R_crop_cam: Tensor, K_crop: Tensor, extent: Tensor, crop_size: int) -> Tensor:
+    """A point's position as a crop sees it, scale-invariant (SITE, as in CDPN and GDR-Net).
+
+    ``(du, dv)`` is where the point projects in the crop, from the crop's centre, in units of the crop's side;
+    ``log(rho)`` with ``rho = z_crop * S / (f_crop * extent)`` is its depth relative to the depth at which an
+    object of that extent would span the whole crop. Both are nearly constant for a given object and crop
+    context, wherever it sits in the image and however far away: what a crop network can learn.
+
+    Args:
+        t_cam: ``(..., 3)`` the point in the camera frame (an object's origin), metres, in front of the camera.
+        R_crop_cam, K_crop: ``(..., 3, 3)`` the crop's camera (:func:`crop_camera`) for ``crop_size`` pixels.
+        extent: ``(...)`` the object's size (:func:`object_extent`), metres.
+        crop_size: S.
+
+    Returns:
+        ``(..., 3)`` ``(du, dv, log rho)``.
+    """
+    t_crop = (R_crop_cam @ t_cam[..., None])[..., 0]
+    f, centre = K_crop[..., 0, 0], K_crop[..., :2, 2]
+    uv = f[..., None] * t_crop[..., :2] / t_crop[..., 2:] + centre
+    rho = t_crop[..., 2] * crop_size / (f * extent)
+    return torch.cat(((uv - centre) / crop_size, rho.log()[..., None]), -1)
+
+
+def decode_translation(code: Tensor, R_crop_cam: Tensor, K_crop: Tensor, extent: Tensor, crop_size: int) -> Tensor:
+    """The inverse of :func:`encode_translation`: ``(du, dv, log rho)`` -> ``t_cam`` ``(..., 3)``, metres."""
+    f, centre = K_crop[..., 0, 0], K_crop[..., :2, 2]
+    z = code[..., 2].exp() * f * extent / crop_size
+    uv = code[..., :2] * crop_size + centre
+    t_crop = torch.cat(((uv - centre) / f[..., None] * z[..., None], z[..., None]), -1)
+    return (R_crop_cam.transpose(-1, -2) @ t_crop[..., None])[..., 0]
+
+
 def object_coordinates(
     depth: Tensor, owner: Tensor, T_cam_obj: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor, size: int
 ) -> tuple[Tensor, Tensor]:

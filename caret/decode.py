@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from caret.geometry import backproject, make_transform
+from caret.geometry import backproject, make_transform, project
 
 
 def category_masks(seg_logits: Tensor, open_kernel: int = 3) -> Tensor:
@@ -160,7 +160,8 @@ def decode(outputs: dict[str, Tensor], K: Tensor, image_size: tuple[int, int]) -
 
     Args:
         outputs: ``seg_logits`` (B, N + 1, S, S), ``zmap`` (B, N, Z, Z), ``heatmap_logits`` (B, N, R, R),
-            and, when present, ``R_cam_canon`` (B, N, 3, 3) and ``T_canon_obj`` (B, N, 4, 4).
+            and, when present, ``R_cam_canon`` (B, N, 3, 3), ``T_canon_obj`` (B, N, 4, 4) and ``t_cam_canon``
+            (B, N, 3) (a translation predicted directly, which then replaces the heatmap's and z-map's).
         K: (B, 3, 3) intrinsics of the input images.
         image_size: (H, W) of the input images.
 
@@ -171,8 +172,12 @@ def decode(outputs: dict[str, Tensor], K: Tensor, image_size: tuple[int, int]) -
     masks = category_masks(outputs["seg_logits"])
     boxes, found = boxes_from_masks(masks)
     pixels, score = heatmap_peaks(outputs["heatmap_logits"], image_size)
-    depth = mean_depth(outputs["zmap"], masks)
-    t = translations(pixels, depth, K)
+    if "t_cam_canon" in outputs:  # the crop branch's translation (CaretConfig.translation_input == "crop")
+        t = outputs["t_cam_canon"]
+        pixels, depth = project(t[..., None, :], K[:, None])[..., 0, :], t[..., 2]
+    else:
+        depth = mean_depth(outputs["zmap"], masks)
+        t = translations(pixels, depth, K)
     result = {
         "masks": masks,
         "found": found,

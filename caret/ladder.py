@@ -50,7 +50,7 @@ class ObjectSet:
     def subset(self, index: Tensor) -> "ObjectSet":
         return dataclasses.replace(self, **{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self) if f.name not in ("images", "owners")})
 
-    def crops(self, index: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor]:
+    def crops(self, index: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
         """:func:`make_crops` for objects ``index``."""
         return make_crops(self.images, self.owners, self.frame[index], self.gt[index], self.boxes[index], self.K[index], config, generator)
 
@@ -91,7 +91,7 @@ def predict_rotations(model: CropRotationNet, objects: ObjectSet, batch_size: in
     out = []
     for start in range(0, len(objects), batch_size):
         index = torch.arange(start, min(start + batch_size, len(objects)))
-        crops, R_crop_cam = objects.crops(index, model.config)
+        crops, R_crop_cam, _ = objects.crops(index, model.config)
         with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
             R_crop_obj = CropRotationNet.best(model(crops.contiguous(memory_format=torch.channels_last), objects.category[index]))
         out.append(crop_to_camera(R_crop_obj, R_crop_cam))
@@ -163,7 +163,7 @@ def run_ladder(root: str | Path, config: LadderConfig, train_split: str = "train
         for group in optimizer.param_groups:
             group["lr"] = lr
         index = torch.randint(len(train), (config.batch_size,), generator=generator)
-        crops, R_crop_cam = train.crops(index, config.branch, generator)
+        crops, R_crop_cam, _ = train.crops(index, config.branch, generator)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             out_ = model(crops.contiguous(memory_format=torch.channels_last), train.category[index])
         R_true = camera_to_crop(train.R_cam_obj[index], R_crop_cam)

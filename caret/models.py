@@ -24,7 +24,7 @@ from torch import Tensor, nn
 
 from caret.blocks import BasicBlock, conv3x3
 from caret.crop_rotation import CropRotationConfig, CropRotationNet, make_crops
-from caret.crops import crop_to_camera
+from caret.crops import crop_to_camera, decode_translation, object_extent
 from caret.decode import boxes_from_masks, category_masks, scale_boxes
 from caret.geometry import make_transform
 from caret.losses import FOCAL_PRIOR_BIAS
@@ -51,6 +51,12 @@ class CaretConfig:
             of the image around each object's box, masked by its segmentation, and predicts the allocentric
             rotation (docs/training.md, the rotation ladder).
         crop: the crop branch's sizes (used when ``rotation_input == "crop"``).
+        translation_input: ``"heatmap"`` (the thesis): the canonical origin from the heatmap's peak and the
+            z-map; ``"crop"``: from the crop branch, as an offset in the crop and a depth relative to the crop's
+            scale and the object's size (:func:`caret.crops.encode_translation`; needs ``rotation_input ==
+            "crop"``). The heatmap and z-map are still trained and output.
+        crop_signature: the crop branch's head also reads the PointNet signature, as the thesis's rotation MLP
+            does (``False``: the crop alone; docs/training.md, probe rows K).
     """
 
     num_categories: int = 4
@@ -65,6 +71,8 @@ class CaretConfig:
     initial_depth: float = 0.7
     rotation_input: str = "roi"
     crop: CropRotationConfig = CropRotationConfig()
+    translation_input: str = "heatmap"
+    crop_signature: bool = True
 
     def __post_init__(self):
         get_representation(self.rotation)  # raises with the valid names
@@ -72,6 +80,10 @@ class CaretConfig:
             object.__setattr__(self, "crop", CropRotationConfig(**self.crop))
         if self.rotation_input not in ("roi", "crop"):
             raise ValueError(f"rotation_input must be 'roi' or 'crop', not {self.rotation_input!r}")
+        if self.translation_input not in ("heatmap", "crop"):
+            raise ValueError(f"translation_input must be 'heatmap' or 'crop', not {self.translation_input!r}")
+        if self.translation_input == "crop" and self.rotation_input != "crop":
+            raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if self.rotation_input == "crop" and self.rotation != "6d":
             raise ValueError("the crop rotation branch predicts 6D rotations: use rotation='6d' with rotation_input='crop'")
         if self.roi_size < 4 or self.roi_size & (self.roi_size - 1):
@@ -302,7 +314,9 @@ class CaRET(nn.Module):
         self.pointnet = PointNet(config.point_features)
         self.canonical = CanonicalModule(config) if config.canonical else None
         if config.rotation_input == "crop":
-            self.crop_branch = CropRotationNet(replace(config.crop, num_categories=n, signature_features=config.point_features))
+            crop = replace(config.crop, num_categories=n, signature_features=config.point_features if config.crop_signature else 0,
+                           translation=config.translation_input == "crop")  # fmt: skip
+            self.crop_branch = CropRotationNet(crop)
             self.branches = nn.ModuleList()
         else:
             self.crop_branch = None
@@ -325,14 +339,15 @@ class CaRET(nn.Module):
             rois: optional (B, N, 4) boxes as edge fractions (e.g. from ground-truth masks during staged
                 training); by default they come from the predicted segmentation.
             K: (B, 3, 3) intrinsics; needed by the crop branch when ``crops`` is not given.
-            crops: crop branch only: ``(crops (B, N * k, C, S, S), R_crop_cam (B, N * k, 3, 3))`` made by the
-                caller, ``k`` crops per category slot (training: ground-truth masks, jittered boxes and rolls,
+            crops: crop branch only: ``(crops (B, N * k, C, S, S), R_crop_cam, K_crop (B, N * k, 3, 3))`` made
+                by the caller, ``k`` crops per category slot (training: ground-truth masks, jittered boxes and rolls,
                 :func:`crop_inputs`); by default one per slot, cut at the boxes of the predicted segmentation.
 
         Returns:
             The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N * k, H, 3, 3)
-            (its hypotheses for every crop), ``score`` (B, N * k, H) and ``R_crop_cam`` (B, N * k, 3, 3);
-            ``R_cam_canon`` is read from the first crop of each slot.
+            (its hypotheses for every crop), ``score`` (B, N * k, H), ``R_crop_cam`` and ``K_crop`` (B, N * k, 3, 3);
+            ``R_cam_canon`` is read from the first crop of each slot. With ``translation_input == "crop"`` also
+            ``t_code`` (B, N * k, 3) and ``t_cam_canon`` (B, N, 3) from the first crop of each slot.
         """
         features, out = self.first_stage(images)
         signature = self.pointnet(points)  # (B, N, F)
@@ -347,13 +362,19 @@ class CaRET(nn.Module):
                     raise ValueError("CaRET with rotation_input='crop' needs K (or crops) in forward")
                 masks = category_masks(out["seg_logits"].detach())
                 crops = crop_inputs(images, masks, K, self.config.crop)
-            patches, R_crop_cam = crops  # (B, N * k, ...): k crops of each category slot, slot-major
+            patches, R_crop_cam, K_crop = crops  # (B, N * k, ...): k crops of each category slot, slot-major
             k = patches.shape[1] // N
             category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
             rotation = self.crop_branch(patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1))
             best = CropRotationNet.best(rotation).unflatten(0, (B, N * k))  # (B, N * k, 3, 3)
             R = crop_to_camera(best, R_crop_cam)[:, ::k]  # the first crop of each slot
-            extra = {"R_crop_canon": rotation["R"].unflatten(0, (B, N * k)), "score": rotation["score"].unflatten(0, (B, N * k)), "R_crop_cam": R_crop_cam}
+            extra = {"R_crop_canon": rotation["R"].unflatten(0, (B, N * k)), "score": rotation["score"].unflatten(0, (B, N * k)),
+                     "R_crop_cam": R_crop_cam, "K_crop": K_crop}  # fmt: skip
+            if "t_code" in rotation:
+                code = rotation["t_code"].unflatten(0, (B, N * k))  # (B, N * k, 3)
+                extent = object_extent(points.float())  # (B, N)
+                extra["t_code"] = code
+                extra["t_cam_canon"] = decode_translation(code[:, ::k], R_crop_cam[:, ::k], K_crop[:, ::k], extent, self.config.crop.crop_size)
             if rois is None:
                 rois = torch.zeros(B, N, 4, device=images.device)  # unused by the crop branch
         else:
@@ -381,8 +402,8 @@ def crop_inputs(
         repeats: k, crops of each object (each with its own augmentation): more rotation samples per frame.
 
     Returns:
-        ``crops`` (B, N * k, C, S, S) and ``R_crop_cam`` (B, N * k, 3, 3), slot-major (the k crops of slot 0
-        first). An empty mask gives a crop of the whole image.
+        ``crops`` (B, N * k, C, S, S), ``R_crop_cam`` and ``K_crop`` (B, N * k, 3, 3), slot-major (the k crops
+        of slot 0 first). An empty mask gives a crop of the whole image.
     """
     B, N, h, w = masks.shape
     H, W = images.shape[-2:]
@@ -395,8 +416,8 @@ def crop_inputs(
     frame = torch.arange(B, device=images.device).repeat_interleave(N * k)
     gt = torch.arange(1, N + 1, device=images.device).repeat_interleave(k).repeat(B)
     boxes = boxes.repeat_interleave(k, 1).flatten(0, 1)
-    patches, R_crop_cam = make_crops(images.permute(0, 2, 3, 1), labels, frame, gt, boxes, K.repeat_interleave(N * k, 0), config, generator)
-    return patches.unflatten(0, (B, N * k)), R_crop_cam.unflatten(0, (B, N * k))
+    patches, R_crop_cam, K_crop = make_crops(images.permute(0, 2, 3, 1), labels, frame, gt, boxes, K.repeat_interleave(N * k, 0), config, generator)
+    return patches.unflatten(0, (B, N * k)), R_crop_cam.unflatten(0, (B, N * k)), K_crop.unflatten(0, (B, N * k))
 
 
 class CaRE(nn.Module):

@@ -39,6 +39,7 @@ from tqdm.auto import tqdm
 from caret.augment import camera_noise, rotate_points_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets
 from caret.crop_rotation import CropRotationConfig, branch_loss
+from caret.crops import encode_translation, object_extent
 from caret.geometry import apply_transform, invert_transform, make_transform, rotation_of, translation_of
 from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
@@ -46,7 +47,7 @@ from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import epoch_generator, seeded
 
-LOSS_TERMS = ("seg", "z", "heat", "scene", "canonical", "reg", "total")
+LOSS_TERMS = ("seg", "z", "heat", "scene", "translation", "canonical", "reg", "total")
 
 
 @dataclass(frozen=True)
@@ -80,6 +81,8 @@ class TrainConfig:
         rotation_loss: ``"scene"`` (the thesis): SceneLoss in m^2, weighted by ``alpha``; ``"diameter"``: the
             point distance in units of the object's diameter, not squared, over the crop branch's hypotheses
             (:func:`caret.crop_rotation.branch_loss`; needs ``model.rotation_input == "crop"``).
+        warmup_steps: the learning rate rises linearly over this many steps (0: none, the thesis).
+        weight_decay: AdamW's decoupled weight decay (0: plain Adam, the thesis).
     """
 
     model: CaretConfig = CaretConfig()
@@ -104,6 +107,8 @@ class TrainConfig:
     channels_last: bool = False
     rotation_loss: str = "scene"
     crop_repeats: int = 1
+    warmup_steps: int = 0
+    weight_decay: float = 0.0
 
     def __post_init__(self):
         if self.rotation_loss not in ("scene", "diameter"):
@@ -115,6 +120,8 @@ class TrainConfig:
         if self.channels_last and self.model.width == 8:
             # torch 2.13's CPU backward of the 1x1 stride-2 shortcut with 8 channels aborts on channels-last input
             raise ValueError("channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width")
+        if self.warmup_steps < 0 or not self.weight_decay >= 0:
+            raise ValueError(f"warmup_steps and weight_decay must be >= 0: {self.warmup_steps}, {self.weight_decay}")
         if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
             raise ValueError(f"epochs, frames_per_epoch, batch_size and the point counts must be >= 1: {self}")
 
@@ -131,18 +138,21 @@ PRESETS: dict[str, TrainConfig] = {
         model=CaretConfig(width=8, refine_channels=16, roi_size=8, branch_channels=8, point_features=32, hidden=32),
         epochs=2, frames_per_epoch=8, batch_size=4, lr=1e-3, num_points=64, canonical_points=32,
     ),
+    # the 60-minute preset (docs/training.md, "The rotation ladder"): rotation and translation from a crop branch
+    # on masked, allocentric zoom-in crops (512 anchors + residuals, scale-invariant translation), trained in
+    # units of the diameter from ground-truth masks, with a warm-up and AdamW; 78 epochs take about 56 minutes here
     "cpu": TrainConfig(
+        model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
+                          rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512)),
+        epochs=78, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
+        canonical_points=96, precision="bf16", channels_last=True, rotation_loss="diameter", crop_repeats=2,
+        warmup_steps=200, weight_decay=1e-4,
+    ),
+    # the thesis's network at cpu scale (RoI features, heatmap and z-map, SceneLoss): docs/results.md's tables
+    "cpu_roi": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128),
         epochs=40, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=5, workers=2,
         num_points=256, canonical_points=96, precision="bf16", channels_last=True,  # fastest here: python -m caret bench train
-    ),
-    # the cpu preset with the rotation ladder's recipe (docs/training.md): the rotation from a crop branch on
-    # masked, allocentric zoom-in crops with 512 anchors + residuals, trained in units of the diameter
-    "cpu_crop": TrainConfig(
-        model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
-                          rotation_input="crop", crop=CropRotationConfig(bins=512)),
-        epochs=40, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2,  # crops come from
-        num_points=256, canonical_points=96, precision="bf16", channels_last=True, rotation_loss="diameter", crop_repeats=2,  # true masks
     ),
     "paper": TrainConfig(  # the thesis's settings (section 4.3, 5.2), for a GPU
         model=CaretConfig(width=64, refine_channels=256, roi_size=32, branch_channels=128, point_features=512, hidden=512),
@@ -248,6 +258,7 @@ def training_step(
         "heat": focal_loss(out["heatmap_logits"], targets["heatmap"]),
     }
     zero = out["zmap"].sum() * 0
+    terms["translation"] = zero  # the crop branch's, when it has one
     if first_stage_only or not bool(present.any()):
         terms.update(scene=zero, canonical=zero, reg=zero)
     else:
@@ -266,6 +277,10 @@ def training_step(
             s = each(sel)
             hypotheses = {"R": out["R_crop_canon"][s], "score": out["score"][s]}
             terms["scene"] = branch_loss(net.crop_branch, hypotheses, R_crop_canon_true[s], canon_points[s], each(diameter)[s], each(symmetric)[s], each(axis)[s])
+            if "t_code" in out:  # L1 on (du, dv, log rho) of the canonical origin in each crop
+                extent = each(object_extent(noisy))
+                code_true = encode_translation(each(translation_of(T_cam_canon_true)), out["R_crop_cam"], out["K_crop"], extent, net.config.crop.crop_size)
+                terms["translation"] = (out["t_code"][s] - code_true[s]).abs().sum(-1).mean()
         else:
             terms["scene"] = scene_loss(T_cam_noise_pred[sel], T_cam_noise_true[sel], noisy[sel], symmetric[sel]).mean()
         canon_points = _subsample(noisy, config.canonical_points, generator)
@@ -273,7 +288,7 @@ def training_step(
         terms["canonical"] = canonical_loss(canon_points[sel], T_canon_noise[sel], categories[sel])
         terms["reg"] = origin_surface_penalty(apply_transform(T_canon_noise[sel], canon_points[sel]), config.reg_threshold).mean()
     metric = terms["z"] + config.beta * terms["canonical"] + config.gamma * terms["reg"]  # m^2
-    rotation = config.alpha * terms["scene"]
+    rotation = config.alpha * terms["scene"] + terms["translation"]
     if config.rotation_loss == "scene":
         metric, rotation = metric + rotation, 0.0  # SceneLoss is in m^2 too
     loss = terms["seg"] + terms["heat"] + rotation + config.metric_loss_scale * metric
@@ -401,7 +416,7 @@ def train(
     model.to(device)
     if config.channels_last:
         model.to(memory_format=torch.channels_last)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)  # wd 0: Adam
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.epochs)
     log: list[dict] = []
     start_epoch = 0
@@ -474,8 +489,13 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
     generator = epoch_generator(config.seed, epoch, 1 + 2 * rank)
     sums = {k: 0.0 for k in LOSS_TERMS}
     steps, frames, began = 0, 0, time.perf_counter()
+    epoch_lr = [group["lr"] for group in optimizer.param_groups]  # the cosine's value, set by the scheduler
     for batch in tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, leave=False):
         batch = {k: v.to(device) for k, v in batch.items()}
+        if config.warmup_steps:
+            warm = min(1.0, (epoch * len(loader) + steps + 1) / config.warmup_steps)
+            for group, lr in zip(optimizer.param_groups, epoch_lr):
+                group["lr"] = lr * warm
         result = training_step(runner, batch, config, generator, first_stage_only)
         optimizer.zero_grad(set_to_none=True)
         result.loss.backward()
@@ -484,6 +504,8 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
             sums[k] += result.terms[k]
         steps += 1
         frames += batch["image"].shape[0]
+    for group, lr in zip(optimizer.param_groups, epoch_lr):
+        group["lr"] = lr  # the scheduler's recursive cosine continues from its own value
     seconds = time.perf_counter() - began
     means = torch.tensor([sums[k] / max(steps, 1) for k in LOSS_TERMS] + [float(frames)], dtype=torch.float64)
     if world > 1:  # the log reports the mean over processes and the frames of all of them

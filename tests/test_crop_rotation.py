@@ -138,8 +138,37 @@ def test_several_crops_per_object(tiny):
     images, K = batch["image"], batch["K"]
     masks = torch.zeros(2, CONFIG.num_categories, 128, 128, dtype=torch.bool)
     masks[..., 30:90, 20:100] = True
-    crops, R_crop_cam = crop_inputs(images, masks, K, SMALL_CROP, torch.Generator().manual_seed(1), repeats=3)
+    crops, R_crop_cam, K_crop = crop_inputs(images, masks, K, SMALL_CROP, torch.Generator().manual_seed(1), repeats=3)
     assert crops.shape[:2] == (2, 3 * CONFIG.num_categories)
     assert not torch.allclose(R_crop_cam[:, 0], R_crop_cam[:, 1])  # each crop its own roll
-    out = model.eval()(images, torch.randn(2, CONFIG.num_categories, 64, 3) * 0.05, crops=(crops, R_crop_cam))
+    out = model.eval()(images, torch.randn(2, CONFIG.num_categories, 64, 3) * 0.05, crops=(crops, R_crop_cam, K_crop))
     assert out["R_cam_canon"].shape == (2, CONFIG.num_categories, 3, 3) and out["R_crop_canon"].shape[1] == 3 * CONFIG.num_categories
+
+
+def test_crop_translation_is_decoded_and_fits_a_tiny_set(tiny):
+    """translation_input='crop': the branch's (du, dv, log rho) decodes to t_cam_canon, and training fits it."""
+    from caret.crops import decode_translation, object_extent
+    from caret.decode import decode
+
+    model_config = replace(CONFIG, translation_input="crop")
+    with pytest.raises(ValueError, match="rotation_input='crop'"):
+        replace(PRESETS["smoke"].model, translation_input="crop")
+    config = replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter", lr=3e-3, point_noise_deg=0.0, camera_noise=False)
+    batch = first_batch(tiny)
+    torch.manual_seed(0)
+    model = CaRET(model_config)
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    losses = []
+    for step in range(100):
+        result = training_step(model, batch, config, torch.Generator().manual_seed(step))
+        optimizer.zero_grad()
+        result.loss.backward()
+        optimizer.step()
+        losses.append(result.terms["translation"])
+    assert losses[0] > 0 and sum(losses[-10:]) / 10 < 0.4 * losses[0], losses
+    points = torch.randn(2, model_config.num_categories, 64, 3) * 0.05
+    out = model.eval()(batch["image"], points, K=batch["K"])
+    expected = decode_translation(out["t_code"], out["R_crop_cam"], out["K_crop"], object_extent(points), SMALL_CROP.crop_size)
+    assert torch.allclose(out["t_cam_canon"], expected, atol=1e-6)
+    decoded = decode(out, batch["K"], tuple(batch["image"].shape[-2:]))
+    assert torch.equal(decoded["t_cam_canon"], out["t_cam_canon"]) and torch.allclose(decoded["depth"], out["t_cam_canon"][..., 2])

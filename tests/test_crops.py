@@ -15,8 +15,11 @@ from caret.crops import (
     crop_images,
     crop_pixels,
     crop_to_camera,
+    decode_translation,
+    encode_translation,
     jitter_boxes,
     object_coordinates,
+    object_extent,
     ray_to_axis,
     roll,
     sample_at,
@@ -47,6 +50,31 @@ def test_ray_to_axis_takes_the_ray_to_the_optical_axis():
     assert torch.allclose(R.transpose(-1, -2) @ R, torch.eye(3, dtype=torch.float64).expand(64, 3, 3), atol=1e-12)
     assert torch.allclose(torch.linalg.det(R), torch.ones(64, dtype=torch.float64))
     assert torch.allclose(ray_to_axis(torch.tensor([127.5, 127.5], dtype=torch.float64), K), torch.eye(3, dtype=torch.float64))
+
+
+def test_crop_translation_round_trips_and_is_scale_invariant():
+    centre, side, theta, Ks = random_setup(128)
+    R_crop_cam, K_crop = crop_camera(centre, side, Ks, 64, theta)
+    gen = torch.Generator().manual_seed(3)
+    t = torch.cat((torch.randn(128, 2, generator=gen, dtype=torch.float64) * 0.1, 0.4 + torch.rand(128, 1, generator=gen, dtype=torch.float64)), -1)
+    extent = 0.05 + torch.rand(128, generator=gen, dtype=torch.float64) * 0.2
+    code = encode_translation(t, R_crop_cam, K_crop, extent, 64)
+    assert torch.allclose(decode_translation(code, R_crop_cam, K_crop, extent, 64), t, atol=1e-12)
+    # a point on the crop's axis sits at the centre; twice as far, twice as big an object: the same code
+    on_axis = R_crop_cam.transpose(-1, -2) @ torch.tensor([0.0, 0.0, 0.7], dtype=torch.float64)[:, None]
+    assert torch.allclose(encode_translation(on_axis[..., 0], R_crop_cam, K_crop, extent, 64)[:, :2], torch.zeros(128, 2, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(encode_translation(2 * t, R_crop_cam, K_crop, 2 * extent, 64), code, atol=1e-12)
+    # the offset is where the point projects in the crop, in units of the crop's side
+    uv = project(((R_crop_cam @ t[..., None])[..., 0])[:, None], K_crop)[:, 0]
+    assert torch.allclose(code[:, :2], (uv - 31.5) / 64, atol=1e-12)
+
+
+def test_object_extent_ignores_rotation_and_translation():
+    points = torch.randn(5, 100, 3, dtype=torch.float64) * torch.tensor([0.1, 0.05, 0.02], dtype=torch.float64)
+    R = random_rotations(5, generator=2, dtype=torch.float64)
+    moved = points @ R.transpose(-1, -2) + torch.tensor([0.3, -0.2, 0.9], dtype=torch.float64)
+    assert torch.allclose(object_extent(moved), object_extent(points), atol=1e-12)
+    assert torch.allclose(object_extent(2 * points), 2 * object_extent(points), atol=1e-12)
 
 
 def test_allocentric_rotation_round_trips_exactly():
@@ -162,7 +190,7 @@ def test_make_crops_centre_on_the_box_in_both_modes():
     for allocentric in (True, False):
         config = CropRotationConfig(crop_size=16, masked=False, allocentric=allocentric, jitter=False, inplane_deg=90.0)
         for generator in (None, torch.Generator().manual_seed(1)):
-            crops, R_crop_cam = make_crops(images, owners, frame, gt, boxes, K.expand(n, 3, 3), config, generator)
+            crops, R_crop_cam, _ = make_crops(images, owners, frame, gt, boxes, K.expand(n, 3, 3), config, generator)
             looked = crops[:, :2, 7:9, 7:9].mean((-1, -2))  # the four pixels around the crop's centre
             assert torch.allclose(looked, centre, atol=0.05), (allocentric, generator, looked - centre)
             assert torch.allclose(R_crop_cam @ R_crop_cam.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(n, 3, 3), atol=1e-12)

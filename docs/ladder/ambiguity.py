@@ -28,7 +28,7 @@ objects = load_objects(args.data, "train", args.frames)
 config = CropRotationConfig(crop_size=32, masked=True, jitter=False, inplane_deg=0)
 for c, name in enumerate(CATEGORIES):
     index = (objects.category == c).nonzero()[:, 0][: args.per_category]
-    crops, R_crop_cam = objects.crops(index, config)
+    crops, R_crop_cam, _ = objects.crops(index, config)
     R = camera_to_crop(objects.R_cam_obj[index], R_crop_cam).double()
     mask = crops[:, 3].flatten(1).double()
     grey = (crops[:, :3].mean(1).flatten(1).double()) * mask
