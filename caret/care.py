@@ -64,6 +64,7 @@ from tqdm.auto import tqdm
 
 from caret.augment import rotate_points_noise
 from caret.canonical import frame_disagreement
+from caret.errors import CaretError
 from caret.geometry import make_transform
 from caret.io import write_bytes, write_json
 from caret.losses import canonical_loss, ploss
@@ -95,7 +96,7 @@ direction (+x, the drill's chuck) to the right, its up (+z) up in the image, see
 turned 35 degrees towards the camera."""
 
 
-class CareDataError(RuntimeError):
+class CareDataError(CaretError, RuntimeError):
     """A cached CaRE dataset that cannot be used: damaged, or written with other settings."""
 
 

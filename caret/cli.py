@@ -8,14 +8,56 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
 from pathlib import Path
 
+from caret.errors import CaretError
 from caret.runtime import SMOKE, data_dir, runs_dir
 
-EPILOG = "Start with: python -m caret quickstart (then the notebooks, in order)."
+EPILOG = "Start with: python -m caret quickstart (then the notebooks, in order). --debug (or CARET_DEBUG=1) shows tracebacks."
+
+MAX_SCENES = 1_000_000
+"""The most frames one ``generate`` call writes (about 100 GB at 256 x 256); split larger sets with ``--start``."""
+MAX_IMAGE_SIZE = 2048
+"""The largest ``--size``: pybullet's renderer fails beyond it on these machines."""
+
+
+class UsageError(CaretError):
+    """A command line that argparse refuses."""
+
+
+class _Parser(argparse.ArgumentParser):
+    """argparse with its usage errors raised as one ``error:`` line (by :func:`main`), not usage text + exit."""
+
+    def error(self, message: str):
+        raise UsageError(f"{self.prog}: {message}; see {self.prog} --help")
+
+
+def _number(kind: type, low: float | None = None, high: float | None = None, *, above: bool = False):
+    """An argparse ``type``: a finite ``kind`` in ``[low, high]`` (``(low, high]`` with ``above``)."""
+
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        bad = not math.isfinite(value) or (low is not None and (value <= low if above else value < low)) or (high is not None and value > high)
+        if bad:
+            show = (lambda v: str(int(v))) if kind is int else (lambda v: f"{v:g}")  # noqa: E731
+            bounds = [f"{'>' if above else '>='} {show(low)}"] if low is not None else []
+            bounds += [f"<= {show(high)}"] if high is not None else []
+            raise argparse.ArgumentTypeError(f"must be {'an integer' if kind is int else 'a finite number'} {' and '.join(bounds)}, got {text}")
+        return value
+
+    parse.__name__ = kind.__name__  # argparse names the type in its messages
+    return parse
+
+
+POSITIVE = _number(int, 1)
+SEED = _number(int, 0, 2**32 - 1)
 
 # AUC points by which a shipped checkpoint's re-checked figures may differ from the recorded ones: the frames and
 # the inference are deterministic on one machine; other CPUs round differently. A real regression moves them by 10s.
@@ -27,6 +69,53 @@ DATA_PRESETS = {
     "cpu": {"train": 3000, "val": 200, "test": 400},
     "paper": {"train": 50000, "val": 1000, "test": 2000},
 }
+
+
+def _inside(path: Path, folder: Path) -> bool:
+    """Whether ``path`` is ``folder`` or lies below it (after resolving links)."""
+    path, folder = path.resolve(), folder.resolve()
+    return path == folder or folder in path.parents
+
+
+def _output_file(path: str | Path, *, inputs: tuple = (), kind: str, is_kind=None) -> Path:
+    """An output file that may be written: not a folder, not one of ``inputs``, and, when it exists, a file of
+    the same ``kind`` (``is_kind(path) -> bool``), which is then replaced atomically.
+
+    Raises:
+        CaretError: with what to do.
+    """
+    out = Path(path)
+    if out.is_dir():
+        raise CaretError(f"--out {out} is a folder: give the path of the {kind} to write")
+    for source in inputs:
+        if source is not None and Path(source).exists() and out.resolve() == Path(source).resolve():
+            raise CaretError(f"--out {out} is also an input ({source}): writing it would destroy it; choose another path")
+    if out.exists() and is_kind is not None and not is_kind(out):
+        raise CaretError(f"--out {out} exists and is not a {kind}: it is left as it is; choose another path, or move it away")
+    return out
+
+
+def _is_report(path: Path) -> bool:
+    try:
+        return isinstance(report := json.loads(path.read_text()), dict) and "splits" in report
+    except (OSError, ValueError):
+        return False
+
+
+def _is_metadata(path: Path) -> bool:
+    try:
+        return isinstance(record := json.loads(path.read_text()), dict) and "code_version" in record
+    except (OSError, ValueError):
+        return False
+
+
+def _is_exported(path: Path) -> bool:
+    from caret.train import CheckpointError, load_checkpoint
+
+    try:
+        return load_checkpoint(path).get("kind") == "weights"
+    except CheckpointError:
+        return False
 
 
 def _race(args: argparse.Namespace) -> int:
@@ -68,8 +157,8 @@ def _race(args: argparse.Namespace) -> int:
 
 def _add_race(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("race", help="the rotation race of notebook 01 (quat / 6d / 9d): a table and figures")
-    p.add_argument("--steps", type=int, default=None, help="training steps per representation (default 600; 20 under CARET_SMOKE)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--steps", type=_number(int, 1, 10**6), default=None, help="training steps per representation (default 600; 20 under CARET_SMOKE)")
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--out", default=None, help="output folder (default: runs/race)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(run=_race)
@@ -85,7 +174,7 @@ def _quickstart(args: argparse.Namespace) -> int:
     try:
         run_quickstart(out, config, progress=not args.quiet)
     except CheckpointError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 1
     return 0
 
@@ -93,8 +182,8 @@ def _quickstart(args: argparse.Namespace) -> int:
 def _add_quickstart(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("quickstart", help="the first thing to run: render test frames, load (or --train) a model, evaluate, write a report")
     p.add_argument("--train", action="store_true", help="train a short cpu run (3-4 minutes on 2 cores) instead of loading the shipped checkpoint")
-    p.add_argument("--frames", type=int, default=48, help="frames of each test split")
-    p.add_argument("--workers", type=int, default=2, help="rendering processes")
+    p.add_argument("--frames", type=_number(int, 1, 10_000), default=48, help="frames of each test split")
+    p.add_argument("--workers", type=_number(int, 1, 256), default=2, help="rendering processes")
     p.add_argument("--out", default=None, help="output folder (default: runs/quickstart)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
     p.set_defaults(run=_quickstart)
@@ -125,7 +214,7 @@ def _generate(args: argparse.Namespace) -> int:
             print(f"repair: {len(broken)} broken frame(s) will be rewritten" + (f": {broken[:20]}" if broken else ""))
         report = generate(out, spec, frames, catalog=catalog, workers=args.workers, start=args.start, progress=not args.quiet)
     except DatasetError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 1
     print(
         f"{report.split_dir}: wrote {report.written} frame(s), {report.skipped} already there; "
@@ -139,21 +228,21 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default=None, help="dataset folder (default: data/caret)")
     p.add_argument("--split", default="train", help="split folder: train, val, test or your own (then give --instances)")
     p.add_argument("--instances", choices=("train", "val", "test"), default=None, help="which catalog split the shapes come from (default: the split's name)")
-    p.add_argument("--scenes", type=int, default=None, help="number of frames (one image per simulated scene); default from --preset")
+    p.add_argument("--scenes", type=_number(int, 0, MAX_SCENES), default=None, help=f"number of frames (one image per simulated scene; at most {MAX_SCENES}); default from --preset")
     p.add_argument("--preset", choices=sorted(DATA_PRESETS), default=None, help="frame counts (default: cpu; smoke under CARET_SMOKE)")
-    p.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 1), help="rendering processes (default: all cores)")
-    p.add_argument("--seed", type=int, default=0, help="frames' seed: frame k depends only on (seed, k)")
-    p.add_argument("--start", type=int, default=0, help="first frame (machines can share a dataset by disjoint ranges)")
-    p.add_argument("--frames-per-scene", type=int, default=1000, help="images per BOP scene folder")
-    p.add_argument("--per-category", type=int, default=1, help="instances of each category per scene")
-    p.add_argument("--distractors", type=int, default=2, help="distractor objects per scene")
+    p.add_argument("--workers", type=_number(int, 1, 256), default=max(1, os.cpu_count() or 1), help="rendering processes (default: all cores)")
+    p.add_argument("--seed", type=SEED, default=0, help="frames' seed: frame k depends only on (seed, k)")
+    p.add_argument("--start", type=_number(int, 0, MAX_SCENES), default=0, help="first frame (machines can share a dataset by disjoint ranges)")
+    p.add_argument("--frames-per-scene", type=_number(int, 1, 10**6), default=1000, help="images per BOP scene folder")
+    p.add_argument("--per-category", type=_number(int, 1, 8), default=1, help="instances of each category per scene")
+    p.add_argument("--distractors", type=_number(int, 0, 20), default=2, help="distractor objects per scene")
     p.add_argument("--container", choices=("plane", "bin"), default="plane")
-    p.add_argument("--size", type=int, default=256, help="image width and height, pixels")
-    p.add_argument("--focal", type=float, default=280.0, help="focal length in pixels at 256 px (scaled with --size)")
+    p.add_argument("--size", type=_number(int, 32, MAX_IMAGE_SIZE), default=256, help=f"image width and height, pixels (32 to {MAX_IMAGE_SIZE})")
+    p.add_argument("--focal", type=_number(float, 0, 1e5, above=True), default=280.0, help="focal length in pixels at 256 px (scaled with --size)")
     p.add_argument("--no-shadows", action="store_true")
     p.add_argument("--frames", choices=("prealigned", "permuted", "scattered"), default="prealigned", help="authoring frames of the shapes")
-    p.add_argument("--catalog-seed", type=int, default=0, help="seed of the shapes")
-    p.add_argument("--catalog", type=int, nargs=3, metavar=("TRAIN", "VAL", "TEST"), default=(16, 4, 4), help="instances per category in each split")
+    p.add_argument("--catalog-seed", type=SEED, default=0, help="seed of the shapes")
+    p.add_argument("--catalog", type=_number(int, 1, 1000), nargs=3, metavar=("TRAIN", "VAL", "TEST"), default=(16, 4, 4), help="instances per category in each split")
     p.add_argument("--repair", action="store_true", help="check every written frame and rewrite broken ones")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_generate)
@@ -174,10 +263,14 @@ def _train(args: argparse.Namespace) -> int:
     config = dataclasses.replace(config, **overrides, model=dataclasses.replace(config.model, **model_overrides))
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out) if args.out else runs_dir() / f"train_{preset}"
+    if out.exists() and not out.is_dir():
+        raise CaretError(f"--out {out} is a file: give a run folder (it will hold last.pt, log.jsonl and config.json)")
+    if _inside(out, data):
+        raise CaretError(f"--out {out} lies inside the dataset {data}: put runs outside it (e.g. runs/)")
     try:
         log = train(data, out, config, split=args.split, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)
     except (DatasetError, CheckpointError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 1
     for row in log:
         terms = "  ".join(f"{k[5:]} {row[k]:.4f}" for k in sorted(row) if k.startswith("loss_"))
@@ -192,15 +285,15 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--split", default="train")
     p.add_argument("--out", default=None, help="run folder (default: runs/train_<preset>)")
     p.add_argument("--preset", choices=("smoke", "cpu", "cpu_roi", "paper"), default=None, help="default: cpu (smoke under CARET_SMOKE)")
-    p.add_argument("--epochs", type=int, default=None)
-    p.add_argument("--beta", type=float, default=None, help="weight of the CanonicalLoss")
+    p.add_argument("--epochs", type=_number(int, 1, 10**6), default=None)
+    p.add_argument("--beta", type=_number(float, 0, 1e6), default=None, help="weight of the CanonicalLoss")
     p.add_argument("--rotation", choices=("quat", "6d", "9d"), default=None)
-    p.add_argument("--point-noise", type=float, default=None, metavar="DEG", help="largest rotational noise on the input points (0: none)")
+    p.add_argument("--point-noise", type=_number(float, 0, 180), default=None, metavar="DEG", help="largest rotational noise on the input points (0: none)")
     p.add_argument("--no-canonical", action="store_true", help="the baseline without the canonical module")
     p.add_argument("--precision", choices=("fp32", "bf16"), default=None)
-    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--seed", type=SEED, default=None)
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--stop-after", type=int, default=None, help="stop after this many epochs (resume later)")
+    p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many epochs (resume later)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_train)
 
@@ -212,10 +305,13 @@ def _evaluate(args: argparse.Namespace) -> int:
 
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out) if args.out else Path(args.checkpoint).with_name("evaluation.json")
+    out = _output_file(out, inputs=(args.checkpoint,), kind="evaluation report (JSON)", is_kind=_is_report)
+    if _inside(out, data):
+        raise CaretError(f"--out {out} lies inside the dataset {data}: write reports outside it")
     try:
         report = evaluate(args.checkpoint, data, args.splits, batch_size=args.batch_size, limit=args.limit, progress=not args.quiet)
     except (DatasetError, CheckpointError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 1
     print(f"{args.checkpoint} (epoch {report['epoch']}) on {data}")
     print(format_report(report))
@@ -236,8 +332,8 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", default=None, help="dataset folder (default: data/caret)")
     p.add_argument("--splits", nargs="+", default=["test_known", "test"], help="splits to evaluate (default: known, then unknown instances)")
     p.add_argument("--out", default=None, help="JSON report (default: evaluation.json beside the checkpoint)")
-    p.add_argument("--batch-size", type=int, default=8)
-    p.add_argument("--limit", type=int, default=None, help="only the first LIMIT frames of each split")
+    p.add_argument("--batch-size", type=_number(int, 1, 1024), default=8)
+    p.add_argument("--limit", type=POSITIVE, default=None, help="only the first LIMIT frames of each split")
     p.add_argument("--figures", default=None, metavar="DIR", help="also write pixel accuracy, rotation-error and training-log figures here")
     p.add_argument("--figure-prefix", default="", help="prefix of the figures' file names")
     p.add_argument("--quiet", action="store_true")
@@ -273,6 +369,10 @@ def _export(args: argparse.Namespace) -> int:
     }
     if args.notes:
         metadata["notes"] = args.notes
+    if Path(args.out).suffix == ".json":
+        raise CaretError(f"--out {args.out} ends in .json, the name of the metadata written beside the weights: use e.g. model.pt")
+    out = _output_file(args.out, inputs=(args.checkpoint,), kind="exported checkpoint", is_kind=_is_exported)
+    _output_file(out.with_suffix(".json"), inputs=(args.checkpoint,), kind="checkpoint metadata (JSON)", is_kind=_is_metadata)
     try:
         state = load_checkpoint(Path(args.checkpoint))
         metadata.update(epoch=state["epoch"], config=json.loads(state["config"]))
@@ -287,7 +387,7 @@ def _export(args: argparse.Namespace) -> int:
             print(f"check figures (tests/test_shipped_checkpoint.py): {metadata['check']}")
             path = export_weights(args.checkpoint, args.out, metadata)
     except CheckpointError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 1
     sidecar = write_json(path.with_suffix(".json"), metadata)
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB: bf16 weights, config, log) and its metadata {sidecar}")
@@ -312,17 +412,19 @@ def _mosaic(args: argparse.Namespace) -> int:
     from caret.io import write_bytes
     from caret.viz import image_mosaic
 
+    if Path(args.out).suffix.lower() not in (".png", ".jpg", ".jpeg"):
+        raise CaretError(f"--out {args.out}: cannot write that kind of image; end the name in .png or .jpg")
+    if _inside(Path(args.out), Path(args.data)):
+        raise CaretError(f"--out {args.out} lies inside the dataset {args.data}: write the mosaic outside it")
+    out = _output_file(args.out, kind="image", is_kind=lambda p: cv2.imread(str(p)) is not None)
     try:
         store = FrameStore(args.data, args.split)
         images = [store.rgb(i) for i in range(min(args.count, len(store)))]
     except DatasetError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 1
-    ok, encoded = cv2.imencode(Path(args.out).suffix or ".png", cv2.cvtColor(image_mosaic(images, args.columns), cv2.COLOR_RGB2BGR))
-    if not ok:
-        print(f"error: cannot encode an image as {args.out!r}: use .png or .jpg", file=sys.stderr)
-        return 2
-    write_bytes(args.out, encoded.tobytes())
+    ok, encoded = cv2.imencode(out.suffix.lower(), cv2.cvtColor(image_mosaic(images, args.columns), cv2.COLOR_RGB2BGR))
+    write_bytes(out, encoded.tobytes())
     print(f"wrote {args.out}: {len(images)} frames of {args.data}/{args.split}")
     return 0
 
@@ -331,8 +433,8 @@ def _add_mosaic(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("mosaic", help="tile the first frames of a dataset split into one image")
     p.add_argument("--data", required=True, help="dataset folder")
     p.add_argument("--split", default="train")
-    p.add_argument("--count", type=int, default=12)
-    p.add_argument("--columns", type=int, default=4)
+    p.add_argument("--count", type=_number(int, 1, 1000), default=12)
+    p.add_argument("--columns", type=_number(int, 1, 100), default=4)
     p.add_argument("--out", required=True, help="image to write (.png or .jpg)")
     p.set_defaults(run=_mosaic)
 
@@ -345,7 +447,7 @@ def _stats(args: argparse.Namespace) -> int:
     try:
         store = FrameStore(args.data, args.split)
     except DatasetError as err:
-        print(f"error: {err}", file=sys.stderr)
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 1
     visib = np.array([a.visib_fract for i in range(len(store)) for a in store.annotations(i)])
     per_category: dict[str, list[float]] = {}
@@ -382,9 +484,9 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("bench", help="speed benchmarks that print figures")
     p.add_argument("target", choices=sorted(BENCHES), help="what to measure")
-    p.add_argument("--frames", type=int, default=64, help="generate/load: frames to write")
-    p.add_argument("--workers", type=int, default=2, help="generate/load: processes")
-    p.add_argument("--size", type=int, default=256, help="generate/load: image size")
+    p.add_argument("--frames", type=_number(int, 1, 10**5), default=64, help="generate/load: frames to write")
+    p.add_argument("--workers", type=_number(int, 1, 256), default=2, help="generate/load: processes")
+    p.add_argument("--size", type=_number(int, 32, MAX_IMAGE_SIZE), default=256, help="generate/load: image size")
     p.add_argument("--data", default=None, help="load: an existing dataset folder (default: write a temporary one)")
     p.add_argument("--preset", choices=("cpu", "cpu_roi", "paper"), default="cpu", help="train: the training preset to time")
     p.set_defaults(run=_bench)
@@ -411,26 +513,26 @@ def _add_rotation_ladder(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", required=True, help="a dataset folder written by generate")
     p.add_argument("--split", default="train")
     p.add_argument("--test-split", default="test_known")
-    p.add_argument("--frames", type=int, default=2000, help="first frames of the training split to use")
-    p.add_argument("--seconds", type=float, default=300.0, help="wall-clock training budget")
-    p.add_argument("--eval-every", type=float, default=60.0, help="seconds between evaluations")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--lr", type=float, default=1e-3)
-    p.add_argument("--crop-size", type=int, default=64)
-    p.add_argument("--width", type=int, default=32)
-    p.add_argument("--hypotheses", type=int, default=1)
-    p.add_argument("--bins", type=int, default=0, help="anchor rotations scored by cross-entropy, each with a residual (0: plain regression)")
-    p.add_argument("--inplane", type=float, default=180.0, help="in-plane roll augmentation, degrees (0: none)")
+    p.add_argument("--frames", type=POSITIVE, default=2000, help="first frames of the training split to use")
+    p.add_argument("--seconds", type=_number(float, 0, 10**6, above=True), default=300.0, help="wall-clock training budget")
+    p.add_argument("--eval-every", type=_number(float, 0, 10**6, above=True), default=60.0, help="seconds between evaluations")
+    p.add_argument("--batch-size", type=_number(int, 1, 4096), default=64)
+    p.add_argument("--lr", type=_number(float, 0, 10, above=True), default=1e-3)
+    p.add_argument("--crop-size", type=_number(int, 16, 512), default=64)
+    p.add_argument("--width", type=_number(int, 1, 512), default=32)
+    p.add_argument("--hypotheses", type=_number(int, 1, 64), default=1)
+    p.add_argument("--bins", type=_number(int, 0, 8192), default=0, help="anchor rotations scored by cross-entropy, each with a residual (0: plain regression)")
+    p.add_argument("--inplane", type=_number(float, 0, 180), default=180.0, help="in-plane roll augmentation, degrees (0: none)")
     p.add_argument("--no-mask", action="store_true", help="RGB crops without the object's mask")
     p.add_argument("--egocentric", action="store_true", help="affine crops and camera-frame labels")
     p.add_argument("--no-jitter", action="store_true", help="crops at the exact boxes")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--out", default=None, help="JSON log (default: runs/rotation_ladder.json)")
     p.set_defaults(run=_rotation_ladder)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="python -m caret",
         description="CaRET: category-level 6D object pose estimation with a learned canonical frame.",
         epilog=EPILOG,
@@ -441,13 +543,43 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _one_line(err: BaseException) -> str:
+    return " ".join(str(err).split()) or type(err).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run one subcommand; user errors print one ``error: what; what to do`` line and return non-zero.
+
+    ``--debug`` anywhere on the line (or ``CARET_DEBUG=1``) lets every exception through with its traceback.
+    """
+    argv = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in argv or bool(os.environ.get("CARET_DEBUG"))
+    argv = [a for a in argv if a != "--debug"]
     parser = build_parser()
-    args = parser.parse_args(argv)
-    if args.command is None:
-        parser.print_help()
+    try:
+        args = parser.parse_args(argv)
+        if args.command is None:
+            parser.print_help()
+            return 2
+        return args.run(args)
+    except UsageError as err:
+        print(f"error: {_one_line(err)}", file=sys.stderr)
         return 2
-    return args.run(args)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        print("error: interrupted; every file written so far is complete: rerun the same command to continue", file=sys.stderr)
+        return 130
+    except (CaretError, ValueError, OSError) as err:  # bad input: the message says what to do
+        if debug:
+            raise
+        print(f"error: {_one_line(err)}", file=sys.stderr)
+        return 1
+    except Exception as err:
+        if debug:
+            raise
+        print(f"error: unexpected {type(err).__name__}: {_one_line(err)} (rerun with --debug for the traceback, and please report it)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

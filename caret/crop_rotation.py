@@ -21,6 +21,7 @@ from torch import Tensor, nn
 
 from caret.crops import boxes_to_centres, crop_camera, crop_pixels, jitter_boxes, roll, sample_frames
 from caret.blocks import BasicBlock
+from caret.metrics import axis_angle_deg
 from caret.rotations import geodesic_angle, random_rotations, sixd_to_matrix
 from caret.shapes import CATEGORIES
 
@@ -48,7 +49,9 @@ class CropRotationConfig:
             residual rotation per anchor; the hypotheses are ``anchor @ residual`` (``hypotheses`` is unused).
         bin_sigma_deg: width of the soft labels, degrees (0: the anchors' median nearest-neighbour angle).
         translation: also predict where the object's origin lies, as the crop sees it
-            (:func:`caret.crops.encode_translation`: offset from the crop's centre and scale-invariant depth).
+            (:func:`caret.crops.encode_translation`: offset from the crop's centre and scale-invariant depth), by
+            a small MLP on the rotation's features, detached: trained through the shared features, the
+            translation's L1 gradients slowed the rotation's escape from its plateau (docs/training.md, K3).
     """
 
     crop_size: int = 64
@@ -93,7 +96,10 @@ class CropRotationNet(nn.Module):
         H, N = config.bins or config.hypotheses, config.num_categories
         self.image_mlp = nn.Sequential(nn.Flatten(), nn.Linear(c * side * side, config.hidden), nn.ReLU(inplace=True))
         self.head = nn.Linear(config.hidden + config.signature_features, N * H * 7)
-        self.translation_head = nn.Linear(config.hidden + config.signature_features, N * 3) if config.translation else None
+        self.translation_head = None
+        if config.translation:  # reads the rotation's features without training them (detached; docs/training.md, row K3)
+            F_in = config.hidden + config.signature_features
+            self.translation_head = nn.Sequential(nn.Linear(F_in, config.hidden), nn.ReLU(inplace=True), nn.Linear(config.hidden, N * 3))
         if config.bins:
             self.register_buffer("anchors", anchor_rotations(config.bins), persistent=False)  # (H, 3, 3), deterministic
             self.bin_sigma_deg = config.bin_sigma_deg or float(anchor_spacing_deg(self.anchors))  # once, not per step
@@ -114,7 +120,7 @@ class CropRotationNet(nn.Module):
                 R = self.anchors @ R  # anchor @ residual, float32
         result = {"R": R, "score": out[..., 6]}
         if self.translation_head is not None:
-            code = self.translation_head(features).float().reshape(B, self.config.num_categories, 3)
+            code = self.translation_head(features.detach()).float().reshape(B, self.config.num_categories, 3)
             result["t_code"] = code[torch.arange(B, device=crops.device), category]
         return result
 
@@ -255,8 +261,5 @@ def rotation_errors_deg(R_pred: Tensor, R_true: Tensor, symmetric: Tensor, axis:
     Args:
         R_pred, R_true: (B, 3, 3) ``R_cam_obj``. symmetric: (B,) bool. axis: (B, 3) object-frame symmetry axes.
     """
-    R_pred, R_true = R_pred.double(), R_true.double()
-    angle = geodesic_angle(R_pred, R_true)
-    a = axis.double()[..., None]
-    cosine = ((R_pred @ a)[..., 0] * (R_true @ a)[..., 0]).sum(-1) / (a[..., 0].norm(dim=-1) ** 2)
-    return torch.rad2deg(torch.where(symmetric, torch.acos(cosine.clamp(-1, 1)), angle))
+    angle = torch.rad2deg(geodesic_angle(R_pred.double(), R_true.double()))
+    return torch.where(symmetric, axis_angle_deg(R_pred, R_true, axis), angle)

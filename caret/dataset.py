@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import math
 import multiprocessing
 import os
 import time
@@ -38,6 +39,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from caret.errors import CaretError
 from caret.io import read_json, write_bytes, write_json
 from caret.shapes import CATEGORIES, Catalog, Instance, build_catalog, distractor_paths
 from caret.scenes import Frame, SceneConfig, SceneRenderer, choose_scene
@@ -48,7 +50,7 @@ DEPTH_SCALE = 0.1
 SPLITS_OF_INSTANCES = ("train", "val", "test")
 
 
-class DatasetError(RuntimeError):
+class DatasetError(CaretError, RuntimeError):
     """A dataset on disk that cannot be used as asked; the message says what to do."""
 
 
@@ -159,6 +161,19 @@ def _model_info(instance: Instance) -> dict[str, Any]:
     return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in info.items()}
 
 
+def _refuse_foreign_folder(root: Path) -> None:
+    """``generate`` writes only into a new or empty folder or a caret dataset, never over the user's files.
+
+    Raises:
+        DatasetError: ``root`` is a file, or a non-empty folder without a ``dataset.json``.
+    """
+    if root.exists() and not root.is_dir():
+        raise DatasetError(f"{root} is a file: give a dataset folder (new, empty, or a caret dataset) as --out")
+    if root.is_dir() and not (root / "dataset.json").exists() and any(root.iterdir()):
+        raise DatasetError(f"{root} is not empty and holds no caret dataset (no dataset.json): nothing was written; "
+                           "give a new or empty folder, or a caret dataset, as --out")  # fmt: skip
+
+
 def write_models(root: Path, catalog: Catalog) -> None:
     """Write ``dataset.json``, ``categories.json``, ``models/`` and ``models_points/`` (skipping what exists).
 
@@ -184,12 +199,21 @@ def write_models(root: Path, catalog: Catalog) -> None:
         if not ply.exists():
             write_bytes(ply, _ply_bytes(instance))
         points = root / "models_points" / f"obj_{obj_id:06d}.npy"
-        if not points.exists():
+        if not _loads(points):
             buffer = io.BytesIO()
             np.save(buffer, np.asarray(instance.points, np.float32))
             write_bytes(points, buffer.getvalue())
     write_json(root / "models" / "models_info.json", models_info)
     write_json(root / "categories.json", categories)
+
+
+def _loads(path: Path) -> bool:
+    """Whether a ``.npy`` file exists and reads (a broken one is rewritten by :func:`write_models`)."""
+    try:
+        np.load(path)
+        return True
+    except (OSError, ValueError, EOFError):
+        return False
 
 
 def obj_ids_by_instance(catalog: Catalog) -> dict[str, int]:
@@ -386,6 +410,7 @@ def generate(
         DatasetError: if ``root`` holds a dataset with other settings.
     """
     root = Path(root)
+    _refuse_foreign_folder(root)
     catalog = catalog or build_catalog()
     split_dir = root / spec.split
     write_models(root, catalog)
@@ -519,6 +544,14 @@ class FrameStore:
             raise DatasetError(f"{self.split_dir} holds no frames: run `python -m caret generate` for it")
 
     def _read_models(self) -> dict[int, ModelInfo]:
+        try:
+            return self._read_models_unchecked()
+        except (OSError, ValueError, KeyError, TypeError, AttributeError) as err:
+            detail = f"missing key {err}" if isinstance(err, KeyError) else str(err)
+            raise DatasetError(f"{self.root}: the model files (categories.json, models/models_info.json) cannot be read "
+                               f"({detail}); rerun the generate command, which rewrites them") from None  # fmt: skip
+
+    def _read_models_unchecked(self) -> dict[int, ModelInfo]:
         categories = read_json(self.root / "categories.json")
         info = read_json(self.root / "models" / "models_info.json")
         models = {}
@@ -546,18 +579,19 @@ class FrameStore:
         n_marks = len(list((scene_dir / "frame_gt").glob("*.json")))
         if n_marks != len(gt):
             raise DatasetError(f"{scene_dir}: scene_gt.json lists {len(gt)} frames but {n_marks} are written: rerun generate to reassemble it")
-        frames = []
-        for im in sorted(gt, key=int):
-            annotations = [
-                FrameAnnotation(
-                    g["obj_id"],
-                    _pose_from_record(g),
-                    gi["visib_fract"],
-                    gi["bbox_visib"],
-                )
-                for g, gi in zip(gt[im], info[im])
-            ]
-            frames.append((scene_dir, int(im), camera[im], annotations))
+        frames, im = [], "?"
+        try:
+            for im in sorted(gt, key=int):
+                _check_camera(camera[im])
+                if len(gt[im]) != len(info[im]):
+                    raise ValueError(f"{len(gt[im])} poses but {len(info[im])} scene_gt_info entries")
+                annotations = [_annotation(g, gi, self.models) for g, gi in zip(gt[im], info[im])]
+                frames.append((scene_dir, int(im), camera[im], annotations))
+        except (KeyError, TypeError, ValueError, IndexError, AttributeError) as err:
+            detail = f"missing key {err}" if isinstance(err, KeyError) else str(err)
+            raise DatasetError(f"{scene_dir}, frame {im}: bad annotation in the scene's JSON files ({detail}); rerun the generate "
+                               "command, which reassembles them from frame_gt/ (if the error stays, delete that frame's "
+                               "frame_gt/ record so that it is rendered again)") from None  # fmt: skip
         return frames
 
     def __len__(self) -> int:
@@ -590,6 +624,30 @@ class FrameStore:
         """(H, W) bool BOP visible mask of annotation ``gt``."""
         scene_dir, im, _, _ = self.frames[index]
         return _read_image(scene_dir / "mask_visib" / f"{im:06d}_{gt:06d}.png", cv2.IMREAD_UNCHANGED) > 0
+
+
+def _check_camera(record: dict) -> None:
+    """``cam_K`` holds 9 finite numbers with positive focal lengths, and ``depth_scale`` is finite and positive."""
+    K = np.asarray(record["cam_K"], np.float64)
+    if K.shape != (9,) or not np.isfinite(K).all() or K[0] <= 0 or K[4] <= 0:
+        raise ValueError(f"cam_K must be 9 finite numbers with positive focal lengths, got {record['cam_K']}")
+    scale = float(record["depth_scale"])
+    if not (math.isfinite(scale) and scale > 0):
+        raise ValueError(f"depth_scale must be a positive number, got {record['depth_scale']}")
+
+
+def _annotation(gt: dict, info: dict, models: dict) -> FrameAnnotation:
+    """One object's annotation, checked: a known ``obj_id``, a finite rigid pose, a finite visible fraction."""
+    if gt["obj_id"] not in models:
+        raise ValueError(f"obj_id {gt['obj_id']} is not among the dataset's models")
+    T = _pose_from_record(gt)
+    R = T[:3, :3]
+    if not np.isfinite(T).all() or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
+        raise ValueError(f"the pose of obj_id {gt['obj_id']} is not a finite rotation and translation")
+    visib, box = float(info["visib_fract"]), [float(x) for x in info["bbox_visib"]]
+    if not (0 <= visib <= 1) or len(box) != 4 or not np.isfinite(box).all():
+        raise ValueError(f"visib_fract {info['visib_fract']} or bbox_visib {info['bbox_visib']} of obj_id {gt['obj_id']} is not valid")
+    return FrameAnnotation(gt["obj_id"], T, visib, info["bbox_visib"])
 
 
 def _pose_from_record(record: dict) -> np.ndarray:

@@ -107,6 +107,7 @@ def rows_from_outputs(outputs: dict[str, Tensor], batch: dict[str, Tensor], num_
         "add_gt_t": metrics.add(T_est_gt_t, T_gt, points),
         "adds_gt_t": metrics.adds(T_est_gt_t, T_gt, points),
         "rotation_error": torch.rad2deg(rotation_error),
+        "axis_error": metrics.axis_angle_deg(T_est[:, :3, :3], T_gt[:, :3, :3], pick("symmetry_axis")[b, n].double()),
         "translation_error": translation_error,
         "pixel": res["pixels"][b, n].double(),
         "true_pixel": project(t_canon_true[b, n][:, None], batch["K"].double()[b])[:, 0],
@@ -143,7 +144,8 @@ def predict(
         Rows (R = objects): ``frame``, ``category`` (1..N), ``obj_id``, ``symmetric``, ``diameter``,
         ``visib_fract``, ``found`` (a mask was predicted) (R,); ``T_gt``, ``T_est``, ``T_est_gt_t`` (the
         estimate with the true canonical origin substituted), ``T_canon_obj`` (R, 4, 4); ``add``, ``adds``,
-        ``add_gt_t``, ``adds_gt_t`` (metres), ``rotation_error`` (degrees), ``translation_error`` (metres)
+        ``add_gt_t``, ``adds_gt_t`` (metres), ``rotation_error``, ``axis_error`` (degrees; the angle between the
+        estimated and true symmetry axes, see ``models_info``), ``translation_error`` (metres)
         (R,); ``pixel``, ``true_pixel`` (R, 2) the decoded and true heatmap pixels; ``t_cam_canon``,
         ``true_t_cam_canon`` (R, 3) the decoded and true canonical origins in the camera (the depth is ``[:, 2]``).
     """
@@ -180,6 +182,7 @@ def _figures(rows: dict[str, Tensor], select: Tensor) -> dict[str, Any]:
         "adds_auc": metrics.auc(r["adds"]),
         "accuracy_0.1d": metrics.accuracy_under(add_s, r["diameter"]),
         "median_rotation_deg": median(r["rotation_error"]),
+        "median_axis_deg": median(r["axis_error"]),
         "median_translation_cm": median(r["translation_error"]) * 100,
         "median_pixel_error": median(pixel_error),
         "found": float(r["found"].double().mean()) if n else math.nan,
@@ -199,7 +202,8 @@ def summarise(rows: dict[str, Tensor], categories: Sequence[str] = CATEGORIES) -
     accuracies, as the thesis's tables) and ``"all"`` (all objects pooled).
 
     Each category maps to: ``n``; ``add_auc``, ``adds_auc`` (0-100); ``accuracy_0.1d`` (0-1);
-    ``median_rotation_deg``, ``median_translation_cm``, ``median_pixel_error``; ``found`` and
+    ``median_rotation_deg``, ``median_axis_deg`` (the error of the symmetry axis: what a symmetric object's
+    rotation is, up to its symmetry), ``median_translation_cm``, ``median_pixel_error``; ``found`` and
     ``flips_over_150deg`` (fractions); ``gt_translation`` (the AUCs and accuracy with the true translation);
     ``pixel_accuracy`` at :data:`PIXEL_THRESHOLDS`; ``rotation_histogram`` counts in :data:`ROTATION_BINS`.
     """
@@ -272,7 +276,7 @@ def evaluate(
 def format_report(report: dict[str, Any]) -> str:
     """The report as text tables, one per split, in the layout of the thesis's Tables 5.1 and 5.2."""
     lines = []
-    head = f"{'category':<10}{'n':>5}{'ADD AUC':>9}{'ADD-S AUC':>11}{'acc.1d':>8}{'rot med':>9}{'t med':>8}{'px med':>8}{'ADD-S|t':>9}"
+    head = f"{'category':<10}{'n':>5}{'ADD AUC':>9}{'ADD-S AUC':>11}{'acc.1d':>8}{'rot med':>9}{'axis med':>9}{'t med':>8}{'px med':>8}{'ADD-S|t':>9}"
     order = {name: k for k, name in enumerate(SPLIT_NAMES)}  # known, then unknown (JSON files sort their keys)
     for split, result in sorted(report["splits"].items(), key=lambda item: order.get(item[0], len(order))):
         lines += ["", f"{split} ({SPLIT_NAMES.get(split, split)}, {result['frames']} frames)", head]
@@ -281,13 +285,14 @@ def format_report(report: dict[str, Any]) -> str:
         for name, c in rows:
             lines.append(
                 f"{name:<10}{c['n']:>5}{c['add_auc']:>9.1f}{c['adds_auc']:>11.1f}{c['accuracy_0.1d'] * 100:>7.1f}%"
-                f"{c['median_rotation_deg']:>8.1f}°{c['median_translation_cm']:>6.1f}cm{c['median_pixel_error']:>8.1f}"
+                f"{c['median_rotation_deg']:>8.1f}°{c.get('median_axis_deg', math.nan):>8.1f}°{c['median_translation_cm']:>6.1f}cm{c['median_pixel_error']:>8.1f}"
                 f"{c['gt_translation']['adds_auc']:>9.1f}"
             )
         m = result["mean"]
-        lines.append(f"{'mean':<10}{'':>5}{m['add_auc']:>9.1f}{m['adds_auc']:>11.1f}{m['accuracy_0.1d'] * 100:>7.1f}%{'':>25}{m['gt_translation']['adds_auc']:>9.1f}")
-    lines += ["", "AUC to 10 cm (x100); acc.1d: ADD(-S) < 10% of the diameter; medians of rotation (deg), translation,",
-              "and heatmap pixel error; ADD-S|t: ADD-S AUC with the ground-truth translation substituted (Fig. 5.16)."]  # fmt: skip
+        lines.append(f"{'mean':<10}{'':>5}{m['add_auc']:>9.1f}{m['adds_auc']:>11.1f}{m['accuracy_0.1d'] * 100:>7.1f}%{'':>34}{m['gt_translation']['adds_auc']:>9.1f}")
+    lines += ["", "AUC to 10 cm (x100); acc.1d: ADD(-S) < 10% of the diameter; medians of rotation (deg), of the",
+              "symmetry axis's angle (deg; the bottle's rotation error), translation and origin pixel error;",
+              "ADD-S|t: ADD-S AUC with the ground-truth translation substituted (Fig. 5.16)."]  # fmt: skip
     return "\n".join(lines).lstrip("\n")
 
 

@@ -8,6 +8,7 @@ leaves at most a stray ``.tmp`` file behind and never a truncated result.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 from contextlib import contextmanager
@@ -54,9 +55,21 @@ def write_bytes(path: str | Path, data: bytes) -> Path:
     return Path(path)
 
 
+def _strict(obj: Any) -> Any:
+    """``obj`` with every non-finite float (NaN, inf: not JSON) replaced by ``None`` (JSON's ``null``)."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _strict(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_strict(v) for v in obj]
+    return obj
+
+
 def write_json(path: str | Path, obj: Any) -> Path:
-    """Write ``obj`` as indented JSON (sorted keys, so the same object gives the same bytes) atomically."""
-    return write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
+    """Write ``obj`` as indented, strict JSON (sorted keys, so the same object gives the same bytes; NaN and inf
+    as ``null``) atomically."""
+    return write_bytes(path, (json.dumps(_strict(obj), indent=2, sort_keys=True, allow_nan=False) + "\n").encode())
 
 
 def read_json(path: str | Path) -> Any:

@@ -154,6 +154,22 @@ def rotation_error(R_est: Tensor, R_gt: Tensor) -> Tensor:
     return geodesic_angle(R_est.double(), R_gt.double())
 
 
+def axis_angle_deg(R_est: Tensor, R_gt: Tensor, axis: Tensor) -> Tensor:
+    """Angle between an object-frame axis under two rotations, degrees, float64: the rotation error of an
+    object with a continuous symmetry about that axis (a bottle), which the turn about it does not change.
+
+    Args:
+        R_est, R_gt: ``(..., 3, 3)`` ``R_cam_obj``. axis: ``(..., 3)`` the axis in the object frame (any length).
+
+    Returns:
+        ``(...)`` degrees in [0, 180].
+    """
+    a = axis.double()[..., None]
+    a = a / a.norm(dim=-2, keepdim=True)
+    cosine = ((R_est.double() @ a)[..., 0] * (R_gt.double() @ a)[..., 0]).sum(-1)
+    return torch.rad2deg(torch.acos(cosine.clamp(-1, 1)))
+
+
 def translation_error(t_est: Tensor, t_gt: Tensor) -> Tensor:
     """Euclidean distance between translations, metres, in float64: ``(..., 3), (..., 3) -> (...)``."""
     return (t_est.double() - t_gt.double()).norm(dim=-1)

@@ -34,7 +34,7 @@ class QuickstartConfig:
         test_frames: frames of each test split (known and unknown instances).
         train: train a short run instead of loading the shipped checkpoint.
         train_frames: stored training frames when ``train``.
-        epochs, frames_per_epoch: the short run's length (the `cpu` preset otherwise, 2 first-stage epochs).
+        epochs, frames_per_epoch: the short run's length (the `cpu` preset otherwise, with 20 warm-up steps).
         seed: seed of the test frames (6000 and 6001: used by no training set or test) and of the training.
         workers: rendering processes.
         smoke: tiny everything (the test suite), numbers meaningless.
@@ -53,7 +53,7 @@ class QuickstartConfig:
 def _train_config(config: QuickstartConfig):
     if config.smoke:
         return dataclasses.replace(PRESETS["smoke"], epochs=2, frames_per_epoch=8, seed=config.seed)
-    return dataclasses.replace(PRESETS["cpu"], epochs=config.epochs, frames_per_epoch=config.frames_per_epoch, first_stage_epochs=2, seed=config.seed)
+    return dataclasses.replace(PRESETS["cpu"], epochs=config.epochs, frames_per_epoch=config.frames_per_epoch, warmup_steps=20, seed=config.seed)
 
 
 def run_quickstart(out: str | Path, config: QuickstartConfig = QuickstartConfig(), *, progress: bool = True, log=print) -> dict:

@@ -49,6 +49,7 @@ from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
+from caret.errors import CaretError
 from caret.rotations import cube_rotations
 
 CATEGORIES: tuple[str, ...] = ("drill", "bottle", "camera", "sprayer")
@@ -86,7 +87,7 @@ _MIN_SAMPLES = 4096
 _DESIGN_SAMPLES = 12000  # surface samples per family instance, before burying and farthest-point sampling
 
 
-class MeshError(ValueError):
+class MeshError(CaretError, ValueError):
     """A mesh (or its manifest entry) that cannot be used; the message names the file, the problem and a fix."""
 
 

@@ -40,6 +40,7 @@ from caret.augment import camera_noise, rotate_points_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets
 from caret.crop_rotation import CropRotationConfig, branch_loss
 from caret.crops import encode_translation, object_extent
+from caret.errors import CaretError
 from caret.geometry import apply_transform, invert_transform, make_transform, rotation_of, translation_of
 from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
@@ -311,8 +312,12 @@ def distributed_context() -> tuple[int, int]:
     return dist.get_rank(), dist.get_world_size()
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(CaretError, RuntimeError):
     """A checkpoint that cannot be used: corrupt, or written for another configuration."""
+
+
+class TrainingError(CaretError, RuntimeError):
+    """A run that cannot go on (a non-finite loss or weights); the last checkpoint is left as it was."""
 
 
 def _epoch_indices(n: int, config: TrainConfig, epoch: int) -> list[int]:
@@ -445,6 +450,8 @@ def train(
         row["canonical_poses"] = canonical_poses(model, known, config.num_points)
         scheduler.step()
         log.append(row)
+        if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
+            raise TrainingError(f"the weights became non-finite in epoch {epoch + 1}; {checkpoint} is kept as it was: lower the learning rate")
         if rank == 0:
             save_checkpoint(checkpoint, model, optimizer, scheduler, epoch + 1, config, log)
             write_bytes(out / "log.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in log).encode())
@@ -497,6 +504,10 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
             for group, lr in zip(optimizer.param_groups, epoch_lr):
                 group["lr"] = lr * warm
         result = training_step(runner, batch, config, generator, first_stage_only)
+        if not math.isfinite(result.terms["total"]):
+            bad = ", ".join(f"{k} {v}" for k, v in result.terms.items() if not math.isfinite(v))
+            raise TrainingError(f"non-finite loss in epoch {epoch + 1}, step {steps + 1} ({bad}); the checkpoint of epoch {epoch} is "
+                                "kept as it was. Check the data for NaN or inf values (python -m caret stats), or lower the learning rate")  # fmt: skip
         optimizer.zero_grad(set_to_none=True)
         result.loss.backward()
         optimizer.step()

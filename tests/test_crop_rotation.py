@@ -165,7 +165,7 @@ def test_crop_translation_is_decoded_and_fits_a_tiny_set(tiny):
         result.loss.backward()
         optimizer.step()
         losses.append(result.terms["translation"])
-    assert losses[0] > 0 and sum(losses[-10:]) / 10 < 0.4 * losses[0], losses
+    assert losses[0] > 0 and sum(losses[-10:]) / 10 < 0.5 * losses[0], losses
     points = torch.randn(2, model_config.num_categories, 64, 3) * 0.05
     out = model.eval()(batch["image"], points, K=batch["K"])
     expected = decode_translation(out["t_code"], out["R_crop_cam"], out["K_crop"], object_extent(points), SMALL_CROP.crop_size)

@@ -14,6 +14,7 @@ from caret.metrics import (
     add_or_adds,
     adds,
     auc,
+    axis_angle_deg,
     pose_errors,
     rotation_error,
 )
@@ -125,3 +126,12 @@ def test_rotation_and_translation_errors():
     T_gt = make_transform(torch.eye(3), torch.tensor([0.0, 0.0, 1.0]))
     r, t = pose_errors(T_est, T_gt)
     assert r.dtype == torch.float64 and t.item() == pytest.approx(0.5)
+
+
+def test_axis_angle_ignores_turns_about_the_axis():
+    R_gt = random_rotations(16, generator=4, dtype=torch.float64)
+    axis = torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)  # any length
+    turn = axis_angle_to_matrix(torch.rand(16, 1, dtype=torch.float64) * 6 * torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    assert torch.allclose(axis_angle_deg(R_gt @ turn, R_gt, axis), torch.zeros(16, dtype=torch.float64), atol=1e-5)
+    tilt = axis_angle_to_matrix(torch.tensor([math.radians(37.0), 0.0, 0.0], dtype=torch.float64))
+    assert torch.allclose(axis_angle_deg(R_gt @ tilt, R_gt, axis), torch.full((16,), 37.0, dtype=torch.float64), atol=1e-9)

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import math
 
 import pytest
 import torch
@@ -78,8 +79,10 @@ def test_short_run_loss_falls(data, tmp_path):
     assert not torch.allclose(T0, T)
 
 
-def test_resume_continues_exactly(data, tmp_path):
-    config = dataclasses.replace(SMOKE, epochs=3)
+@pytest.mark.parametrize("schedule", [{}, {"warmup_steps": 5, "weight_decay": 1e-2}], ids=["adam", "warmup-adamw"])
+def test_resume_continues_exactly(data, tmp_path, schedule):
+    """Also with a warm-up that spans the interruption (2 steps per epoch, 5 warm-up steps)."""
+    config = dataclasses.replace(SMOKE, epochs=3, **schedule)
     straight = train(data, tmp_path / "a", config, progress=False)
     train(data, tmp_path / "b", config, progress=False, stop_after=1)  # interrupted after epoch 1
     resumed = train(data, tmp_path / "b", config, progress=False, resume=True)
@@ -87,6 +90,11 @@ def test_resume_continues_exactly(data, tmp_path):
     assert strip(resumed) == strip(straight)
     a, b = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
+    assert [r["lr"] for r in straight] == pytest.approx([SMOKE.lr * 0.5 * (1 + math.cos(math.pi * e / 3)) for e in (0, 1, 2)])
+    if schedule:  # the warm-up and the decay change the weights
+        train(data, tmp_path / "plain", dataclasses.replace(SMOKE, epochs=3), progress=False)
+        plain = load_checkpoint(tmp_path / "plain" / "last.pt")
+        assert not all(torch.equal(a["model"][k], plain["model"][k]) for k in a["model"])
 
 
 def test_checkpoint_errors(data, tmp_path):
