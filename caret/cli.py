@@ -77,6 +77,14 @@ def _inside(path: Path, folder: Path) -> bool:
     return path == folder or folder in path.parents
 
 
+def _in_dataset_files(path: Path, data: Path) -> bool:
+    """Whether ``path`` lies among a dataset's own files: its splits' frames or its models."""
+    if not data.is_dir():
+        return False
+    parts = [p for p in data.iterdir() if p.is_dir() and ((p / "split.json").exists() or p.name in ("models", "models_points"))]
+    return any(_inside(path, part) for part in parts)
+
+
 def _output_file(path: str | Path, *, inputs: tuple = (), kind: str, is_kind=None) -> Path:
     """An output file that may be written: not a folder, not one of ``inputs``, and, when it exists, a file of
     the same ``kind`` (``is_kind(path) -> bool``), which is then replaced atomically.
@@ -166,16 +174,11 @@ def _add_race(sub: argparse._SubParsersAction) -> None:
 
 def _quickstart(args: argparse.Namespace) -> int:
     from caret.quickstart import QuickstartConfig, run_quickstart
-    from caret.train import CheckpointError
 
     config = QuickstartConfig(test_frames=args.frames, train=args.train, workers=args.workers, smoke=SMOKE)
     out = Path(args.out) if args.out else runs_dir() / "quickstart"
     print(f"caret quickstart: render test frames, {'train a short run' if args.train else 'load the shipped checkpoint'}, evaluate, report -> {out}")
-    try:
-        run_quickstart(out, config, progress=not args.quiet)
-    except CheckpointError as err:
-        print(f"error: {_one_line(err)}", file=sys.stderr)
-        return 1
+    run_quickstart(out, config, progress=not args.quiet)
     return 0
 
 
@@ -190,14 +193,13 @@ def _add_quickstart(sub: argparse._SubParsersAction) -> None:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from caret.dataset import DatasetError, SplitSpec, generate, repair
+    from caret.dataset import SplitSpec, generate, repair
     from caret.scenes import SceneConfig
     from caret.shapes import build_catalog
 
     instances = args.instances or (args.split if args.split in ("train", "val", "test") else None)
     if instances is None:
-        print(f"error: split {args.split!r} is not train/val/test: say which shapes it uses with --instances", file=sys.stderr)
-        return 2
+        raise UsageError(f"split {args.split!r} is not train/val/test: say which shapes it uses with --instances")
     preset = args.preset or ("smoke" if SMOKE else "cpu")
     frames = args.scenes if args.scenes is not None else DATA_PRESETS[preset].get(instances, 100)
     out = Path(args.out) if args.out else data_dir() / "caret"
@@ -208,14 +210,10 @@ def _generate(args: argparse.Namespace) -> int:
     spec = SplitSpec(args.split, instances, args.seed, args.frames_per_scene, scene)
     n_train, n_val, n_test = args.catalog
     catalog = build_catalog(seed=args.catalog_seed, frames=args.frames, n_train=n_train, n_val=n_val, n_test=n_test)
-    try:
-        if args.repair and (out / args.split / "split.json").exists():
-            broken = repair(out, args.split)
-            print(f"repair: {len(broken)} broken frame(s) will be rewritten" + (f": {broken[:20]}" if broken else ""))
-        report = generate(out, spec, frames, catalog=catalog, workers=args.workers, start=args.start, progress=not args.quiet)
-    except DatasetError as err:
-        print(f"error: {_one_line(err)}", file=sys.stderr)
-        return 1
+    if args.repair and (out / args.split / "split.json").exists():
+        broken = repair(out, args.split)
+        print(f"repair: {len(broken)} broken frame(s) will be rewritten" + (f": {broken[:20]}" if broken else ""))
+    report = generate(out, spec, frames, catalog=catalog, workers=args.workers, start=args.start, progress=not args.quiet)
     print(
         f"{report.split_dir}: wrote {report.written} frame(s), {report.skipped} already there; "
         f"{report.seconds:.1f} s ({report.frames_per_second:.1f} frames/s with {args.workers} worker(s))"
@@ -251,8 +249,7 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
 def _train(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from caret.dataset import DatasetError
-    from caret.train import PRESETS, CheckpointError, train
+    from caret.train import PRESETS, train
 
     preset = args.preset or ("smoke" if SMOKE else "cpu")
     config = PRESETS[preset]
@@ -265,13 +262,9 @@ def _train(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else runs_dir() / f"train_{preset}"
     if out.exists() and not out.is_dir():
         raise CaretError(f"--out {out} is a file: give a run folder (it will hold last.pt, log.jsonl and config.json)")
-    if _inside(out, data):
-        raise CaretError(f"--out {out} lies inside the dataset {data}: put runs outside it (e.g. runs/)")
-    try:
-        log = train(data, out, config, split=args.split, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)
-    except (DatasetError, CheckpointError) as err:
-        print(f"error: {_one_line(err)}", file=sys.stderr)
-        return 1
+    if _in_dataset_files(out, data):
+        raise CaretError(f"--out {out} lies among the dataset's frames or models ({data}): put runs outside them (e.g. runs/)")
+    log = train(data, out, config, split=args.split, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)
     for row in log:
         terms = "  ".join(f"{k[5:]} {row[k]:.4f}" for k in sorted(row) if k.startswith("loss_"))
         print(f"epoch {row['epoch']:4d} ({row['stage']}): {terms}  lr {row['lr']:.2e}  {row['frames_per_second']:.1f} frames/s")
@@ -299,20 +292,14 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from caret.dataset import DatasetError
     from caret.evaluate import evaluate, format_report, write_report
-    from caret.train import CheckpointError
 
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out) if args.out else Path(args.checkpoint).with_name("evaluation.json")
     out = _output_file(out, inputs=(args.checkpoint,), kind="evaluation report (JSON)", is_kind=_is_report)
-    if _inside(out, data):
-        raise CaretError(f"--out {out} lies inside the dataset {data}: write reports outside it")
-    try:
-        report = evaluate(args.checkpoint, data, args.splits, batch_size=args.batch_size, limit=args.limit, progress=not args.quiet)
-    except (DatasetError, CheckpointError) as err:
-        print(f"error: {_one_line(err)}", file=sys.stderr)
-        return 1
+    if _in_dataset_files(out, data):
+        raise CaretError(f"--out {out} lies among the dataset's frames or models ({data}): write reports outside them")
+    report = evaluate(args.checkpoint, data, args.splits, batch_size=args.batch_size, limit=args.limit, progress=not args.quiet)
     print(f"{args.checkpoint} (epoch {report['epoch']}) on {data}")
     print(format_report(report))
     print(f"report: {write_report(report, out)}")
@@ -359,7 +346,7 @@ def _export(args: argparse.Namespace) -> int:
     import datetime
 
     from caret.io import write_json
-    from caret.train import CheckpointError, export_weights, load_checkpoint
+    from caret.train import export_weights, load_checkpoint
 
     metadata = {
         "source": str(args.checkpoint),
@@ -373,22 +360,18 @@ def _export(args: argparse.Namespace) -> int:
         raise CaretError(f"--out {args.out} ends in .json, the name of the metadata written beside the weights: use e.g. model.pt")
     out = _output_file(args.out, inputs=(args.checkpoint,), kind="exported checkpoint", is_kind=_is_exported)
     _output_file(out.with_suffix(".json"), inputs=(args.checkpoint,), kind="checkpoint metadata (JSON)", is_kind=_is_metadata)
-    try:
-        state = load_checkpoint(Path(args.checkpoint))
-        metadata.update(epoch=state["epoch"], config=json.loads(state["config"]))
+    state = load_checkpoint(Path(args.checkpoint))
+    metadata.update(epoch=state["epoch"], config=json.loads(state["config"]))
+    path = export_weights(args.checkpoint, args.out, metadata)
+    if not args.no_check:
+        import tempfile
+
+        from caret.evaluate import check_figures
+
+        with tempfile.TemporaryDirectory() as workdir:
+            metadata["check"] = {**check_figures(path, workdir), "tolerance": CHECK_TOLERANCE}
+        print(f"check figures (tests/test_shipped_checkpoint.py): {metadata['check']}")
         path = export_weights(args.checkpoint, args.out, metadata)
-        if not args.no_check:
-            import tempfile
-
-            from caret.evaluate import check_figures
-
-            with tempfile.TemporaryDirectory() as workdir:
-                metadata["check"] = {**check_figures(path, workdir), "tolerance": CHECK_TOLERANCE}
-            print(f"check figures (tests/test_shipped_checkpoint.py): {metadata['check']}")
-            path = export_weights(args.checkpoint, args.out, metadata)
-    except CheckpointError as err:
-        print(f"error: {_one_line(err)}", file=sys.stderr)
-        return 1
     sidecar = write_json(path.with_suffix(".json"), metadata)
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB: bf16 weights, config, log) and its metadata {sidecar}")
     return 0
@@ -408,21 +391,17 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
 def _mosaic(args: argparse.Namespace) -> int:
     import cv2
 
-    from caret.dataset import DatasetError, FrameStore
+    from caret.dataset import FrameStore
     from caret.io import write_bytes
     from caret.viz import image_mosaic
 
     if Path(args.out).suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise CaretError(f"--out {args.out}: cannot write that kind of image; end the name in .png or .jpg")
-    if _inside(Path(args.out), Path(args.data)):
-        raise CaretError(f"--out {args.out} lies inside the dataset {args.data}: write the mosaic outside it")
+    if _in_dataset_files(Path(args.out), Path(args.data)):
+        raise CaretError(f"--out {args.out} lies among the dataset's frames or models ({args.data}): write the mosaic outside them")
     out = _output_file(args.out, kind="image", is_kind=lambda p: cv2.imread(str(p)) is not None)
-    try:
-        store = FrameStore(args.data, args.split)
-        images = [store.rgb(i) for i in range(min(args.count, len(store)))]
-    except DatasetError as err:
-        print(f"error: {_one_line(err)}", file=sys.stderr)
-        return 1
+    store = FrameStore(args.data, args.split)
+    images = [store.rgb(i) for i in range(min(args.count, len(store)))]
     ok, encoded = cv2.imencode(out.suffix.lower(), cv2.cvtColor(image_mosaic(images, args.columns), cv2.COLOR_RGB2BGR))
     write_bytes(out, encoded.tobytes())
     print(f"wrote {args.out}: {len(images)} frames of {args.data}/{args.split}")
@@ -442,13 +421,9 @@ def _add_mosaic(sub: argparse._SubParsersAction) -> None:
 def _stats(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from caret.dataset import DatasetError, FrameStore
+    from caret.dataset import FrameStore
 
-    try:
-        store = FrameStore(args.data, args.split)
-    except DatasetError as err:
-        print(f"error: {_one_line(err)}", file=sys.stderr)
-        return 1
+    store = FrameStore(args.data, args.split)
     visib = np.array([a.visib_fract for i in range(len(store)) for a in store.annotations(i)])
     per_category: dict[str, list[float]] = {}
     for i in range(len(store)):

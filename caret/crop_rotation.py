@@ -48,10 +48,6 @@ class CropRotationConfig:
             head then scores every anchor (cross-entropy against soft labels around the truth) and predicts a
             residual rotation per anchor; the hypotheses are ``anchor @ residual`` (``hypotheses`` is unused).
         bin_sigma_deg: width of the soft labels, degrees (0: the anchors' median nearest-neighbour angle).
-        translation: also predict where the object's origin lies, as the crop sees it
-            (:func:`caret.crops.encode_translation`: offset from the crop's centre and scale-invariant depth), by
-            a small MLP on the rotation's features, detached: trained through the shared features, the
-            translation's L1 gradients slowed the rotation's escape from its plateau (docs/training.md, K3).
     """
 
     crop_size: int = 64
@@ -68,7 +64,6 @@ class CropRotationConfig:
     signature_features: int = 0
     bins: int = 0
     bin_sigma_deg: float = 0.0
-    translation: bool = False
 
     def __post_init__(self):
         if self.crop_size < 16 or self.crop_size % 16:
@@ -77,14 +72,12 @@ class CropRotationConfig:
             raise ValueError(f"sizes must be positive: {self}")
 
 
-class CropRotationNet(nn.Module):
-    """``crops (B, C, S, S)``, ``category (B,)`` class index 0..N-1 (and ``signature (B, F)`` when the config
-    has ``signature_features``) -> ``R`` (B, H, 3, 3) the rotations the crops show and ``score`` (B, H); with
-    ``translation``, also ``t_code`` (B, 3), the origin's ``(du, dv, log rho)`` in the crop."""
+class CropEncoder(nn.Module):
+    """``crops (B, C, S, S) -> features (B, hidden)``: a stem and four ResNet stages (w, 2w, 4w, 8w channels, down
+    to S / 16), flattened into an MLP layer."""
 
-    def __init__(self, config: CropRotationConfig = CropRotationConfig()):
+    def __init__(self, config: CropRotationConfig):
         super().__init__()
-        self.config = config
         w, c_in = config.width, 3 + int(config.masked)
         self.stem = nn.Sequential(nn.Conv2d(c_in, w, 3, padding=1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True))
         stages, c = [], w
@@ -93,13 +86,27 @@ class CropRotationNet(nn.Module):
             c = cout
         self.stages = nn.Sequential(*stages)
         side = config.crop_size // 16
+        self.mlp = nn.Sequential(nn.Flatten(), nn.Linear(c * side * side, config.hidden), nn.ReLU(inplace=True))
+
+    def forward(self, crops: Tensor) -> Tensor:
+        return self.mlp(self.stages(self.stem(crops)))
+
+
+def _with_signature(features: Tensor, signature: Tensor | None, config: CropRotationConfig) -> Tensor:
+    """``features (B, hidden)``, with the shape signature ``(B, F)`` appended when the config reads one."""
+    return torch.cat((features, signature.to(features.dtype)), -1) if config.signature_features else features
+
+
+class CropRotationNet(nn.Module):
+    """``crops (B, C, S, S)``, ``category (B,)`` class index 0..N-1 (and ``signature (B, F)`` when the config
+    has ``signature_features``) -> ``R`` (B, H, 3, 3) the rotations the crops show and ``score`` (B, H)."""
+
+    def __init__(self, config: CropRotationConfig = CropRotationConfig()):
+        super().__init__()
+        self.config = config
         H, N = config.bins or config.hypotheses, config.num_categories
-        self.image_mlp = nn.Sequential(nn.Flatten(), nn.Linear(c * side * side, config.hidden), nn.ReLU(inplace=True))
+        self.encoder = CropEncoder(config)
         self.head = nn.Linear(config.hidden + config.signature_features, N * H * 7)
-        self.translation_head = None
-        if config.translation:  # reads the rotation's features without training them (detached; docs/training.md, row K3)
-            F_in = config.hidden + config.signature_features
-            self.translation_head = nn.Sequential(nn.Linear(F_in, config.hidden), nn.ReLU(inplace=True), nn.Linear(config.hidden, N * 3))
         if config.bins:
             self.register_buffer("anchors", anchor_rotations(config.bins), persistent=False)  # (H, 3, 3), deterministic
             self.bin_sigma_deg = config.bin_sigma_deg or float(anchor_spacing_deg(self.anchors))  # once, not per step
@@ -108,9 +115,7 @@ class CropRotationNet(nn.Module):
                 self.head.bias.view(N, H, 7)[..., :6] = torch.tensor([1.0, 0, 0, 0, 1, 0])
 
     def forward(self, crops: Tensor, category: Tensor, signature: Tensor | None = None) -> dict[str, Tensor]:
-        features = self.image_mlp(self.stages(self.stem(crops)))  # (B, hidden)
-        if self.config.signature_features:
-            features = torch.cat((features, signature.to(features.dtype)), -1)
+        features = _with_signature(self.encoder(crops), signature, self.config)  # (B, hidden [+ F])
         out = self.head(features).float()  # (B, N * H * 7); the maps to SO(3) in float32
         B, H = crops.shape[0], self.config.hypotheses
         out = out.reshape(B, self.config.num_categories, -1, 7)[torch.arange(B, device=crops.device), category]
@@ -118,16 +123,34 @@ class CropRotationNet(nn.Module):
         if self.config.bins:
             with torch.autocast(crops.device.type, enabled=False):
                 R = self.anchors @ R  # anchor @ residual, float32
-        result = {"R": R, "score": out[..., 6]}
-        if self.translation_head is not None:
-            code = self.translation_head(features.detach()).float().reshape(B, self.config.num_categories, 3)
-            result["t_code"] = code[torch.arange(B, device=crops.device), category]
-        return result
+        return {"R": R, "score": out[..., 6]}
 
     @staticmethod
     def best(out: dict[str, Tensor]) -> Tensor:
         """The best-scored hypothesis, ``(B, 3, 3)``."""
         return out["R"][torch.arange(out["R"].shape[0], device=out["R"].device), out["score"].argmax(-1)]
+
+
+class CropTranslationNet(nn.Module):
+    """``crops (B, C, S, S)``, ``category (B,)`` (and ``signature (B, F)``) -> ``t_code`` (B, 3): where the
+    object's origin lies as the crop sees it, ``(du, dv, log rho)`` (:func:`caret.crops.encode_translation`).
+
+    It has its own encoder: trained through the rotation branch's features, the translation's L1 gradients slowed
+    the rotation's escape from its plateau about threefold, and on those features detached it learned little
+    (docs/training.md, rows K3 and K4).
+    """
+
+    def __init__(self, config: CropRotationConfig):
+        super().__init__()
+        self.config = config
+        self.encoder = CropEncoder(config)
+        features, N = config.hidden + config.signature_features, config.num_categories
+        self.head = nn.Sequential(nn.Linear(features, config.hidden), nn.ReLU(inplace=True), nn.Linear(config.hidden, N * 3))
+
+    def forward(self, crops: Tensor, category: Tensor, signature: Tensor | None = None) -> Tensor:
+        features = _with_signature(self.encoder(crops), signature, self.config)
+        code = self.head(features).float().reshape(crops.shape[0], self.config.num_categories, 3)
+        return code[torch.arange(crops.shape[0], device=crops.device), category]
 
 
 def anchor_rotations(count: int, candidates: int = 8192, seed: int = 0) -> Tensor:

@@ -23,6 +23,7 @@ absent, and running the same command again completes what is missing.
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import io
 import json
 import math
@@ -283,13 +284,18 @@ def write_frame(split_dir: Path, k: int, frame: Frame, obj_ids: dict[str, int], 
     """Write frame ``k``'s images, masks and finally its ``frame_gt`` record, each atomically."""
     scene, im = frame_location(k, frames_per_scene)
     d = split_dir / f"{scene:06d}"
-    write_bytes(d / "rgb" / f"{im:06d}.jpg", _encode(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), ".jpg"))
     depth = np.round(frame.depth * 1000.0 / DEPTH_SCALE).clip(0, 65535).astype(np.uint16)
-    write_bytes(d / "depth" / f"{im:06d}.png", _png(depth))
-    for gt, _ in enumerate(frame.objects):
-        write_bytes(d / "mask_visib" / f"{im:06d}_{gt:06d}.png", _png(((frame.instance_mask == gt) * 255).astype(np.uint8)))
-    write_bytes(d / "segmentation" / f"{im:06d}.png", _png((frame.instance_mask.astype(np.int32) + 1).astype(np.uint8)))
-    write_json(d / "frame_gt" / f"{im:06d}.json", frame_record(frame, obj_ids))
+    files = {
+        f"rgb/{im:06d}.jpg": _encode(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), ".jpg"),
+        f"depth/{im:06d}.png": _png(depth),
+        **{f"mask_visib/{im:06d}_{gt:06d}.png": _png(((frame.instance_mask == gt) * 255).astype(np.uint8)) for gt in range(len(frame.objects))},
+        f"segmentation/{im:06d}.png": _png((frame.instance_mask.astype(np.int32) + 1).astype(np.uint8)),
+    }
+    for name, data in files.items():
+        write_bytes(d / name, data)
+    record = frame_record(frame, obj_ids)
+    record["caret"]["sha1"] = {name: hashlib.sha1(data).hexdigest() for name, data in files.items()}  # what --repair checks
+    write_json(d / "frame_gt" / f"{im:06d}.json", record)
 
 
 def _frame_done(split_dir: Path, k: int, frames_per_scene: int) -> bool:
@@ -658,7 +664,12 @@ def _pose_from_record(record: dict) -> np.ndarray:
 
 
 def broken_frames(root: str | Path, split: str) -> list[int]:
-    """Frames whose files are missing or do not decode (checked image by image); they can be regenerated."""
+    """Frames whose files are missing or damaged; they can be regenerated.
+
+    A frame's ``frame_gt`` record holds the SHA-1 of every file written with it, so any changed byte is found
+    (also a JPEG body that still decodes); records of older datasets without them fall back to decoding each
+    image.
+    """
     split_dir = Path(root) / split
     spec = SplitSpec.from_json(read_json(split_dir / "split.json"))
     broken = []
@@ -667,11 +678,16 @@ def broken_frames(root: str | Path, split: str) -> list[int]:
         k = int(scene_dir.name) * spec.frames_per_scene + im
         try:
             record = read_json(mark)
+            sums = record.get("caret", {}).get("sha1")
+            if sums:  # every byte of every file, as written
+                if any(hashlib.sha1((scene_dir / name).read_bytes()).hexdigest() != digest for name, digest in sums.items()):
+                    broken.append(k)
+                continue
             files = [scene_dir / "rgb" / f"{im:06d}.jpg", scene_dir / "depth" / f"{im:06d}.png", scene_dir / "segmentation" / f"{im:06d}.png"]
             files += [scene_dir / "mask_visib" / f"{im:06d}_{gt:06d}.png" for gt in range(len(record["gt"]))]
             if any(_decode(f, cv2.IMREAD_UNCHANGED) is None for f in files):
                 broken.append(k)
-        except (ValueError, KeyError, FileNotFoundError):
+        except (ValueError, KeyError, TypeError, AttributeError, OSError):
             broken.append(k)
     return broken
 

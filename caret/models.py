@@ -23,7 +23,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from caret.blocks import BasicBlock, conv3x3
-from caret.crop_rotation import CropRotationConfig, CropRotationNet, make_crops
+from caret.crop_rotation import CropRotationConfig, CropRotationNet, CropTranslationNet, make_crops
 from caret.crops import crop_to_camera, decode_translation, object_extent
 from caret.decode import boxes_from_masks, category_masks, scale_boxes
 from caret.geometry import make_transform
@@ -54,7 +54,8 @@ class CaretConfig:
         translation_input: ``"heatmap"`` (the thesis): the canonical origin from the heatmap's peak and the
             z-map; ``"crop"``: from the crop branch, as an offset in the crop and a depth relative to the crop's
             scale and the object's size (:func:`caret.crops.encode_translation`; needs ``rotation_input ==
-            "crop"``). The heatmap and z-map are still trained and output.
+            "crop"``), by its own small crop network (``translation_width`` channels in its first stage). The
+            heatmap and z-map are still trained and output.
         crop_signature: the crop branch's head also reads the PointNet signature, as the thesis's rotation MLP
             does (``False``: the crop alone; docs/training.md, probe rows K).
     """
@@ -72,6 +73,7 @@ class CaretConfig:
     rotation_input: str = "roi"
     crop: CropRotationConfig = CropRotationConfig()
     translation_input: str = "heatmap"
+    translation_width: int = 16
     crop_signature: bool = True
 
     def __post_init__(self):
@@ -314,12 +316,12 @@ class CaRET(nn.Module):
         self.pointnet = PointNet(config.point_features)
         self.canonical = CanonicalModule(config) if config.canonical else None
         if config.rotation_input == "crop":
-            crop = replace(config.crop, num_categories=n, signature_features=config.point_features if config.crop_signature else 0,
-                           translation=config.translation_input == "crop")  # fmt: skip
+            crop = replace(config.crop, num_categories=n, signature_features=config.point_features if config.crop_signature else 0)
             self.crop_branch = CropRotationNet(crop)
+            self.crop_translation = CropTranslationNet(replace(crop, width=config.translation_width)) if config.translation_input == "crop" else None
             self.branches = nn.ModuleList()
         else:
-            self.crop_branch = None
+            self.crop_branch = self.crop_translation = None
             self.branches = nn.ModuleList(RotationBranch(config, c) for _ in range(n))
 
     def first_stage(self, images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
@@ -365,13 +367,14 @@ class CaRET(nn.Module):
             patches, R_crop_cam, K_crop = crops  # (B, N * k, ...): k crops of each category slot, slot-major
             k = patches.shape[1] // N
             category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
-            rotation = self.crop_branch(patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1))
+            flat = patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1)  # (B * N * k, ...)
+            rotation = self.crop_branch(*flat)
             best = CropRotationNet.best(rotation).unflatten(0, (B, N * k))  # (B, N * k, 3, 3)
             R = crop_to_camera(best, R_crop_cam)[:, ::k]  # the first crop of each slot
             extra = {"R_crop_canon": rotation["R"].unflatten(0, (B, N * k)), "score": rotation["score"].unflatten(0, (B, N * k)),
                      "R_crop_cam": R_crop_cam, "K_crop": K_crop}  # fmt: skip
-            if "t_code" in rotation:
-                code = rotation["t_code"].unflatten(0, (B, N * k))  # (B, N * k, 3)
+            if self.crop_translation is not None:
+                code = self.crop_translation(*flat).unflatten(0, (B, N * k))  # (B, N * k, 3)
                 extent = object_extent(points.float())  # (B, N)
                 extra["t_code"] = code
                 extra["t_cam_canon"] = decode_translation(code[:, ::k], R_crop_cam[:, ::k], K_crop[:, ::k], extent, self.config.crop.crop_size)

@@ -141,11 +141,11 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     # the 60-minute preset (docs/training.md, "The rotation ladder"): rotation and translation from a crop branch
     # on masked, allocentric zoom-in crops (512 anchors + residuals, scale-invariant translation), trained in
-    # units of the diameter from ground-truth masks, with a warm-up and AdamW; 78 epochs take about 56 minutes here
+    # units of the diameter from ground-truth masks, with a warm-up and AdamW; 72 epochs take about 56 minutes here
     "cpu": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
                           rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512)),
-        epochs=78, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
+        epochs=72, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
         canonical_points=96, precision="bf16", channels_last=True, rotation_loss="diameter", crop_repeats=2,
         warmup_steps=200, weight_decay=1e-4,
     ),

@@ -500,9 +500,10 @@ def plot_visibility(visib_fractions: np.ndarray) -> plt.Figure:
 
 
 def plot_training_log(log: list[dict]) -> plt.Figure:
-    """Every loss term of a training log (``caret.train.train``'s return value or its log.jsonl) per epoch."""
+    """Every loss term of a training log (``caret.train.train``'s return value or its log.jsonl) per epoch; terms
+    that are zero throughout (a head the model does not have) are left out."""
     epochs = [row["epoch"] for row in log]
-    terms = sorted(k for k in log[0] if k.startswith("loss_")) if log else []
+    terms = sorted(k for k in log[0] if k.startswith("loss_") and any(row.get(k, 0) for row in log)) if log else []
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for key in terms:
         values = [max(row[key], 1e-8) for row in log]

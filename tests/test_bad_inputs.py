@@ -137,7 +137,7 @@ CASES = [
     ("evaluate out is the checkpoint", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--splits", "train", "--out", f"{w}/run/last.pt"]),
     ("evaluate out is a user file", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--splits", "train", "--out", f"{w}/notes.txt"]),
     ("evaluate out is a folder", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--splits", "train", "--out", f"{w}/user"]),
-    ("evaluate out inside the dataset", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--splits", "train", "--out", f"{w}/data/e.json"]),
+    ("evaluate out inside the dataset", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--splits", "train", "--out", f"{w}/data/train/e.json"]),
     ("evaluate a missing split", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--splits", "nothere", "--out", f"{w}/e.json"]),
     # export
     ("export over its own checkpoint", lambda w: ["export", "--no-check", "--checkpoint", f"{w}/run/last.pt", "--out", f"{w}/run/last.pt"]),

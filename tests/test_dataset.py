@@ -9,6 +9,7 @@ import sys
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -158,13 +159,18 @@ def test_missing_truncated_files_are_named_and_repaired(reference, tmp_path):
     rgb = root / "train" / "000000" / "rgb" / "000002.jpg"
     rgb.write_bytes(rgb.read_bytes()[:-300])  # truncated (a JPEG decoder would return a partial image)
     (root / "train" / "000001" / "segmentation" / "000000.png").unlink()  # missing
+    body = root / "train" / "000000" / "rgb" / "000003.jpg"
+    damaged = bytearray(body.read_bytes())
+    damaged[len(damaged) // 2 : len(damaged) // 2 + 16] = bytes(16)  # a corrupt body of the same length...
+    body.write_bytes(bytes(damaged))
+    assert cv2.imread(str(body)) is not None  # ...that still decodes: only the recorded checksums find it
     store = FrameStore(root, "train")
     with pytest.raises(DatasetError, match="000002.jpg is missing or unreadable.*--repair"):
         store.rgb(2)
     with pytest.raises(DatasetError, match="segmentation/000000.png"):
         store.instance_mask(4)
-    assert broken_frames(root, "train") == [2, 4]
-    assert repair(root, "train") == [2, 4]
+    assert broken_frames(root, "train") == [2, 3, 4]
+    assert repair(root, "train") == [2, 3, 4]
     generate(root, SPEC, N, catalog=CATALOG, workers=1, progress=False)
     assert_same_tree(reference, root)
     scene_gt = root / "train" / "000000" / "scene_gt.json"
