@@ -103,18 +103,20 @@ def _output_file(path: str | Path, *, inputs: tuple = (), kind: str, is_kind=Non
     return out
 
 
-def _is_report(path: Path) -> bool:
+def _json_with(path: Path, key: str) -> bool:
+    """Whether ``path`` holds a JSON object with ``key`` (an output of that kind, which may be replaced)."""
     try:
-        return isinstance(report := json.loads(path.read_text()), dict) and "splits" in report
+        return isinstance(record := json.loads(path.read_text()), dict) and key in record
     except (OSError, ValueError):
         return False
+
+
+def _is_report(path: Path) -> bool:
+    return _json_with(path, "splits")
 
 
 def _is_metadata(path: Path) -> bool:
-    try:
-        return isinstance(record := json.loads(path.read_text()), dict) and "code_version" in record
-    except (OSError, ValueError):
-        return False
+    return _json_with(path, "code_version")
 
 
 def _is_exported(path: Path) -> bool:
@@ -134,6 +136,8 @@ def _race(args: argparse.Namespace) -> int:
     steps = args.steps if args.steps is not None else (20 if SMOKE else 600)
     config = RaceConfig(steps=steps, eval_every=max(1, steps // 20), seed=args.seed)
     out = Path(args.out) if args.out else runs_dir() / "race"
+    if out.exists() and not out.is_dir():
+        raise CaretError(f"--out {out} is a file: give a folder for the race's table and figures")
     print(f"caret race: the rotation race (quat / 6d / 9d), {steps} steps each, seed {args.seed}")
     start = time.perf_counter()
     results = run_race(config, progress=not args.quiet)
@@ -177,6 +181,8 @@ def _quickstart(args: argparse.Namespace) -> int:
 
     config = QuickstartConfig(test_frames=args.frames, train=args.train, workers=args.workers, smoke=SMOKE)
     out = Path(args.out) if args.out else runs_dir() / "quickstart"
+    if out.exists() and not out.is_dir():
+        raise CaretError(f"--out {out} is a file: give a folder for the quickstart's data and report")
     print(f"caret quickstart: render test frames, {'train a short run' if args.train else 'load the shipped checkpoint'}, evaluate, report -> {out}")
     run_quickstart(out, config, progress=not args.quiet)
     return 0
@@ -193,7 +199,7 @@ def _add_quickstart(sub: argparse._SubParsersAction) -> None:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from caret.dataset import SplitSpec, generate, repair
+    from caret.dataset import SplitSpec, check_existing, generate, repair
     from caret.scenes import SceneConfig
     from caret.shapes import build_catalog
 
@@ -210,6 +216,7 @@ def _generate(args: argparse.Namespace) -> int:
     spec = SplitSpec(args.split, instances, args.seed, args.frames_per_scene, scene)
     n_train, n_val, n_test = args.catalog
     catalog = build_catalog(seed=args.catalog_seed, frames=args.frames, n_train=n_train, n_val=n_val, n_test=n_test)
+    check_existing(out, spec, catalog)  # a refused command changes nothing, also with --repair
     if args.repair and (out / args.split / "split.json").exists():
         broken = repair(out, args.split)
         print(f"repair: {len(broken)} broken frame(s) will be rewritten" + (f": {broken[:20]}" if broken else ""))
@@ -299,6 +306,10 @@ def _evaluate(args: argparse.Namespace) -> int:
     out = _output_file(out, inputs=(args.checkpoint,), kind="evaluation report (JSON)", is_kind=_is_report)
     if _in_dataset_files(out, data):
         raise CaretError(f"--out {out} lies among the dataset's frames or models ({data}): write reports outside them")
+    if args.figures and (Path(args.figures).is_file() or _in_dataset_files(Path(args.figures), data)):
+        raise CaretError(f"--figures {args.figures} must be a folder outside the dataset's frames and models")
+    if any(c in args.figure_prefix for c in "/\\") or args.figure_prefix.startswith("."):
+        raise CaretError(f"--figure-prefix {args.figure_prefix!r} must be a plain file-name prefix (no folders)")
     report = evaluate(args.checkpoint, data, args.splits, batch_size=args.batch_size, limit=args.limit, progress=not args.quiet)
     print(f"{args.checkpoint} (epoch {report['epoch']}) on {data}")
     print(format_report(report))
@@ -478,6 +489,7 @@ def _rotation_ladder(args: argparse.Namespace) -> int:
     config = LadderConfig(branch=branch, seconds=args.seconds, batch_size=args.batch_size, lr=args.lr, train_frames=args.frames, seed=args.seed,
                            eval_every_s=args.eval_every)  # fmt: skip
     out = Path(args.out) if args.out else runs_dir() / "rotation_ladder.json"
+    out = _output_file(out, inputs=(args.data,), kind="ladder log (JSON)", is_kind=lambda p: _json_with(p, "log"))
     result = run_ladder(args.data, config, train_split=args.split, test_split=args.test_split, out=out)
     print(f"wrote {out} ({result['samples_per_second']} samples/s)")
     return 0
@@ -519,7 +531,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _one_line(err: BaseException) -> str:
-    return " ".join(str(err).split()) or type(err).__name__
+    """The message on one line; for an error re-raised from a DataLoader worker, the worker's own message."""
+    text = str(err)
+    if "Original Traceback" in text:  # torch's ExceptionWrapper: the original error is the last line
+        text = text.strip().splitlines()[-1].split(": ", 1)[-1]
+    return " ".join(text.split()) or type(err).__name__
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -543,7 +559,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         if debug:
             raise
-        print("error: interrupted; every file written so far is complete: rerun the same command to continue", file=sys.stderr)
+        print("error: interrupted; every file written so far is complete: rerun the same command to continue (train: add --resume)", file=sys.stderr)
         return 130
     except (CaretError, ValueError, OSError) as err:  # bad input: the message says what to do
         if debug:

@@ -136,8 +136,8 @@ class CropTranslationNet(nn.Module):
     object's origin lies as the crop sees it, ``(du, dv, log rho)`` (:func:`caret.crops.encode_translation`).
 
     It has its own encoder: trained through the rotation branch's features, the translation's L1 gradients slowed
-    the rotation's escape from its plateau about threefold, and on those features detached it learned little
-    (docs/training.md, rows K3 and K4).
+    the rotation's escape from its plateau, and on those features detached it learned little (docs/training.md,
+    rows K3 and K4). It shares the PointNet signature with the rotation branch.
     """
 
     def __init__(self, config: CropRotationConfig):
@@ -208,7 +208,7 @@ def anchor_spacing_deg(anchors: Tensor) -> Tensor:
 def make_crops(
     images: Tensor, owners: Tensor, frame: Tensor, gt: Tensor, boxes: Tensor, K: Tensor, config: CropRotationConfig,
     generator: torch.Generator | None = None,
-) -> tuple[Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """Crops for the network and their cameras.
 
     Args:

@@ -175,6 +175,21 @@ def _refuse_foreign_folder(root: Path) -> None:
                            "give a new or empty folder, or a caret dataset, as --out")  # fmt: skip
 
 
+def check_existing(root: str | Path, spec: SplitSpec, catalog: Catalog) -> None:
+    """Refuse, before anything is written, a folder that :func:`generate` must not write into: a file, a
+    non-empty folder that is not a caret dataset, a dataset of another catalog, a split of other settings.
+
+    Raises:
+        DatasetError: with the differences and what to do.
+    """
+    root = Path(root)
+    _refuse_foreign_folder(root)
+    if (root / "dataset.json").exists():
+        _check_record(root / "dataset.json", _catalog_record(catalog), "shapes (catalog)")
+    if (root / spec.split / "split.json").exists():
+        _check_record(root / spec.split / "split.json", spec.to_json(), "split settings")
+
+
 def write_models(root: Path, catalog: Catalog) -> None:
     """Write ``dataset.json``, ``categories.json``, ``models/`` and ``models_points/`` (skipping what exists).
 
@@ -416,8 +431,8 @@ def generate(
         DatasetError: if ``root`` holds a dataset with other settings.
     """
     root = Path(root)
-    _refuse_foreign_folder(root)
     catalog = catalog or build_catalog()
+    check_existing(root, spec, catalog)  # before anything is written
     split_dir = root / spec.split
     write_models(root, catalog)
     if (split_dir / "split.json").exists():

@@ -8,7 +8,3 @@ command line prints such errors as one ``error:`` line without a traceback (``--
 
 class CaretError(Exception):
     """An error caused by the user's input; its message says what is wrong and what to do."""
-
-
-class ConfigError(CaretError, ValueError):
-    """A setting out of its range, or settings that do not go together."""

@@ -62,9 +62,13 @@ def load_model(checkpoint: str | Path, device: torch.device | None = None) -> tu
         caret.train.CheckpointError: for a missing, corrupt or foreign file.
     """
     state = load_checkpoint(Path(checkpoint))
-    config = TrainConfig.from_json(json.loads(state["config"]))
-    model = CaRET(config.model)
-    model.load_state_dict(state["model"])
+    try:
+        config = TrainConfig.from_json(json.loads(state["config"]))
+        model = CaRET(config.model)
+        model.load_state_dict(state["model"])
+    except (TypeError, ValueError, KeyError, RuntimeError) as err:  # fields or weights of another caret version
+        raise CheckpointError(f"{checkpoint} was written by another version of caret ({type(err).__name__}: "
+                              f"{' '.join(str(err).split())[:200]}); train it again with this one") from None  # fmt: skip
     model.to(device or default_device()).eval()
     return model, config, state
 
@@ -273,6 +277,15 @@ def evaluate(
     return {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": config.to_json(), "splits": summaries}
 
 
+def _numbers(figures: dict[str, Any]) -> dict[str, Any]:
+    """A report's figures with ``null`` (a NaN in strict JSON) and absent keys (older reports) as NaN."""
+    keys = ("add_auc", "adds_auc", "accuracy_0.1d", "median_rotation_deg", "median_axis_deg", "median_translation_cm", "median_pixel_error")
+    nan = lambda x: math.nan if x is None else x  # noqa: E731
+    out = {**figures, **{k: nan(figures.get(k)) for k in keys}}
+    out["gt_translation"] = {k: nan(v) for k, v in figures.get("gt_translation", {"adds_auc": None}).items()}
+    return out
+
+
 def format_report(report: dict[str, Any]) -> str:
     """The report as text tables, one per split, in the layout of the thesis's Tables 5.1 and 5.2."""
     lines = []
@@ -283,12 +296,13 @@ def format_report(report: dict[str, Any]) -> str:
         categories = sorted(result["categories"].items(), key=lambda item: CATEGORIES.index(item[0]) if item[0] in CATEGORIES else len(CATEGORIES))
         rows = categories + [("all", result["all"])]
         for name, c in rows:
+            c = _numbers(c)
             lines.append(
                 f"{name:<10}{c['n']:>5}{c['add_auc']:>9.1f}{c['adds_auc']:>11.1f}{c['accuracy_0.1d'] * 100:>7.1f}%"
-                f"{c['median_rotation_deg']:>8.1f}°{c.get('median_axis_deg', math.nan):>8.1f}°{c['median_translation_cm']:>6.1f}cm{c['median_pixel_error']:>8.1f}"
+                f"{c['median_rotation_deg']:>8.1f}°{c['median_axis_deg']:>8.1f}°{c['median_translation_cm']:>6.1f}cm{c['median_pixel_error']:>8.1f}"
                 f"{c['gt_translation']['adds_auc']:>9.1f}"
             )
-        m = result["mean"]
+        m = _numbers(result["mean"])
         lines.append(f"{'mean':<10}{'':>5}{m['add_auc']:>9.1f}{m['adds_auc']:>11.1f}{m['accuracy_0.1d'] * 100:>7.1f}%{'':>34}{m['gt_translation']['adds_auc']:>9.1f}")
     lines += ["", "AUC to 10 cm (x100); acc.1d: ADD(-S) < 10% of the diameter; medians of rotation (deg), of the",
               "symmetry axis's angle (deg; the bottle's rotation error), translation and origin pixel error;",

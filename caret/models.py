@@ -377,7 +377,8 @@ class CaRET(nn.Module):
                 code = self.crop_translation(*flat).unflatten(0, (B, N * k))  # (B, N * k, 3)
                 extent = object_extent(points.float())  # (B, N)
                 extra["t_code"] = code
-                extra["t_cam_canon"] = decode_translation(code[:, ::k], R_crop_cam[:, ::k], K_crop[:, ::k], extent, self.config.crop.crop_size)
+                with torch.autocast(images.device.type, enabled=False):  # metres: float32, not bf16
+                    extra["t_cam_canon"] = decode_translation(code[:, ::k].float(), R_crop_cam[:, ::k].float(), K_crop[:, ::k].float(), extent, self.config.crop.crop_size)
             if rois is None:
                 rois = torch.zeros(B, N, 4, device=images.device)  # unused by the crop branch
         else:

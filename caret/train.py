@@ -116,6 +116,8 @@ class TrainConfig:
             raise ValueError(f"rotation_loss must be 'scene' or 'diameter', not {self.rotation_loss!r}")
         if self.rotation_loss == "diameter" and self.model.rotation_input != "crop":
             raise ValueError("rotation_loss='diameter' trains the crop branch's hypotheses: set model.rotation_input='crop'")
+        if self.model.translation_input == "crop" and self.rotation_loss != "diameter":
+            raise ValueError("model.translation_input='crop' is trained with the crop branch's loss: set rotation_loss='diameter'")
         if self.precision not in ("fp32", "bf16"):
             raise ValueError(f"precision must be 'fp32' or 'bf16', not {self.precision!r}")
         if self.channels_last and self.model.width == 8:
@@ -281,7 +283,11 @@ def training_step(
             if "t_code" in out:  # L1 on (du, dv, log rho) of the canonical origin in each crop
                 extent = each(object_extent(noisy))
                 code_true = encode_translation(each(translation_of(T_cam_canon_true)), out["R_crop_cam"], out["K_crop"], extent, net.config.crop.crop_size)
-                terms["translation"] = (out["t_code"][s] - code_true[s]).abs().sum(-1).mean()
+                # an object almost wholly outside the image can have its origin beside or behind the crop's camera
+                # (no finite log-depth): such crops teach no translation
+                usable = s & torch.isfinite(code_true).all(-1) & (code_true[..., :2].abs() <= 1).all(-1)
+                if bool(usable.any()):
+                    terms["translation"] = (out["t_code"][usable] - code_true[usable]).abs().sum(-1).mean()
         else:
             terms["scene"] = scene_loss(T_cam_noise_pred[sel], T_cam_noise_true[sel], noisy[sel], symmetric[sel]).mean()
         canon_points = _subsample(noisy, config.canonical_points, generator)
@@ -357,6 +363,15 @@ def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | Non
     return write_bytes(Path(out), buffer.getvalue())
 
 
+def _normalised(record: dict) -> dict:
+    """A stored config as this version writes it (fields added since then take their defaults); the record
+    itself where it no longer reads (the mismatch is then reported key by key)."""
+    try:
+        return json.loads(json.dumps(TrainConfig.from_json(record).to_json()))
+    except (TypeError, ValueError, KeyError):
+        return record
+
+
 def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
     """Read a checkpoint (``weights_only=True``), checking it against ``config`` when given.
 
@@ -374,8 +389,8 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
         raise CheckpointError(f"{path} is not a readable checkpoint ({type(err).__name__}: {err}); delete it, or restore a copy") from None
     if not isinstance(state, dict) or state.get("format") != 1:
         raise CheckpointError(f"{path} is not a caret checkpoint of this version")
-    if config is not None and json.loads(state["config"]) != json.loads(json.dumps(config.to_json())):
-        found, asked = json.loads(state["config"]), json.loads(json.dumps(config.to_json()))
+    if config is not None and _normalised(json.loads(state["config"])) != json.loads(json.dumps(config.to_json())):
+        found, asked = _normalised(json.loads(state["config"])), json.loads(json.dumps(config.to_json()))
         keys = sorted(k for k in set(found) | set(asked) if found.get(k) != asked.get(k))
         raise CheckpointError(f"{path} was written for another configuration (differs in {keys}): use the same settings to resume, or another --out")
     return state
@@ -447,11 +462,11 @@ def train(
     for epoch in range(start_epoch, min(config.epochs, stop_after or config.epochs)):
         row = _train_epoch(runner, model, optimizer, dataset, config, epoch, device, progress and rank == 0, rank, world)
         row["lr"] = optimizer.param_groups[0]["lr"]
+        if not all(bool(torch.isfinite(v).all()) for v in model.state_dict().values() if v.is_floating_point()):
+            raise TrainingError(f"the weights became non-finite in epoch {epoch + 1}; {checkpoint} is kept as it was: lower the learning rate")
         row["canonical_poses"] = canonical_poses(model, known, config.num_points)
         scheduler.step()
         log.append(row)
-        if not all(bool(torch.isfinite(p).all()) for p in model.parameters()):
-            raise TrainingError(f"the weights became non-finite in epoch {epoch + 1}; {checkpoint} is kept as it was: lower the learning rate")
         if rank == 0:
             save_checkpoint(checkpoint, model, optimizer, scheduler, epoch + 1, config, log)
             write_bytes(out / "log.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in log).encode())

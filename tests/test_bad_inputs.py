@@ -196,7 +196,9 @@ def test_there_are_at_least_fifty_cases():
 
 
 def test_debug_shows_the_traceback(world):
-    with pytest.raises(Exception):
+    from caret.dataset import DatasetError
+
+    with pytest.raises(DatasetError):
         main(["stats", "--data", f"{world}/bad_gt_wrong_shape", "--debug"])
 
 

@@ -140,6 +140,12 @@ def test_generate_command_writes_resumes_and_refuses_other_settings(tmp_path, ca
     assert "not a caret dataset" in capsys.readouterr().err
 
 
+def test_json_is_strict(tmp_path):
+    path = io.write_json(tmp_path / "r.json", {"a": float("nan"), "b": [1.0, float("inf")], "c": {"d": -float("inf")}})
+    reject = lambda constant: pytest.fail(f"non-standard JSON constant {constant}")  # noqa: E731
+    assert json.loads(path.read_text(), parse_constant=reject) == {"a": None, "b": [1.0, None], "c": {"d": None}}
+
+
 def test_atomic_writes_have_ordinary_permissions(tmp_path):
     path = io.write_bytes(tmp_path / "f.bin", b"data")
     mask = os.umask(0)

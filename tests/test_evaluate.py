@@ -88,6 +88,7 @@ def test_summaries_known_answers():
         "add_gt_t": torch.zeros(n, dtype=torch.float64),
         "adds_gt_t": torch.zeros(n, dtype=torch.float64),
         "rotation_error": torch.tensor([5.0] * 5 + [175.0] * 5, dtype=torch.float64),
+        "axis_error": torch.tensor([4.0] * 5 + [2.0] * 5, dtype=torch.float64),  # a bottle turned about its axis
         "translation_error": torch.full((n,), 0.03, dtype=torch.float64),
         "pixel": torch.zeros(n, 2, dtype=torch.float64),
         "true_pixel": torch.tensor([[3.0, 4.0]] * n, dtype=torch.float64),  # 5 px off
@@ -101,6 +102,7 @@ def test_summaries_known_answers():
     assert drill["flips_over_150deg"] == 0.0 and bottle["flips_over_150deg"] == 1.0
     assert bottle["rotation_histogram"][-1] == 5 and len(bottle["rotation_histogram"]) == len(ROTATION_BINS) - 1
     assert drill["median_translation_cm"] == pytest.approx(3.0) and drill["median_pixel_error"] == pytest.approx(5.0)
+    assert bottle["median_axis_deg"] == pytest.approx(2.0) and bottle["median_rotation_deg"] == pytest.approx(175.0)
     assert drill["pixel_accuracy"][4] == 0.0 and drill["pixel_accuracy"][5] == 1.0
     assert report["mean"]["add_auc"] == pytest.approx(76.0)
     assert set(report["categories"]) == {"drill", "bottle"}  # absent categories are left out, not reported as 0
@@ -124,12 +126,16 @@ def test_evaluate_checkpoint_and_cli(data, tmp_path, capsys):
     a = predict(model, data_split, num_points=config.num_points, batch_size=1)
     b = predict(model, data_split, num_points=config.num_points, batch_size=4)
     assert torch.allclose(a["adds"], b["adds"], atol=1e-5) and torch.equal(a["frame"], b["frame"])
+    assert (a["axis_error"] <= a["rotation_error"] + 1e-6).all()  # an axis turns by at most the rotation's angle
 
     out = tmp_path / "report.json"
     figures = tmp_path / "figures"
     assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "test_known", "--out", str(out), "--quiet", "--figures", str(figures), "--figure-prefix", "m_"]) == 0
     assert sorted(p.name for p in figures.iterdir()) == ["m_pixel_accuracy.png", "m_rotation_errors.png", "m_training_log.png"]
-    assert json.loads(out.read_text())["splits"]["test_known"]["all"]["n"] == split["all"]["n"]
+    stored = json.loads(out.read_text())
+    assert stored["splits"]["test_known"]["all"]["n"] == split["all"]["n"]
+    stored["splits"]["test_known"]["all"]["median_axis_deg"] = None  # strict JSON's NaN
+    assert "nan" in format_report(stored)
     assert "ADD-S AUC" in capsys.readouterr().out
     assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--quiet"]) == 1
     assert "does not exist" in capsys.readouterr().err

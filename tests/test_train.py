@@ -97,6 +97,26 @@ def test_resume_continues_exactly(data, tmp_path, schedule):
         assert not all(torch.equal(a["model"][k], plain["model"][k]) for k in a["model"])
 
 
+def test_a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint(data, tmp_path, monkeypatch):
+    from caret import train as train_module
+    from caret.train import TrainingError
+
+    config = dataclasses.replace(SMOKE, epochs=2)
+    train(data, tmp_path / "run", config, progress=False, stop_after=1)
+    before = (tmp_path / "run" / "last.pt").read_bytes()
+    real = train_module.training_step
+
+    def poisoned(*args, **kwargs):
+        result = real(*args, **kwargs)
+        result.terms["z"], result.terms["total"] = float("nan"), float("nan")
+        return result
+
+    monkeypatch.setattr(train_module, "training_step", poisoned)
+    with pytest.raises(TrainingError, match="non-finite loss in epoch 2, step 1 .*z nan"):
+        train(data, tmp_path / "run", config, progress=False, resume=True)
+    assert (tmp_path / "run" / "last.pt").read_bytes() == before
+
+
 def test_checkpoint_errors(data, tmp_path):
     config = dataclasses.replace(SMOKE, epochs=1)
     train(data, tmp_path / "run", config, progress=False)
