@@ -166,11 +166,12 @@ def _refuse_foreign_folder(root: Path) -> None:
     """``generate`` writes only into a new or empty folder or a caret dataset, never over the user's files.
 
     Raises:
-        DatasetError: ``root`` is a file, or a non-empty folder without a ``dataset.json``.
+        DatasetError: ``root`` is a file, or a folder without a ``dataset.json`` that holds anything but hidden
+            entries (a texture cache, temporaries).
     """
     if root.exists() and not root.is_dir():
         raise DatasetError(f"{root} is a file: give a dataset folder (new, empty, or a caret dataset) as --out")
-    if root.is_dir() and not (root / "dataset.json").exists() and any(root.iterdir()):
+    if root.is_dir() and not (root / "dataset.json").exists() and any(not p.name.startswith(".") for p in root.iterdir()):
         raise DatasetError(f"{root} is not empty and holds no caret dataset (no dataset.json): nothing was written; "
                            "give a new or empty folder, or a caret dataset, as --out")  # fmt: skip
 
