@@ -310,7 +310,7 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise CaretError(f"--figures {args.figures} must be a folder outside the dataset's frames and models")
     if any(c in args.figure_prefix for c in "/\\") or args.figure_prefix.startswith("."):
         raise CaretError(f"--figure-prefix {args.figure_prefix!r} must be a plain file-name prefix (no folders)")
-    report = evaluate(args.checkpoint, data, args.splits, batch_size=args.batch_size, limit=args.limit, progress=not args.quiet)
+    report = evaluate(args.checkpoint, data, args.splits, batch_size=args.batch_size, limit=args.limit, progress=not args.quiet, true_masks=args.true_masks)
     print(f"{args.checkpoint} (epoch {report['epoch']}) on {data}")
     print(format_report(report))
     print(f"report: {write_report(report, out)}")
@@ -334,6 +334,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--limit", type=POSITIVE, default=None, help="only the first LIMIT frames of each split")
     p.add_argument("--figures", default=None, metavar="DIR", help="also write pixel accuracy, rotation-error and training-log figures here")
     p.add_argument("--figure-prefix", default="", help="prefix of the figures' file names")
+    p.add_argument("--true-masks", action="store_true", help="crop models: cut the crops at the true masks (the pose branches without the segmentation's errors)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_evaluate)
 

@@ -33,7 +33,7 @@ from caret.dataset import PoseDataset
 from caret.decode import decode
 from caret.geometry import invert_transform, make_transform, project, translation_of
 from caret.io import write_json
-from caret.models import CaRET
+from caret.models import CaRET, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import repo_root
 from caret.shapes import CATEGORIES
@@ -130,6 +130,7 @@ def predict(
     device: torch.device | None = None,
     progress: bool = False,
     limit: int | None = None,
+    true_masks: bool = False,
 ) -> dict[str, Tensor]:
     """Run ``model`` over a split; one row per (frame, category) whose object is in the frame.
 
@@ -143,6 +144,8 @@ def predict(
         device: default: the model's.
         progress: show a progress bar.
         limit: evaluate only the first ``limit`` frames.
+        true_masks: crop models only: cut the crops at the ground-truth masks instead of the predicted
+            segmentation (a diagnosis: the pose branches' error without the segmentation's).
 
     Returns:
         Rows (R = objects): ``frame``, ``category`` (1..N), ``obj_id``, ``symmetric``, ``diameter``,
@@ -160,9 +163,15 @@ def predict(
     rows: dict[str, list[Tensor]] = {}
     first = 0
     for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
-        index, _ = category_slots(batch["category"], N)
+        index, present = category_slots(batch["category"], N)
         points = _gather(batch["points"], index)[..., :num_points, :].contiguous()  # (B, N, P', 3)
-        outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device))
+        crops = None
+        if true_masks:
+            if model.crop_branch is None:
+                raise ValueError("true_masks needs a model with the crop branch (rotation_input='crop')")
+            owner = (batch["instance_mask"].long()[:, None] == index[..., None, None]) & present[..., None, None]  # (B, N, H, W)
+            crops = tuple(x.to(device) for x in crop_inputs(batch["image"], owner, batch["K"], model.config.crop))
+        outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device), crops=crops)
         for key, value in rows_from_outputs({k: v.float().cpu() for k, v in outputs.items()}, batch, N, first).items():
             rows.setdefault(key, []).append(value)
         first += batch["image"].shape[0]
@@ -238,6 +247,7 @@ def evaluate_splits(
     limit: int | None = None,
     device: torch.device | None = None,
     progress: bool = False,
+    true_masks: bool = False,
 ) -> tuple[dict[str, Any], dict[str, dict[str, Tensor]]]:
     """:func:`predict` and :func:`summarise` on each split of a dataset folder.
 
@@ -247,7 +257,7 @@ def evaluate_splits(
     summaries, rows_of = {}, {}
     for split in splits:
         dataset = PoseDataset(data, split, sizes=None)
-        rows = predict(model, dataset, num_points=config.num_points, batch_size=batch_size, device=device, progress=progress, limit=limit)
+        rows = predict(model, dataset, num_points=config.num_points, batch_size=batch_size, device=device, progress=progress, limit=limit, true_masks=true_masks)
         frames = len(dataset) if limit is None else min(limit, len(dataset))
         summaries[split], rows_of[split] = {"frames": frames, **summarise(rows)}, rows
     return summaries, rows_of
@@ -262,8 +272,12 @@ def evaluate(
     limit: int | None = None,
     device: torch.device | None = None,
     progress: bool = False,
+    true_masks: bool = False,
 ) -> dict[str, Any]:
     """Evaluate a checkpoint on stored splits (by default known, then unknown instances).
+
+    ``true_masks`` cuts a crop model's crops at the ground-truth masks (:func:`predict`): the report then says
+    ``"true_masks": true``, and its errors are those of the pose branches alone.
 
     Returns:
         ``{"checkpoint", "epoch", "config", "splits": {split: summarise(...) + {"frames"}}}``.
@@ -273,8 +287,9 @@ def evaluate(
         caret.dataset.DatasetError: a split is missing or damaged.
     """
     model, config, state = load_model(checkpoint, device)
-    summaries, _ = evaluate_splits(model, config, data, splits, batch_size=batch_size, limit=limit, device=device, progress=progress)
-    return {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": config.to_json(), "splits": summaries}
+    summaries, _ = evaluate_splits(model, config, data, splits, batch_size=batch_size, limit=limit, device=device, progress=progress, true_masks=true_masks)
+    report = {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": config.to_json(), "splits": summaries}
+    return {**report, "true_masks": True} if true_masks else report
 
 
 def _numbers(figures: dict[str, Any]) -> dict[str, Any]:

@@ -172,3 +172,12 @@ def test_crop_translation_is_decoded_and_fits_a_tiny_set(tiny):
     assert torch.allclose(out["t_cam_canon"], expected, atol=1e-6)
     decoded = decode(out, batch["K"], tuple(batch["image"].shape[-2:]))
     assert torch.equal(decoded["t_cam_canon"], out["t_cam_canon"]) and torch.allclose(decoded["depth"], out["t_cam_canon"][..., 2])
+    # evaluation with the crops cut at the true masks, not at the (untrained) predicted segmentation
+    from caret.dataset import PoseDataset
+    from caret.evaluate import predict
+
+    split = PoseDataset(tiny, "train", sizes=None)
+    true, predicted = (predict(model, split, num_points=64, limit=2, true_masks=flag) for flag in (True, False))
+    assert torch.isfinite(true["T_est"]).all() and not torch.allclose(true["T_est"], predicted["T_est"])
+    with pytest.raises(ValueError, match="crop branch"):
+        predict(CaRET(PRESETS["smoke"].model), split, num_points=64, limit=1, true_masks=True)
