@@ -38,6 +38,7 @@ from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets
+from caret.decode import category_masks
 from caret.crop_rotation import CropRotationConfig, branch_loss
 from caret.crops import encode_translation, object_extent
 from caret.errors import CaretError
@@ -82,6 +83,8 @@ class TrainConfig:
         rotation_loss: ``"scene"`` (the thesis): SceneLoss in m^2, weighted by ``alpha``; ``"diameter"``: the
             point distance in units of the object's diameter, not squared, over the crop branch's hypotheses
             (:func:`caret.crop_rotation.branch_loss`; needs ``model.rotation_input == "crop"``).
+        crop_masks: where the crop branches' training crops come from: ``"true"`` masks, or the network's own
+            ``"predicted"`` segmentation (detached), as at test time (docs/training.md, the cpu run).
         warmup_steps: the learning rate rises linearly over this many steps (0: none, the thesis).
         weight_decay: AdamW's decoupled weight decay (0: plain Adam, the thesis).
     """
@@ -108,6 +111,7 @@ class TrainConfig:
     channels_last: bool = False
     rotation_loss: str = "scene"
     crop_repeats: int = 1
+    crop_masks: str = "true"
     warmup_steps: int = 0
     weight_decay: float = 0.0
 
@@ -123,6 +127,8 @@ class TrainConfig:
         if self.channels_last and self.model.width == 8:
             # torch 2.13's CPU backward of the 1x1 stride-2 shortcut with 8 channels aborts on channels-last input
             raise ValueError("channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width")
+        if self.crop_masks not in ("true", "predicted"):
+            raise ValueError(f"crop_masks must be 'true' or 'predicted', not {self.crop_masks!r}")
         if self.warmup_steps < 0 or not self.weight_decay >= 0:
             raise ValueError(f"warmup_steps and weight_decay must be >= 0: {self.warmup_steps}, {self.weight_decay}")
         if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
@@ -240,6 +246,10 @@ def training_step(
     crops = None
     if net.config.rotation_input == "crop":  # ground-truth masks, jittered boxes, rolled crops
         owner = (batch["instance_mask"].long()[:, None] == index[..., None, None]) & present[..., None, None]  # (B, N, H, W)
+        if config.crop_masks == "predicted":  # the crops the branches will see at test time
+            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+                seg_logits = net.first_stage(images)[1]["seg_logits"]
+            owner = category_masks(seg_logits.float()) & present[..., None, None]  # (B, N, H/2, W/2)
         crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator, repeats=config.crop_repeats)
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
         out = model(images, noisy, crops=crops)

@@ -181,3 +181,23 @@ def test_crop_translation_is_decoded_and_fits_a_tiny_set(tiny):
     assert torch.isfinite(true["T_est"]).all() and not torch.allclose(true["T_est"], predicted["T_est"])
     with pytest.raises(ValueError, match="crop branch"):
         predict(CaRET(PRESETS["smoke"].model), split, num_points=64, limit=1, true_masks=True)
+
+
+def test_training_crops_from_the_predicted_segmentation(tiny, monkeypatch):
+    """crop_masks='predicted' cuts the training crops where the network's own segmentation puts the objects."""
+    import caret.train as train_module
+
+    with pytest.raises(ValueError, match="crop_masks"):
+        TrainConfig(crop_masks="guessed")
+    batch = first_batch(tiny)
+    seen = []
+    real = train_module.crop_inputs
+    monkeypatch.setattr(train_module, "crop_inputs", lambda images, masks, *a, **k: seen.append(masks) or real(images, masks, *a, **k))
+    torch.manual_seed(0)
+    model = CaRET(CONFIG)
+    for masks in ("true", "predicted"):
+        config = replace(PRESETS["smoke"], model=CONFIG, rotation_loss="diameter", crop_masks=masks)
+        assert torch.isfinite(training_step(model, batch, config, torch.Generator().manual_seed(0)).loss)
+    true, predicted = seen
+    assert true.shape[-1] == batch["image"].shape[-1] and predicted.shape[-1] == batch["image"].shape[-1] // 2  # the segmentation's grid
+    assert not torch.equal(true[..., ::2, ::2], predicted)
