@@ -190,7 +190,7 @@ def _quickstart(args: argparse.Namespace) -> int:
 
 def _add_quickstart(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("quickstart", help="the first thing to run: render test frames, load (or --train) a model, evaluate, write a report")
-    p.add_argument("--train", action="store_true", help="train a short cpu run (3-4 minutes on 2 cores) instead of loading the shipped checkpoint")
+    p.add_argument("--train", action="store_true", help="train a short run of the cpu preset (8 epochs of 250 frames) instead of loading the shipped checkpoint")
     p.add_argument("--frames", type=_number(int, 1, 10_000), default=48, help="frames of each test split")
     p.add_argument("--workers", type=_number(int, 1, 256), default=2, help="rendering processes")
     p.add_argument("--out", default=None, help="output folder (default: runs/quickstart)")

@@ -331,7 +331,7 @@ class CaRET(nn.Module):
         return features, {"seg_logits": seg, "zmap": self.z_head(features), "heatmap_logits": self.heat_head(features)}
 
     def forward(
-        self, images: Tensor, points: Tensor, rois: Tensor | None = None, *, K: Tensor | None = None, crops: tuple[Tensor, Tensor] | None = None
+        self, images: Tensor, points: Tensor, rois: Tensor | None = None, *, K: Tensor | None = None, crops: tuple[Tensor, Tensor, Tensor] | None = None
     ) -> dict[str, Tensor]:
         """Run both stages.
 

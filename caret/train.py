@@ -84,7 +84,8 @@ class TrainConfig:
             point distance in units of the object's diameter, not squared, over the crop branch's hypotheses
             (:func:`caret.crop_rotation.branch_loss`; needs ``model.rotation_input == "crop"``).
         crop_masks: where the crop branches' training crops come from: ``"true"`` masks, or the network's own
-            ``"predicted"`` segmentation (detached), as at test time (docs/training.md, the cpu run).
+            ``"predicted"`` segmentation (detached), as at test time (docs/training.md, the cpu run); this costs
+            one more forward pass of the first stage per step, without gradients.
         warmup_steps: the learning rate rises linearly over this many steps (0: none, the thesis).
         weight_decay: AdamW's decoupled weight decay (0: plain Adam, the thesis).
     """
