@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import numpy as np
 import torch
 
 from caret.geometry import make_transform
@@ -183,10 +184,57 @@ def bench_train(
     return "\n".join(lines)
 
 
+def bench_rest(frames: int = 100, size: int = 256, **_) -> str:
+    """How objects come to rest: the lowest vertex of each settled object above the ground, per category.
+
+    ``frames`` objects of each category are dropped alone (their lowest vertex should touch the ground: 0 mm),
+    then ``frames`` piles of the default scene are dropped (no object may sink below the ground; those on the
+    ground touch it, the rest lie on others).
+    """
+    from caret.scenes import SceneConfig, SceneRenderer, choose_scene
+    from caret.shapes import CATEGORIES, build_catalog, distractor_paths
+
+    catalog = build_catalog()
+    config = SceneConfig(width=size, height=size)
+    alone: dict[str, list[float]] = {c: [] for c in CATEGORIES}
+    piled: dict[str, list[float]] = {c: [] for c in CATEGORIES}
+    start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as cache, SceneRenderer(config, cache) as renderer:
+        for c, category in enumerate(CATEGORIES):
+            instances = catalog.instances("train", category)
+            for i in range(frames):
+                instance = instances[i % len(instances)]
+                pile = renderer.build_pile([instance], [], np.random.default_rng([0, c, i]))
+                alone[category].append(_lowest_mm(instance, pile.T_world_objs[0]))
+        pool = {c: catalog.instances("train", c) for c in CATEGORIES}
+        distractors = distractor_paths()
+        for i in range(frames):
+            rng = np.random.default_rng([1, i])
+            instances, extra = choose_scene(rng, pool, distractors, config)
+            pile = renderer.build_pile(instances, extra, rng)
+            for instance, T in zip(pile.instances, pile.T_world_objs):
+                piled[instance.category].append(_lowest_mm(instance, T))
+    lines = [f"rest: lowest vertex of each settled object above the ground (mm), {frames} objects alone and {frames} piles per category",
+             f"{'category':<10}{'alone: median':>14}{'min':>8}{'max':>8}{'within 1 mm':>13}{'piles: min':>12}{'on ground':>11}"]  # fmt: skip
+    for category in CATEGORIES:
+        a, b = np.array(alone[category]), np.array(piled[category])
+        lines.append(f"{category:<10}{np.median(a):>14.2f}{a.min():>8.2f}{a.max():>8.2f}{np.mean(np.abs(a) <= 1):>13.0%}"
+                     f"{b.min():>12.2f}{np.mean(np.abs(b) <= 1):>11.0%}")  # fmt: skip
+    lines.append(f"({time.perf_counter() - start:.0f} s)")
+    return "\n".join(lines)
+
+
+def _lowest_mm(instance, T_world_obj) -> float:
+    """Height of an instance's lowest posed vertex above the ground plane z = 0, millimetres."""
+    vertices = np.asarray(instance.mesh.vertices) @ T_world_obj[:3, :3].T + T_world_obj[:3, 3]
+    return float(vertices[:, 2].min() * 1000)
+
+
 BENCHES: dict[str, Callable[..., str]] = {
     "rotations": bench_rotations,
     "generate": bench_generate,
     "load": bench_load,
     "train": bench_train,
+    "rest": bench_rest,
 }
 """Benchmark targets by name; the dataset ones take ``frames``, ``workers``, ``size`` and ``data``."""

@@ -215,7 +215,7 @@ def _generate(args: argparse.Namespace) -> int:
     )  # fmt: skip
     spec = SplitSpec(args.split, instances, args.seed, args.frames_per_scene, scene)
     n_train, n_val, n_test = args.catalog
-    catalog = build_catalog(seed=args.catalog_seed, frames=args.frames, n_train=n_train, n_val=n_val, n_test=n_test)
+    catalog = build_catalog(seed=args.catalog_seed, frames=args.frames, n_train=n_train, n_val=n_val, n_test=n_test, meshes=args.meshes)
     check_existing(out, spec, catalog)  # a refused command changes nothing, also with --repair
     if args.repair and (out / args.split / "split.json").exists():
         broken = repair(out, args.split)
@@ -247,6 +247,7 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-shadows", action="store_true")
     p.add_argument("--frames", choices=("prealigned", "permuted", "scattered"), default="prealigned", help="authoring frames of the shapes")
     p.add_argument("--catalog-seed", type=SEED, default=0, help="seed of the shapes")
+    p.add_argument("--meshes", default=None, help="your own meshes: a folder with a manifest.json (category, symmetry, scale, split per file) instead of the parametric shapes")
     p.add_argument("--catalog", type=_number(int, 1, 1000), nargs=3, metavar=("TRAIN", "VAL", "TEST"), default=(16, 4, 4), help="instances per category in each split")
     p.add_argument("--repair", action="store_true", help="check every written frame and rewrite broken ones")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -471,7 +472,7 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("bench", help="speed benchmarks that print figures")
     p.add_argument("target", choices=sorted(BENCHES), help="what to measure")
-    p.add_argument("--frames", type=_number(int, 1, 10**5), default=64, help="generate/load: frames to write")
+    p.add_argument("--frames", type=_number(int, 1, 10**5), default=64, help="generate/load: frames to write; rest: objects per category")
     p.add_argument("--workers", type=_number(int, 1, 256), default=2, help="generate/load: processes")
     p.add_argument("--size", type=_number(int, 32, MAX_IMAGE_SIZE), default=256, help="generate/load: image size")
     p.add_argument("--data", default=None, help="load: an existing dataset folder (default: write a temporary one)")

@@ -7,9 +7,10 @@ Layout of a dataset folder ``DIR`` (BOP's, plus a few caret files that other too
     DIR/models/obj_000001.ply         BOP: meshes in millimetres, object (authoring) frame
     DIR/models/models_info.json       BOP: diameter, extents, symmetries_continuous (millimetres)
     DIR/models_points/obj_000001.npy  caret: the network's surface points, metres, object frame
+    DIR/camera.json                   BOP: the camera (camera_<split>.json for a split with another one)
     DIR/<split>/split.json            caret: the split's settings (scene config, seed, frame count)
     DIR/<split>/<scene:06d>/rgb/<im:06d>.jpg, depth/<im:06d>.png (uint16, mm = value * depth_scale),
-        mask_visib/<im:06d>_<gt:06d>.png, segmentation/<im:06d>.png (caret: gt index + 1, 0 elsewhere),
+        mask/<im:06d>_<gt:06d>.png (unoccluded), mask_visib/<im:06d>_<gt:06d>.png, segmentation/<im:06d>.png (caret: gt index + 1, 0 elsewhere),
         frame_gt/<im:06d>.json (caret: the frame's annotations, written last: the frame's commit mark),
         scene_gt.json, scene_camera.json, scene_gt_info.json (BOP, assembled from frame_gt/)
 
@@ -45,7 +46,10 @@ from caret.io import read_json, write_bytes, write_json
 from caret.shapes import CATEGORIES, Catalog, Instance, build_catalog, distractor_paths
 from caret.scenes import Frame, SceneConfig, SceneRenderer, choose_scene
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: BOP's gt_info definitions (whole silhouettes, also outside the image; ``w = x_max - x_min``), amodal
+``mask/``, ``camera.json``, PLY normals. Version 1 datasets still read (their visibility figures are the old ones)."""
+READABLE_VERSIONS = (1, 2)
 DEPTH_SCALE = 0.1
 """BOP depth scale: millimetres per depth-PNG unit (0.1 mm steps, up to 6.5 m)."""
 SPLITS_OF_INSTANCES = ("train", "val", "test")
@@ -146,7 +150,7 @@ def _ply_bytes(instance: Instance) -> bytes:
     """The instance's mesh as a binary PLY in millimetres (BOP's unit)."""
     mesh = instance.mesh.copy()
     mesh.apply_scale(1000.0)
-    return mesh.export(file_type="ply", encoding="binary")
+    return mesh.export(file_type="ply", encoding="binary", vertex_normal=True)  # normals: BOP's phong renderer
 
 
 def _model_info(instance: Instance) -> dict[str, Any]:
@@ -224,6 +228,53 @@ def write_models(root: Path, catalog: Catalog) -> None:
     write_json(root / "categories.json", categories)
 
 
+def camera_record(spec: SplitSpec) -> dict[str, float | int]:
+    """BOP's dataset-level ``camera.json`` of a split: one pinhole camera for all its frames."""
+    K = spec.scene.intrinsics
+    return {"cx": float(K[0, 2]), "cy": float(K[1, 2]), "depth_scale": DEPTH_SCALE, "fx": float(K[0, 0]), "fy": float(K[1, 1]),
+            "height": spec.scene.height, "width": spec.scene.width}  # fmt: skip
+
+
+def write_camera(root: Path, spec: SplitSpec) -> Path:
+    """Write ``camera.json`` (BOP) unless the dataset has one for another camera; then the split's goes to
+    ``camera_<split>.json`` (every frame's own camera is in its scene's ``scene_camera.json`` in any case)."""
+    record = camera_record(spec)
+    path = root / "camera.json"
+    if path.exists() and _read_or_none(path) not in (None, record):  # a broken one is rewritten
+        path = root / f"camera_{spec.split}.json"
+    write_json(path, record)
+    return path
+
+
+def bop_toolkit_params(root: str | Path) -> dict[str, Any]:
+    """What bop_toolkit's ``dataset_params.py`` must know of a caret dataset to run its scripts on it (it keeps
+    these per dataset name in code): the object ids, the symmetric ones (evaluated with ADI), the image size and
+    each split's scene ids. docs/dataset.md shows where each goes.
+
+    Returns:
+        ``{"obj_ids": [...], "symmetric_obj_ids": [...], "im_size": (W, H), "scene_ids": {split: [...]},
+        "rgb_ext": ".jpg"}``.
+    """
+    root = Path(root)
+    categories = read_json(root / "categories.json")
+    camera = read_json(root / "camera.json")
+    splits = sorted(p.parent.name for p in root.glob("*/split.json"))
+    return {
+        "obj_ids": sorted(int(k) for k in categories),
+        "symmetric_obj_ids": sorted(int(k) for k, c in categories.items() if c["symmetric"]),
+        "im_size": (camera["width"], camera["height"]),
+        "scene_ids": {split: sorted(int(d.name) for d in (root / split).iterdir() if d.is_dir() and d.name.isdigit()) for split in splits},
+        "rgb_ext": ".jpg",
+    }
+
+
+def _read_or_none(path: Path) -> Any:
+    try:
+        return read_json(path)
+    except ValueError:
+        return None
+
+
 def _loads(path: Path) -> bool:
     """Whether a ``.npy`` file exists and reads (a broken one is rewritten by :func:`write_models`)."""
     try:
@@ -286,7 +337,7 @@ def frame_record(frame: Frame, obj_ids: dict[str, int]) -> dict[str, Any]:
                 "bbox_obj": o.bbox_obj,
                 "bbox_visib": o.bbox_visib,
                 "px_count_all": o.px_count_all,
-                "px_count_valid": o.px_count_all,
+                "px_count_valid": o.px_count_valid,
                 "px_count_visib": o.px_count_visib,
                 "visib_fract": o.visib_fract,
             }
@@ -304,6 +355,7 @@ def write_frame(split_dir: Path, k: int, frame: Frame, obj_ids: dict[str, int], 
     files = {
         f"rgb/{im:06d}.jpg": _encode(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), ".jpg"),
         f"depth/{im:06d}.png": _png(depth),
+        **{f"mask/{im:06d}_{gt:06d}.png": _png((o.mask * 255).astype(np.uint8)) for gt, o in enumerate(frame.objects)},
         **{f"mask_visib/{im:06d}_{gt:06d}.png": _png(((frame.instance_mask == gt) * 255).astype(np.uint8)) for gt in range(len(frame.objects))},
         f"segmentation/{im:06d}.png": _png((frame.instance_mask.astype(np.int32) + 1).astype(np.uint8)),
     }
@@ -358,7 +410,7 @@ def _init_worker(root: str, spec_record: dict, catalog_record: dict) -> None:
     """Per-process set-up: the catalog's instances, the distractor list and a pybullet client."""
     global _STATE
     spec = SplitSpec.from_json(spec_record)
-    catalog = build_catalog(**catalog_record)
+    catalog = Catalog(**catalog_record)
     pool = {c: catalog.instances(spec.instances, c) for c in CATEGORIES}
     _STATE = _WorkerState(
         spec,
@@ -433,6 +485,9 @@ def generate(
     """
     root = Path(root)
     catalog = catalog or build_catalog()
+    if not catalog.instances(spec.instances):
+        where = f"the manifest of {catalog.meshes} names no mesh with \"split\": \"{spec.instances}\"" if catalog.meshes else f"the catalog has no {spec.instances!r} instances"
+        raise DatasetError(f"{where}: nothing to render in split {spec.split!r}; give those shapes, or another --instances")
     check_existing(root, spec, catalog)  # before anything is written
     split_dir = root / spec.split
     write_models(root, catalog)
@@ -440,6 +495,7 @@ def generate(
         _check_record(split_dir / "split.json", spec.to_json(), "split settings")
     else:
         write_json(split_dir / "split.json", spec.to_json())
+    write_camera(root, spec)
     _remove_stray_temporaries(split_dir)
     todo = [k for k in range(start, num_frames) if not _frame_done(split_dir, k, spec.frames_per_scene)]
     began = time.perf_counter()
@@ -551,8 +607,8 @@ class FrameStore:
             present = sorted(p.parent.name for p in self.root.glob("*/split.json"))
             raise DatasetError(f"{self.root} has no split {split!r} (it has {present or 'none'}); generate it first")
         version = read_json(self.root / "dataset.json").get("format_version")
-        if version != FORMAT_VERSION:
-            raise DatasetError(f"{self.root} has format version {version}, this caret reads {FORMAT_VERSION}: regenerate it")
+        if version not in READABLE_VERSIONS:
+            raise DatasetError(f"{self.root} has format version {version}, this caret reads {READABLE_VERSIONS}: regenerate it")
         self.spec = SplitSpec.from_json(read_json(self.split_dir / "split.json"))
         if expect:
             differences = _describe_mismatch(self.spec.to_json(), json.loads(json.dumps(expect)), partial=True)
@@ -922,7 +978,7 @@ class MixedDataset(torch.utils.data.Dataset):
     def _worker_state(self) -> _WorkerState:
         if self._state is None:  # built lazily, once per DataLoader worker process
             store = self.stored.store
-            catalog = build_catalog(**read_json(store.root / "dataset.json")["catalog"])
+            catalog = Catalog(**read_json(store.root / "dataset.json")["catalog"])
             spec = store.spec
             self._state = _WorkerState(
                 spec,

@@ -70,7 +70,7 @@ def load_objects(root: str | Path, split: str, max_frames: int, min_visib: float
                 continue
             x, y, w, h = a.bbox_visib
             sym = info[str(a.obj_id)].get("symmetries_continuous") or [{"axis": [0.0, 0.0, 1.0]}]
-            rows.append((i, gt, model.class_id - 1, [x, y, x + w - 1, y + h - 1], store.K(i), a.T_cam_obj[:3, :3],
+            rows.append((i, gt, model.class_id - 1, [x, y, x + w, y + h], store.K(i), a.T_cam_obj[:3, :3],
                          model.diameter, model.symmetric, sym[0]["axis"], model.points[:num_points]))  # fmt: skip
     columns = list(zip(*rows))
     f32 = torch.float32

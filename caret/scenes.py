@@ -31,6 +31,7 @@ import cv2
 import numpy as np
 import pybullet
 import pybullet_utils.bullet_client as bullet_client
+import trimesh
 
 from caret.shapes import CATEGORIES, Instance, MeshError, class_id
 
@@ -104,23 +105,27 @@ class ObjectLabel:
         instance_id: the shape's instance id (``caret.shapes.Instance.instance_id``).
         category: category name.
         T_cam_obj: (4, 4) float64 pose of the object's authoring frame in the camera, metres.
-        px_count_all: pixels the object would cover if nothing occluded it (its projected triangles,
-            filled: this counts boundary pixels that are only partly covered, so ``visib_fract`` of an
-            unoccluded object is a few percent below 1).
+        px_count_all: pixels of the object's whole unoccluded silhouette, also the part outside the image
+            (:func:`silhouette_pixels`, with the rendered visible pixels added), as BOP counts it.
+        px_count_valid: pixels of the silhouette inside the image where the depth image is valid (BOP's).
         px_count_visib: pixels where it is visible.
         visib_fract: ``px_count_visib / px_count_all`` (0 when it is outside the image).
-        bbox_obj: ``[x, y, w, h]`` of the unoccluded silhouette (``[-1, -1, -1, -1]`` if empty).
-        bbox_visib: ``[x, y, w, h]`` of the visible mask (``[-1, -1, -1, -1]`` if empty).
+        bbox_obj: BOP box ``[x, y, w, h]`` (:func:`bop_box`) of the whole silhouette, not clipped to the image
+            (``[-1, -1, -1, -1]`` when the object is not visible, as BOP has it).
+        bbox_visib: BOP box of the visible mask (``[-1, -1, -1, -1]`` if empty).
+        mask: (H, W) bool, the unoccluded silhouette inside the image (BOP's amodal ``mask/``).
     """
 
     instance_id: str
     category: str
     T_cam_obj: np.ndarray
     px_count_all: int
+    px_count_valid: int
     px_count_visib: int
     visib_fract: float
     bbox_obj: list[int]
     bbox_visib: list[int]
+    mask: np.ndarray = field(repr=False)
 
     @property
     def category_id(self) -> int:
@@ -249,30 +254,40 @@ def _matrix_to_quat_xyzw(R: np.ndarray) -> list[float]:
 
 
 def box_xywh(mask: np.ndarray) -> list[int]:
-    """BOP box ``[x, y, w, h]`` of a boolean mask, ``[-1, -1, -1, -1]`` when it is empty."""
+    """BOP box ``[x, y, w, h]`` of a boolean mask (:func:`bop_box`), ``[-1, -1, -1, -1]`` when it is empty."""
     ys, xs = np.nonzero(mask)
+    return bop_box(xs, ys)
+
+
+def bop_box(xs: np.ndarray, ys: np.ndarray) -> list[int]:
+    """BOP's box of pixel coordinates, unclipped: ``[x_min, y_min, x_max - x_min, y_max - y_min]`` (bop_toolkit's
+    ``calc_2d_bbox``: one pixel wide is ``w = 0``); ``[-1, -1, -1, -1]`` when there are none."""
     if xs.size == 0:
         return [-1, -1, -1, -1]
-    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min() + 1), int(ys.max() - ys.min() + 1)]
+    return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
 
-def silhouette(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
-    """Unoccluded silhouette of a mesh: its camera-facing triangles projected with ``K`` and filled.
+def silhouette_pixels(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, subpixels: int = 16) -> np.ndarray:
+    """Every pixel whose centre the unoccluded, projected mesh covers, also outside any image (BOP's
+    ``px_count_all`` and ``bbox_obj`` count the truncated part of a silhouette too).
 
-    Triangles are filled one by one (``cv2.fillPoly`` on many polygons would apply the even-odd rule and
-    punch holes where triangles overlap), at 1/16-pixel precision. For a closed, consistently wound mesh
-    the camera-facing triangles cover the silhouette; other meshes are filled with every triangle.
+    The camera-facing triangles are projected with ``K`` and filled one by one (``cv2.fillPoly`` on many polygons
+    would apply the even-odd rule and punch holes where triangles overlap) on a canvas ``subpixels`` times finer
+    than the image, around the projection only; a pixel is covered when the canvas is filled at its centre
+    (integer coordinates, as ``K`` has them). OpenCV fills every canvas cell an edge touches, so the silhouette
+    grows by at most ``1 / subpixels`` pixel (a 1/16 pixel rim by default: 0.3% of a 40-pixel object's area).
+    For a closed, consistently wound mesh the camera-facing triangles cover the silhouette; other meshes are
+    filled with every triangle. Triangles that reach behind the camera are left out.
 
     Args:
         vertices_cam: (V, 3) vertices in the camera frame, metres.
         faces: (F, 3) vertex indices.
         K: (3, 3) intrinsics.
-        width, height: image size.
+        subpixels: canvas cells per pixel side (lowered for projections more than a few thousand pixels wide).
 
     Returns:
-        (H, W) bool mask.
+        (P, 2) int64 ``(u, v)`` pixel coordinates, each covered pixel once; empty when nothing projects.
     """
-    mask = np.zeros((height, width), np.uint8)
     v = vertices_cam[faces]  # (F, 3, 3)
     keep = (v[..., 2] > 1e-3).all(axis=1)
     normals = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])
@@ -280,14 +295,31 @@ def silhouette(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width
     if facing[keep].any() and (~facing[keep]).any():  # consistently wound: the facing half suffices
         keep &= facing
     if not keep.any():
-        return mask.astype(bool)
-    shift = 4  # fixed-point bits: 1/16 pixel
-    uv = v[keep, :, :2] / v[keep, :, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
-    size = np.array([width, height])
-    uv = uv[((uv > -size) & (uv < 2 * size)).all(axis=(1, 2))]  # far-off triangles would overflow fixed point
-    for triangle in np.round(uv * (1 << shift)).astype(np.int32):
-        cv2.fillConvexPoly(mask, triangle, 1, cv2.LINE_8, shift)
-    return mask.astype(bool)
+        return np.zeros((0, 2), np.int64)
+    uv = v[keep, :, :2] / v[keep, :, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]  # (F', 3, 2) pixels
+    lo = np.floor(uv.reshape(-1, 2).min(0)).astype(np.int64)
+    extent = np.ceil(uv.reshape(-1, 2).max(0)).astype(np.int64) - lo + 1  # pixels (w, h) around the projection
+    f = int(max(1, min(subpixels, 8192 // int(extent.max()))))  # canvas side <= 8192 cells
+    canvas = np.zeros((int(extent[1]) * f, int(extent[0]) * f), np.uint8)
+    shift = 4  # fixed-point bits of the canvas coordinates
+    cells = np.round((uv - lo) * f * (1 << shift)).astype(np.int32)
+    for triangle in cells:
+        cv2.fillConvexPoly(canvas, triangle, 1, cv2.LINE_8, shift)
+    rows, cols = np.nonzero(canvas[::f, ::f])  # the cells at the pixel centres
+    return np.stack([cols + lo[0], rows + lo[1]], axis=1)
+
+
+def silhouette(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The part of :func:`silhouette_pixels` inside a ``width`` x ``height`` image, as an (H, W) bool mask."""
+    return pixels_to_mask(silhouette_pixels(vertices_cam, faces, K), width, height)
+
+
+def pixels_to_mask(pixels: np.ndarray, width: int, height: int) -> np.ndarray:
+    """(P, 2) ``(u, v)`` pixel coordinates -> (H, W) bool mask of those inside the image."""
+    mask = np.zeros((height, width), bool)
+    inside = (pixels[:, 0] >= 0) & (pixels[:, 0] < width) & (pixels[:, 1] >= 0) & (pixels[:, 1] < height)
+    mask[pixels[inside, 1], pixels[inside, 0]] = True
+    return mask
 
 
 # ---------------------------------------------------------------------------------------------
@@ -372,8 +404,10 @@ class _BodyParts:
     normals: list
 
 
+_COLLISION_MARGIN = 2e-4  # metres; pybullet's default (1 mm) left every object resting 1 mm above its support
+_ROLLING_FRICTION = 5e-4  # without it 13 of 16 bottles dropped alone were still rolling when the settling ended
 _DENSITY = 400.0  # kg / m^3, plastic-ish objects with hollow bodies
-_MIN_PART_FRACTION = 0.03  # parts below this share of the volume get no collision shape
+_MIN_PART_FRACTION = 0.03  # parts below this share of the volume get no link of their own
 
 
 _BODY_PARTS: dict[tuple[str, int], _BodyParts] = {}
@@ -400,9 +434,7 @@ def _split_into_convex_parts(mesh, name: str) -> _BodyParts:
     total = sum(h.volume for h in hulls)
     if not total > 1e-9:
         raise MeshError(f"{name}: its parts enclose no volume (a flat or degenerate mesh): pybullet cannot simulate it")
-    # Small parts (buttons, triggers) barely change how a pile settles but each costs a link: leave them
-    # out of the collision model (they are still rendered).
-    hulls = sorted((h for h in hulls if h.volume >= _MIN_PART_FRACTION * total), key=lambda h: -h.volume) or [mesh.convex_hull]
+    hulls = _merge_small_parts(hulls, _MIN_PART_FRACTION * total)
     return _BodyParts(
         hull_vertices=tuple(np.asarray(h.vertices).tolist() for h in hulls),
         part_centres=tuple(np.asarray(h.center_mass) for h in hulls),
@@ -411,6 +443,20 @@ def _split_into_convex_parts(mesh, name: str) -> _BodyParts:
         indices=np.asarray(mesh.faces).ravel().tolist(),
         normals=np.asarray(mesh.vertex_normals).tolist(),
     )
+
+
+def _merge_small_parts(hulls: list, min_volume: float) -> list:
+    """Convex hulls of the parts, largest first, each small part (a button, a lens, a trigger) merged into the
+    hull of the nearest large one: a link fewer per small part, and the collision shape still holds every
+    vertex of the rendered mesh, so nothing sinks into the ground (the hull's lowest point is a mesh vertex)."""
+    large = sorted((h for h in hulls if h.volume >= min_volume), key=lambda h: -h.volume) or [max(hulls, key=lambda h: h.volume)]
+    groups = [[np.asarray(h.vertices)] for h in large]
+    centres = np.array([h.centroid for h in large])
+    for h in hulls:
+        if any(h is l for l in large):
+            continue
+        groups[int(np.linalg.norm(centres - h.centroid, axis=1).argmin())].append(np.asarray(h.vertices))
+    return [trimesh.convex.convex_hull(np.concatenate(g)) if len(g) > 1 else l for g, l in zip(groups, large)]
 
 
 @contextmanager
@@ -528,7 +574,9 @@ class SceneRenderer:
             linkJointTypes=[pybullet.JOINT_FIXED] * n_links,
             linkJointAxis=[[0, 0, 1]] * n_links,
         )
-        p.changeDynamics(body, -1, lateralFriction=0.7, restitution=0.0)
+        p.changeDynamics(body, -1, lateralFriction=0.7, restitution=0.0, rollingFriction=_ROLLING_FRICTION, spinningFriction=_ROLLING_FRICTION)
+        for link in range(-1, n_links):
+            p.changeDynamics(body, link, collisionMargin=_COLLISION_MARGIN)
         return body, T_obj_com
 
     def _object_pose(self, body: int, T_obj_com: np.ndarray) -> np.ndarray:
@@ -736,18 +784,27 @@ class SceneRenderer:
             class_mask[visible] = class_id(instance.category)
             T_cam_obj = T_cam_world @ T_world_obj
             vertices_cam = np.asarray(instance.mesh.vertices) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
-            full = silhouette(vertices_cam, np.asarray(instance.mesh.faces), K, cfg.width, cfg.height) | visible
-            n_all, n_visib = int(full.sum()), int(visible.sum())
+            pixels = silhouette_pixels(vertices_cam, np.asarray(instance.mesh.faces), K)
+            mask = pixels_to_mask(pixels, cfg.width, cfg.height)
+            missed = visible & ~mask  # rendered pixels the projection misses (rasterisers differ at the edges)
+            mask |= visible
+            n_visib = int(visible.sum())
+            n_all = len(pixels) + int(missed.sum())
+            if missed.any():
+                ys, xs = np.nonzero(missed)
+                pixels = np.concatenate([pixels, np.stack([xs, ys], axis=1)])
             objects.append(
                 ObjectLabel(
                     instance_id=instance.instance_id,
                     category=instance.category,
                     T_cam_obj=T_cam_obj,
                     px_count_all=n_all,
+                    px_count_valid=int((mask & (depth > 0)).sum()),
                     px_count_visib=n_visib,
                     visib_fract=n_visib / n_all if n_all else 0.0,
-                    bbox_obj=box_xywh(full),
+                    bbox_obj=bop_box(pixels[:, 0], pixels[:, 1]) if n_visib else [-1, -1, -1, -1],
                     bbox_visib=box_xywh(visible),
+                    mask=mask,
                 )
             )
         return Frame(rgb, depth, class_mask, instance_mask, objects, K, T_cam_world, {"light": light, "camera": camera_info})

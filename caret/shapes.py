@@ -35,6 +35,7 @@ Real meshes (DeepCPD, ShapeNet, YCB, ...) load from a folder with a small manife
 from __future__ import annotations
 
 import functools
+import hashlib
 import json
 import math
 import warnings
@@ -722,6 +723,11 @@ class Catalog:
     the next ``n_train`` the training set. Test first: growing ``n_train`` never changes the held-out
     instances, so results with more training shapes stay comparable. The shapes themselves come from
     ``seed``; every split has all four categories.
+
+    With ``meshes`` (a folder with a ``manifest.json``, :func:`load_mesh_folder`) the instances are the user's
+    meshes instead, each in the split its manifest entry names (``"split"``, default ``"train"``);
+    ``meshes_sha1`` fingerprints the manifest and the files (:func:`mesh_folder_sha1`), so a dataset records
+    which meshes it was made of. ``n_train``, ``n_val``, ``n_test`` and ``frames`` are then unused.
     """
 
     seed: int = 0
@@ -730,6 +736,8 @@ class Catalog:
     n_test: int = 4
     frames: str = "prealigned"
     num_points: int = 1024
+    meshes: str = ""
+    meshes_sha1: str = ""
 
     def indices(self, split: str) -> range:
         """The family indices of ``split`` (the same for every category)."""
@@ -746,6 +754,11 @@ class Catalog:
         categories = CATEGORIES if category is None else (category,)
         for c in categories:
             _check_category(c)
+        if self.meshes:
+            if split not in SPLITS:
+                raise ValueError(f"unknown split {split!r}; choose one of {SPLITS}")
+            loaded = _mesh_catalog(self.meshes, self.meshes_sha1, self.num_points, self.seed)
+            return [instance for c in categories for instance, s in loaded if instance.category == c and s == split]
         return [
             make_instance(c, i, seed=self.seed, frames=self.frames, num_points=self.num_points)
             for c in categories
@@ -754,6 +767,11 @@ class Catalog:
 
     def split_of(self, instance_id: str) -> str:
         """Which split an instance id (``"drill_007"``) belongs to."""
+        if self.meshes:
+            for instance, split in _mesh_catalog(self.meshes, self.meshes_sha1, self.num_points, self.seed):
+                if instance.instance_id == instance_id:
+                    return split
+            raise ValueError(f"{instance_id} is not among the meshes of {self.meshes}")
         category, _, number = instance_id.rpartition("_")
         _check_category(category)
         index = int(number)
@@ -764,14 +782,24 @@ class Catalog:
 
 
 def build_catalog(
-    *, seed: int = 0, n_train: int = 16, n_val: int = 4, n_test: int = 4, frames: str = "prealigned", num_points: int = 1024
+    *, seed: int = 0, n_train: int = 16, n_val: int = 4, n_test: int = 4, frames: str = "prealigned", num_points: int = 1024,
+    meshes: str | Path | None = None,
 ) -> Catalog:
-    """A :class:`Catalog` (checked arguments; instances are built lazily and memoised)."""
+    """A :class:`Catalog` (checked arguments; instances are built lazily and memoised).
+
+    ``meshes``: a folder of the user's meshes with a ``manifest.json`` instead of the parametric families; it is
+    loaded once here, so that a broken manifest or mesh is reported before anything is written.
+    """
     _check_frames(frames)
     for name, n in (("n_train", n_train), ("n_val", n_val), ("n_test", n_test)):
         if int(n) < 0:
             raise ValueError(f"{name} must be >= 0, got {n}")
-    return Catalog(int(seed), int(n_train), int(n_val), int(n_test), frames, int(num_points))
+    folder, sha1 = "", ""
+    if meshes is not None:
+        folder = str(Path(meshes).resolve())
+        sha1 = mesh_folder_sha1(folder)
+        _mesh_catalog(folder, sha1, int(num_points), int(seed))
+    return Catalog(int(seed), int(n_train), int(n_val), int(n_test), frames, int(num_points), folder, sha1)
 
 
 @functools.lru_cache(maxsize=64)
@@ -889,11 +917,13 @@ def load_mesh_folder(folder: str | Path, *, num_points: int = 1024, max_faces: i
     The manifest is a JSON list with one object per mesh::
 
         [{"file": "bottle_a.ply", "category": "bottle", "symmetric": true,
-          "symmetry_axis": [0, 0, 1], "scale": 0.001}]
+          "symmetry_axis": [0, 0, 1], "scale": 0.001, "split": "train"}]
 
     ``file`` is relative to ``folder``; ``symmetric`` defaults to ``False``; ``symmetry_axis`` (object frame)
     defaults to z for a symmetric mesh and passes through the object origin; ``scale`` (metres per file unit)
-    defaults to 1. The object frame is the file's own; ``T_design_obj`` is ``None``.
+    defaults to 1; ``split`` (``train`` / ``val`` / ``test``, default ``train``) is read by
+    :func:`build_catalog` (``meshes=``), which makes datasets of them. The object frame is the file's own;
+    ``T_design_obj`` is ``None``.
 
     Args:
         folder: the folder.
@@ -945,3 +975,32 @@ def load_mesh_folder(folder: str | Path, *, num_points: int = 1024, max_faces: i
             )
         )
     return out
+
+
+def mesh_folder_sha1(folder: str | Path) -> str:
+    """SHA-1 of a mesh folder's manifest and of every file it lists (in manifest order)."""
+    folder = Path(folder)
+    digest = hashlib.sha1((folder / MANIFEST).read_bytes() if (folder / MANIFEST).is_file() else b"")
+    for entry in _manifest_entries(folder):
+        path = folder / str(entry["file"])
+        digest.update(path.read_bytes() if path.is_file() else b"missing")
+    return digest.hexdigest()
+
+
+@functools.lru_cache(maxsize=8)
+def _mesh_catalog(folder: str, sha1: str, num_points: int, seed: int) -> tuple[tuple[Instance, str], ...]:
+    """The instances of a mesh folder with the split each manifest entry names (memoised per fingerprint).
+
+    Raises:
+        MeshError: as :func:`load_mesh_folder`; an entry's ``"split"`` that is not one of :data:`SPLITS`; or
+            files that changed since the catalog was made (``sha1``).
+    """
+    if sha1 and mesh_folder_sha1(folder) != sha1:
+        raise MeshError(f"{folder}: the meshes or their manifest changed since this dataset was made; "
+                        "generate a new dataset from them (or restore the files)")  # fmt: skip
+    entries = _manifest_entries(Path(folder))
+    splits = [str(entry.get("split", "train")) for entry in entries]
+    for entry, split in zip(entries, splits):
+        if split not in SPLITS:
+            raise MeshError(f"{Path(folder) / MANIFEST}: {entry['file']}: 'split' must be one of {SPLITS}, got {split!r}")
+    return tuple(zip(load_mesh_folder(folder, num_points=num_points, seed=seed), splits))

@@ -443,8 +443,8 @@ def plot_frame(frame) -> plt.Figure:
     axes[0].imshow(rgb)
     for obj in frame.objects:
         x, y, w, h = obj.bbox_visib
-        if w > 0:
-            axes[0].add_patch(plt.Rectangle((x - 0.5, y - 0.5), w, h, fill=False, color="yellow", lw=1))
+        if w >= 0:
+            axes[0].add_patch(plt.Rectangle((x - 0.5, y - 0.5), w + 1, h + 1, fill=False, color="yellow", lw=1))
             axes[0].text(x, y - 2, f"{obj.category} {obj.visib_fract:.0%}", color="yellow", fontsize=7)
     depth = np.where(frame.depth > 0, frame.depth, np.nan)
     im = axes[1].imshow(depth, cmap="viridis")

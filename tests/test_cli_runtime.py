@@ -167,3 +167,36 @@ def test_train_command_trains_and_resumes(tmp_path, capsys):
 
     log = [_json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert len(plot_training_log(log).axes[0].lines) == 7
+
+
+def test_own_meshes_generate_train_and_evaluate(tmp_path, capsys):
+    """A folder of two user meshes with a manifest: a dataset, a smoke training run and an evaluation, three commands."""
+    import json as _json
+
+    import trimesh
+
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    trimesh.creation.cylinder(radius=30, height=160, sections=24).export(meshes / "my_bottle.stl")  # millimetres
+    trimesh.creation.box(extents=(0.12, 0.08, 0.06)).export(meshes / "my_camera.obj")  # metres
+    (meshes / "manifest.json").write_text(_json.dumps([
+        {"file": "my_bottle.stl", "category": "bottle", "symmetric": True, "scale": 0.001, "split": "train"},
+        {"file": "my_camera.obj", "category": "camera", "split": "test"},
+    ]))  # fmt: skip
+    data, run = tmp_path / "d", tmp_path / "run"
+    common = ["--out", str(data), "--meshes", str(meshes), "--scenes", "3", "--workers", "1", "--size", "64", "--quiet"]
+    assert main(["generate", "--split", "train", *common]) == 0
+    assert main(["generate", "--split", "test_known", "--instances", "train", "--seed", "1000", *common]) == 0
+    assert main(["generate", "--split", "test", "--seed", "2000", *common]) == 0
+    categories = _json.loads((data / "categories.json").read_text())
+    assert sorted((c["instance_id"], c["split"]) for c in categories.values()) == [("real_my_bottle", "train"), ("real_my_camera", "test")]
+    assert main(["generate", "--split", "val", *common]) == 1
+    assert "no mesh with \"split\": \"val\"" in capsys.readouterr().err
+    assert main(["train", "--data", str(data), "--out", str(run), "--preset", "smoke", "--quiet"]) == 0
+    assert main(["evaluate", "--checkpoint", str(run / "last.pt"), "--data", str(data), "--quiet"]) == 0
+    report = _json.loads((run / "evaluation.json").read_text())
+    assert report["splits"]["test_known"]["categories"]["bottle"]["n"] == 3
+    assert report["splits"]["test"]["categories"]["camera"]["n"] == 3
+    (meshes / "my_bottle.stl").write_bytes(trimesh.creation.icosphere(radius=40).export(file_type="stl"))
+    assert main(["generate", "--split", "train", *common[:4], "--scenes", "4", *common[6:]]) == 1  # changed meshes
+    assert "meshes_sha1" in capsys.readouterr().err

@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import trimesh
 import torch
 
 from caret.dataset import (
@@ -21,6 +22,7 @@ from caret.dataset import (
     PoseDataset,
     SplitSpec,
     TargetSizes,
+    bop_toolkit_params,
     broken_frames,
     dense_targets,
     generate,
@@ -68,6 +70,45 @@ def test_bop_layout(reference):
     bottles = [k for k, c in json.loads((reference / "categories.json").read_text()).items() if c["category"] == "bottle"]
     assert all("symmetries_continuous" in info[k] for k in bottles)
     assert (reference / "models" / "obj_000001.ply").stat().st_size > 1000
+    camera = json.loads((reference / "camera.json").read_text())
+    assert camera["width"] == camera["height"] == 96 and camera["fx"] > 0 and camera["depth_scale"] == 0.1
+
+
+def test_models_have_vertex_normals(reference):
+    """BOP's phong renderer reads per-vertex normals from the PLYs."""
+    for ply in sorted((reference / "models").glob("*.ply")):
+        header = ply.read_bytes()[:1000].split(b"end_header")[0]
+        assert b"property float nx" in header and b"property float nz" in header, ply.name
+        mesh = trimesh.load(ply, process=False)
+        assert np.allclose(np.linalg.norm(mesh.vertex_normals, axis=1), 1.0, atol=1e-3)
+
+
+def test_bop_toolkit_params(reference):
+    params = bop_toolkit_params(reference)
+    categories = json.loads((reference / "categories.json").read_text())
+    assert params["obj_ids"] == list(range(1, 17)) and params["im_size"] == (96, 96)
+    assert params["symmetric_obj_ids"] == sorted(int(k) for k, c in categories.items() if c["category"] == "bottle")
+    assert params["scene_ids"] == {"train": [0, 1]}  # 6 frames, 4 per scene folder
+
+
+def test_gt_info_follows_bop(reference):
+    """px_count_valid <= px_count_all, visib <= valid, boxes in BOP's convention, amodal masks beside mask_visib."""
+    store = FrameStore(reference, "train")
+    scene = reference / "train" / "000000"
+    info = json.loads((scene / "scene_gt_info.json").read_text())
+    for im, objects in info.items():
+        for gt, o in enumerate(objects):
+            assert 0 <= o["px_count_visib"] <= o["px_count_valid"] <= o["px_count_all"]
+            assert o["visib_fract"] == pytest.approx(o["px_count_visib"] / o["px_count_all"])
+            amodal = cv2.imread(str(scene / "mask" / f"{int(im):06d}_{gt:06d}.png"), cv2.IMREAD_UNCHANGED) > 0
+            visible = store.mask_visib(int(im), gt)
+            assert not (visible & ~amodal).any() and amodal.sum() == o["px_count_valid"]  # every pixel has depth here
+            if o["px_count_visib"]:
+                ys, xs = np.nonzero(visible)
+                assert o["bbox_visib"] == [xs.min(), ys.min(), xs.max() - xs.min(), ys.max() - ys.min()]
+                x, y, w, h = o["bbox_obj"]  # the whole silhouette's box holds the visible one
+                bx, by, bw, bh = o["bbox_visib"]
+                assert x <= bx and y <= by and x + w >= bx + bw and y + h >= by + bh
 
 
 def test_same_bytes_whatever_the_number_of_workers(reference, tmp_path):
@@ -195,7 +236,7 @@ def test_read_back_poses_and_masks_agree(reference):
             uv = x[:, :2] / x[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
             in_image = (uv > -0.5).all(1) & (uv[:, 0] < 95.5) & (uv[:, 1] < 95.5)  # objects may be cut by the border
             bx, by, bw, bh = a.bbox_visib
-            inside = (uv[:, 0] > bx - 1.5) & (uv[:, 0] < bx + bw + 0.5) & (uv[:, 1] > by - 1.5) & (uv[:, 1] < by + bh + 0.5)
+            inside = (uv[:, 0] > bx - 1.5) & (uv[:, 0] < bx + bw + 1.5) & (uv[:, 1] > by - 1.5) & (uv[:, 1] < by + bh + 1.5)
             assert inside[in_image].mean() > 0.98
             checked += 1
     assert checked >= 3

@@ -94,7 +94,7 @@ def test_physics_pose_is_the_authoring_frame_not_the_centre_of_mass(renderer):
     vertices_cam = np.asarray(sphere.mesh.vertices) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
     uv = vertices_cam[:, :2] / vertices_cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
     x, y, w, h = frame.objects[0].bbox_visib
-    inside = (uv[:, 0] > x - 1) & (uv[:, 0] < x + w) & (uv[:, 1] > y - 1) & (uv[:, 1] < y + h)
+    inside = (uv[:, 0] > x - 1) & (uv[:, 0] < x + w + 1) & (uv[:, 1] > y - 1) & (uv[:, 1] < y + h + 1)
     assert inside.mean() > 0.99
 
 
@@ -155,3 +155,68 @@ def test_flat_mesh_is_refused_with_its_name(renderer):
 
     with pytest.raises(MeshError, match="flat_thing.*no volume"):
         renderer.render([instance], [], np.random.default_rng(0))
+
+
+def _analytic_disc(centre_cam: np.ndarray, radius: float, K: np.ndarray, width: int, height: int) -> tuple[int, int]:
+    """Pixel centres whose rays meet a sphere (the exact silhouette, a conic): (in the image, in all)."""
+    u, v = np.meshgrid(np.arange(-2 * width, 3 * width), np.arange(-2 * height, 3 * height))
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u, float)], -1)
+    cos = rays @ centre_cam / (np.linalg.norm(rays, axis=-1) * np.linalg.norm(centre_cam))
+    hit = cos >= np.cos(np.arcsin(radius / np.linalg.norm(centre_cam)))
+    inside = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    return int((hit & inside).sum()), int(hit.sum())
+
+
+def _floating_sphere(renderer, p_cam, radius=0.03):
+    """A fine sphere at a camera-frame point, above the ground, rendered alone."""
+    T_world_cam = look_at(np.array([0.3, -0.4, 1.2]), np.array([0.0, 0.0, 0.6]))
+    mesh = trimesh.creation.icosphere(subdivisions=4, radius=radius)
+    sphere = Instance("bottle", "probe", mesh, False, None, 2 * radius, np.asarray(mesh.vertices[:64], np.float32), None)
+    T_world_obj = np.eye(4)
+    T_world_obj[:3, 3] = T_world_cam[:3, :3] @ np.asarray(p_cam) + T_world_cam[:3, 3]
+    return renderer.render_posed([sphere], [T_world_obj], np.linalg.inv(T_world_cam), np.random.default_rng(0)).objects[0]
+
+
+def test_an_object_alone_in_view_is_wholly_visible(renderer):
+    label = _floating_sphere(renderer, (0.02, -0.01, 0.55))
+    assert label.visib_fract >= 0.99
+    assert label.px_count_visib <= label.px_count_valid <= label.px_count_all
+    _, analytic = _analytic_disc(np.array([0.02, -0.01, 0.55]), 0.03, renderer.config.intrinsics, 256, 256)
+    assert label.px_count_all == pytest.approx(analytic, rel=0.02)
+
+
+@pytest.mark.parametrize("side", ["left", "bottom"])
+def test_an_object_cut_by_the_border_counts_its_outside_part(renderer, side):
+    """BOP counts the whole silhouette: a sphere whose centre projects onto the image border is half visible,
+    and its ``bbox_obj`` reaches past the image."""
+    K, size = renderer.config.intrinsics, renderer.config.width
+    z = 0.55
+    u, v = (-0.5, 100.0) if side == "left" else (140.0, size - 0.5)  # the border runs through the centre
+    p_cam = np.array([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z])
+    label = _floating_sphere(renderer, p_cam)
+    in_image, whole = _analytic_disc(p_cam, 0.03, K, size, size)
+    assert label.visib_fract == pytest.approx(in_image / whole, abs=0.02)
+    assert 0.4 < label.visib_fract < 0.6
+    x, y, w, h = label.bbox_obj
+    if side == "left":
+        assert x < -10 and x + w > 10
+    else:
+        assert y + h > size + 10
+    assert label.mask.sum() == label.px_count_valid < label.px_count_all
+
+
+def test_settled_objects_rest_on_the_ground(renderer):
+    """The collision shapes follow the rendered meshes: an object dropped alone comes to rest with its lowest
+    vertex within 1 mm of the ground (small parts such as a camera's lens used to sink 2 cm into it), and no
+    object of a pile ends up below the ground."""
+    from caret.bench import _lowest_mm
+    from caret.shapes import CATEGORIES, build_catalog
+
+    catalog = build_catalog(n_train=3, n_val=1, n_test=1)
+    for c, category in enumerate(CATEGORIES):
+        for i, instance in enumerate(catalog.instances("train", category)):
+            pile = renderer.build_pile([instance], [], np.random.default_rng([5, c, i]))
+            assert abs(_lowest_mm(instance, pile.T_world_objs[0])) <= 1.0, instance.instance_id
+    instances = [catalog.instances("train", category)[0] for category in CATEGORIES]
+    pile = renderer.build_pile(instances, [], np.random.default_rng(6))
+    assert min(_lowest_mm(i, T) for i, T in zip(pile.instances, pile.T_world_objs)) >= -1.0
