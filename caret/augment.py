@@ -119,9 +119,20 @@ def _randn_like(x: Tensor, gen: torch.Generator) -> Tensor:
     return torch.randn(x.shape, generator=gen, dtype=x.dtype, device=gen.device).to(x.device)
 
 
+_NORMAL_POISSON_RATE = 32.0
+"""Rates from which :func:`_poisson` draws the normal approximation ``N(rate, rate)`` (its skewness is
+``rate ** -0.5`` < 0.18 there); ``torch.poisson`` is one thread and took half of the camera model's time."""
+
+
 def _poisson(rate: Tensor, gen: torch.Generator) -> Tensor:
-    """Poisson samples of ``rate``, drawn on the generator's device, returned on ``rate``'s."""
-    return torch.poisson(rate.to(gen.device), generator=gen).to(rate.device)
+    """Poisson samples of ``rate``, drawn on the generator's device, returned on ``rate``'s: exact below
+    :data:`_NORMAL_POISSON_RATE`, the normal approximation (same mean and variance) above it."""
+    rate = rate.to(gen.device)
+    out = rate + rate.sqrt() * torch.randn(rate.shape, generator=gen, dtype=rate.dtype, device=rate.device)
+    small = rate < _NORMAL_POISSON_RATE
+    if small.any():
+        out[small] = torch.poisson(rate[small], generator=gen)
+    return out.to(rate.device)
 
 
 def _uniform(shape: tuple[int, ...], low: float, high: float, gen: torch.Generator) -> Tensor:

@@ -224,6 +224,7 @@ def _generate(args: argparse.Namespace) -> int:
     print(
         f"{report.split_dir}: wrote {report.written} frame(s), {report.skipped} already there; "
         f"{report.seconds:.1f} s ({report.frames_per_second:.1f} frames/s with {args.workers} worker(s))"
+        + (f"; the workers stalled {report.restarts} time(s) and were replaced (the frames are the same)" if report.restarts else "")
     )
     return 0
 

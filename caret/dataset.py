@@ -450,6 +450,7 @@ class GenerateReport:
     skipped: int
     seconds: float
     split_dir: Path
+    restarts: int = 0  # times the watchdog replaced stalled workers
 
     @property
     def frames_per_second(self) -> float:
@@ -465,6 +466,7 @@ def generate(
     workers: int = 1,
     start: int = 0,
     progress: bool = True,
+    frame_timeout: float = 300.0,
 ) -> GenerateReport:
     """Write frames ``start .. num_frames - 1`` of a split (those not written yet) and assemble the BOP files.
 
@@ -476,6 +478,9 @@ def generate(
         workers: processes rendering in parallel (1: in this process).
         start: first frame of the range, so that machines can share one dataset by disjoint ranges.
         progress: show a progress bar.
+        frame_timeout: with several workers, seconds without any finished frame after which the workers are
+            replaced and the missing frames rendered again (a frame takes well under a second; one stalled
+            worker for minutes in a 6000-frame run).
 
     Returns:
         A :class:`GenerateReport`.
@@ -499,6 +504,7 @@ def generate(
     _remove_stray_temporaries(split_dir)
     todo = [k for k in range(start, num_frames) if not _frame_done(split_dir, k, spec.frames_per_scene)]
     began = time.perf_counter()
+    restarts = 0
     init_args = (str(root), spec.to_json(), dataclasses.asdict(catalog))
     bar = tqdm(total=len(todo), desc=f"generate {spec.split}", unit="frame", disable=not progress)
     if not todo:
@@ -512,20 +518,40 @@ def generate(
         finally:
             _STATE.renderer.close()
     else:
-        # fork (where the OS has it) lets workers inherit the shapes already built here for write_models;
-        # workers use numpy, OpenCV and pybullet only, never torch, so forking after importing torch is safe.
-        context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
-        # maxtasksperchild restarts workers now and then: pybullet leaks a little memory per reset.
-        with context.Pool(workers, initializer=_init_pool_worker, initargs=init_args, maxtasksperchild=2000) as pool:
-            for _ in pool.imap_unordered(_generate_one, todo, chunksize=1):
-                bar.update()
+        restarts = _render_in_pool(workers, init_args, todo, bar, split_dir, spec.frames_per_scene, frame_timeout)
     bar.close()
     seconds = time.perf_counter() - began
     scenes = sorted({frame_location(k, spec.frames_per_scene)[0] for k in range(start, num_frames)})
     for scene in scenes:
         if (split_dir / f"{scene:06d}" / "frame_gt").exists():
             assemble_scene(split_dir / f"{scene:06d}")
-    return GenerateReport(len(todo), num_frames - start - len(todo), seconds, split_dir)
+    return GenerateReport(len(todo), num_frames - start - len(todo), seconds, split_dir, restarts)
+
+
+def _render_in_pool(workers: int, init_args: tuple, todo: list[int], bar, split_dir: Path, frames_per_scene: int, timeout: float) -> int:
+    """Render frames ``todo`` in a pool of ``workers`` processes, with a watchdog: when no frame has come back for
+    ``timeout`` seconds (a worker stalled), the pool is terminated and a fresh one renders the frames still
+    missing. A frame depends only on ``(seed, k)``, so a retried frame has the same bytes. Returns the number of
+    restarts."""
+    # fork (where the OS has it) lets workers inherit the shapes already built here for write_models;
+    # workers use numpy, OpenCV and pybullet only, never torch, so forking after importing torch is safe.
+    context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
+    restarts, remaining = 0, list(todo)
+    while remaining:
+        # maxtasksperchild restarts workers now and then: pybullet leaks a little memory per reset.
+        with context.Pool(workers, initializer=_init_pool_worker, initargs=init_args, maxtasksperchild=2000) as pool:
+            results = pool.imap_unordered(_generate_one, remaining, chunksize=1)
+            try:
+                for _ in remaining:
+                    results.next(timeout=timeout)
+                    bar.update()
+                return restarts
+            except multiprocessing.TimeoutError:
+                pool.terminate()
+        restarts += 1
+        remaining = [k for k in remaining if not _frame_done(split_dir, k, frames_per_scene)]
+        bar.write(f"generate: no frame finished for {timeout:.0f} s; restarted the workers for the {len(remaining)} frame(s) left")
+    return restarts
 
 
 # ---------------------------------------------------------------------------------------------

@@ -405,7 +405,7 @@ class _BodyParts:
 
 
 _COLLISION_MARGIN = 2e-4  # metres; pybullet's default (1 mm) left every object resting 1 mm above its support
-_ROLLING_FRICTION = 5e-4  # without it 13 of 16 bottles dropped alone were still rolling when the settling ended
+_ROLLING_FRICTION = 5e-3  # without it 13 of 16 bottles dropped alone were still rolling when the settling ended, and 64% of piles hit settle_steps
 _DENSITY = 400.0  # kg / m^3, plastic-ish objects with hollow bodies
 _MIN_PART_FRACTION = 0.03  # parts below this share of the volume get no link of their own
 
@@ -675,6 +675,7 @@ class SceneRenderer:
         for path in distractors:
             position, quat = self._drop_pose(rng, 0.0)
             body = p.loadURDF(str(path), position, quat)
+            p.changeDynamics(body, -1, rollingFriction=_ROLLING_FRICTION, spinningFriction=_ROLLING_FRICTION)
             top = self._lift_above(body, top)
             distractor_bodies.append(body)
         all_bodies = bodies + distractor_bodies

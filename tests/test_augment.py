@@ -362,3 +362,16 @@ def test_camera_noise_on_gpu():
     cpu = camera_noise(x.cpu(), generator=torch.Generator().manual_seed(1))
     gpu = camera_noise(x, generator=torch.Generator().manual_seed(1))
     assert (gpu.cpu() - cpu).abs().mean() < 1e-4  # mean, not max: a Poisson count may differ by one
+
+
+@pytest.mark.parametrize("rate", [0.5, 3.0, 31.0, 40.0, 400.0])
+def test_poisson_draws_have_the_poisson_mean_and_variance(rate):
+    """Exact Poisson draws below the switch-over rate (integers), the normal approximation above it: the mean
+    and the variance equal the rate either way."""
+    from caret.augment import _NORMAL_POISSON_RATE, _poisson
+
+    draws = _poisson(torch.full((400_000,), rate), torch.Generator().manual_seed(0))
+    assert float(draws.mean()) == pytest.approx(rate, rel=0.01, abs=0.01)
+    assert float(draws.var()) == pytest.approx(rate, rel=0.02, abs=0.01)
+    if rate < _NORMAL_POISSON_RATE:
+        assert torch.equal(draws, draws.round()) and bool((draws >= 0).all())

@@ -303,3 +303,28 @@ def test_mixed_dataset(reference):
     half = MixedDataset(stored, 0.5, seed=1)
     share = np.mean([half.is_fresh(i) for i in range(2000)])
     assert 0.45 < share < 0.55
+
+
+def _stall_once(marker: Path, frame: int):
+    """A render_frame_k that hangs the first time it renders ``frame`` (a stalled worker), then behaves."""
+    from caret import dataset
+
+    original = dataset.render_frame_k
+
+    def render(state, k):
+        if k == frame and not marker.exists():
+            marker.write_text("stalled")
+            time.sleep(3600)
+        return original(state, k)
+
+    return render
+
+
+def test_a_stalled_worker_is_replaced_and_the_frames_are_the_same(reference, tmp_path, monkeypatch):
+    from caret import dataset
+
+    monkeypatch.setattr(dataset, "render_frame_k", _stall_once(tmp_path / "stalled", frame=2))  # forked workers inherit it
+    out = tmp_path / "d"
+    report = generate(out, SPEC, N, catalog=CATALOG, workers=2, progress=False, frame_timeout=8)
+    assert (tmp_path / "stalled").exists() and report.restarts == 1 and report.written == N
+    assert_same_tree(reference, out)
