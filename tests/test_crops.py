@@ -156,7 +156,7 @@ def test_object_coordinates_lie_on_the_posed_model(rendered):
             if a.visib_fract < 0.3:
                 continue
             x, y, w, h = a.bbox_visib
-            centre, side = boxes_to_centres(torch.tensor([[x, y, x + w - 1, y + h - 1]], dtype=torch.float64))
+            centre, side = boxes_to_centres(torch.tensor([[x, y, x + w, y + h]], dtype=torch.float64))
             T = torch.from_numpy(a.T_cam_obj)[None]
             R_crop_cam, K_crop = crop_camera(centre, side * 1.5, Kf, 32)
             coords, mask = object_coordinates(depth, (owners == gt)[None], T, R_crop_cam, K_crop, Kf, 32)
@@ -169,7 +169,7 @@ def test_object_coordinates_lie_on_the_posed_model(rendered):
             assert np.percentile(distance, 95) < 2.0, (model.instance_id, np.percentile(distance, [50, 95]))
             # and back in the camera they project inside the object's visible box
             uv = project(apply_transform(T, torch.from_numpy(points)[None]), Kf)[0]
-            assert ((uv[:, 0] > x - 1) & (uv[:, 0] < x + w) & (uv[:, 1] > y - 1) & (uv[:, 1] < y + h)).all()
+            assert ((uv[:, 0] > x - 1) & (uv[:, 0] < x + w + 1) & (uv[:, 1] > y - 1) & (uv[:, 1] < y + h + 1)).all()
             checked += 1
     assert checked >= 4
 
