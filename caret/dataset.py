@@ -196,7 +196,8 @@ def check_existing(root: str | Path, spec: SplitSpec, catalog: Catalog) -> None:
 
 
 def write_models(root: Path, catalog: Catalog) -> None:
-    """Write ``dataset.json``, ``categories.json``, ``models/`` and ``models_points/`` (skipping what exists).
+    """Write ``dataset.json``, ``categories.json``, ``models/`` and ``models_points/`` (rewriting only the files that
+    are missing or differ from what the catalog gives).
 
     Raises:
         DatasetError: if ``root`` already holds a dataset built from another catalog.
@@ -216,9 +217,9 @@ def write_models(root: Path, catalog: Catalog) -> None:
             "split": catalog.split_of(instance.instance_id),
         }
         models_info[str(obj_id)] = _model_info(instance)
-        ply = root / "models" / f"obj_{obj_id:06d}.ply"
-        if not ply.exists():
-            write_bytes(ply, _ply_bytes(instance))
+        ply, mesh = root / "models" / f"obj_{obj_id:06d}.ply", _ply_bytes(instance)
+        if not ply.is_file() or ply.read_bytes() != mesh:  # a missing, broken or edited model is written again
+            write_bytes(ply, mesh)
         points = root / "models_points" / f"obj_{obj_id:06d}.npy"
         if not _loads(points):
             buffer = io.BytesIO()

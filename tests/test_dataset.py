@@ -212,6 +212,9 @@ def test_missing_truncated_files_are_named_and_repaired(reference, tmp_path):
         store.instance_mask(4)
     assert broken_frames(root, "train") == [2, 3, 4]
     assert repair(root, "train") == [2, 3, 4]
+    ply = root / "models" / "obj_000003.ply"
+    ply.write_bytes(ply.read_bytes()[:-500])  # a truncated model, and an edited one
+    (root / "models" / "obj_000004.ply").write_bytes((reference / "models" / "obj_000005.ply").read_bytes())
     generate(root, SPEC, N, catalog=CATALOG, workers=1, progress=False)
     assert_same_tree(reference, root)
     scene_gt = root / "train" / "000000" / "scene_gt.json"

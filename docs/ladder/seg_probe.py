@@ -35,6 +35,7 @@ p.add_argument("--no-camera-noise", action="store_true")
 p.add_argument("--object-weight", type=float, default=1.0, help="cross-entropy weight of the object classes (background: 1)")
 p.add_argument("--eval-frames", type=int, default=96)
 p.add_argument("--scale", type=float, default=1.0, help="the first stage reads the image resized by this factor")
+p.add_argument("--agnostic", action="store_true", help="one foreground class for every category object (distractors stay background)")
 p.add_argument("--out", required=True)
 args = p.parse_args()
 
@@ -43,13 +44,13 @@ config = dataclasses.replace(cpu, model=dataclasses.replace(cpu.model, width=arg
                              batch_size=args.batch_size, lr=args.lr, workers=1)
 N = config.model.num_categories
 torch.manual_seed(0)
-model = CaRET(config.model)
+model = CaRET(dataclasses.replace(config.model, num_categories=1) if args.agnostic else config.model)
 parameters = [*model.backbone.parameters(), *model.seg_head.parameters()]
 model.to(memory_format=torch.channels_last)
 optimizer = torch.optim.AdamW(parameters, lr=config.lr, weight_decay=config.weight_decay)
 dataset = PoseDataset(args.data, "train", sizes=None)
 splits = {"test_known": PoseDataset(args.data, "test_known", sizes=None), "train": dataset}
-class_weight = torch.tensor([1.0] + [args.object_weight] * N)
+class_weight = torch.tensor([1.0] + [args.object_weight] * (1 if args.agnostic else N))
 
 
 def segment(images):
@@ -79,6 +80,8 @@ def evaluate():
                 seg = segment(batch["image"]).float()
             predicted = category_masks(seg)
             true, present = true_masks(batch, predicted.shape[-2:])
+            if args.agnostic:  # the foreground mask against the union of the objects
+                predicted, true = predicted.expand_as(true), true.any(1, keepdim=True).expand_as(true)
             iou = (predicted & true).sum((-1, -2)) / (predicted | true).sum((-1, -2)).clamp_min(1)
             for n in range(N):
                 ious[n] += iou[:, n][present[:, n]].tolist()
@@ -115,7 +118,8 @@ while True:
                                 num_categories=N, sizes=TargetSizes(seg=H // 2, zmap=H // 4, heatmap=H // 8))
         with torch.autocast("cpu", dtype=torch.bfloat16):
             seg = segment(images)
-        loss = F.cross_entropy(seg.float(), targets["seg"], weight=class_weight)
+        labels = targets["seg"].clamp_max(1) if args.agnostic else targets["seg"]
+        loss = F.cross_entropy(seg.float(), labels, weight=class_weight)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
