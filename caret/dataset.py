@@ -126,6 +126,10 @@ def _describe_mismatch(found: dict, expected: dict, prefix: str = "", partial: b
 def _check_record(path: Path, expected: dict, what: str) -> None:
     """Raise a :class:`DatasetError` listing the differences if ``path`` holds other settings than ``expected``."""
     found = read_json(path)
+    if isinstance(found, dict) and "format_version" in expected and found.get("format_version") != expected["format_version"]:
+        raise DatasetError(f"{path.parent} was written by another caret (dataset format version {found.get('format_version')}; "
+                           f"this one writes {expected['format_version']}, see caret.dataset.FORMAT_VERSION): it still reads, "
+                           "but new frames would not match it; generate into a new --out folder")  # fmt: skip
     # JSON has no tuples: compare through a JSON round trip
     expected = json.loads(json.dumps(expected))
     differences = _describe_mismatch(found, expected)

@@ -331,3 +331,15 @@ def test_a_stalled_worker_is_replaced_and_the_frames_are_the_same(reference, tmp
     report = generate(out, SPEC, N, catalog=CATALOG, workers=2, progress=False, frame_timeout=8)
     assert (tmp_path / "stalled").exists() and report.restarts == 1 and report.written == N
     assert_same_tree(reference, out)
+
+
+def test_a_dataset_of_the_old_format_reads_but_takes_no_new_frames(reference, tmp_path):
+    import shutil
+
+    root = tmp_path / "old"
+    shutil.copytree(reference, root)
+    record = json.loads((root / "dataset.json").read_text())
+    (root / "dataset.json").write_text(json.dumps({**record, "format_version": 1}))
+    assert len(FrameStore(root, "train")) == N  # version 1 datasets still read
+    with pytest.raises(DatasetError, match="format version 1.*new --out folder"):
+        generate(root, SPEC, N + 1, catalog=CATALOG, workers=1, progress=False)
