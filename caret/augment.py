@@ -127,11 +127,11 @@ _NORMAL_POISSON_RATE = 32.0
 def _poisson(rate: Tensor, gen: torch.Generator) -> Tensor:
     """Poisson samples of ``rate``, drawn on the generator's device, returned on ``rate``'s: exact below
     :data:`_NORMAL_POISSON_RATE`, the normal approximation (same mean and variance) above it."""
-    rate = rate.to(gen.device)
-    out = rate + rate.sqrt() * torch.randn(rate.shape, generator=gen, dtype=rate.dtype, device=rate.device)
-    small = rate < _NORMAL_POISSON_RATE
+    r = rate.to(gen.device)
+    out = (r + r.sqrt() * torch.randn(r.shape, generator=gen, dtype=r.dtype, device=r.device)).clamp_min(0)
+    small = r < _NORMAL_POISSON_RATE
     if small.any():
-        out[small] = torch.poisson(rate[small], generator=gen)
+        out[small] = torch.poisson(r[small], generator=gen)
     return out.to(rate.device)
 
 

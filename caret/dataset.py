@@ -494,6 +494,8 @@ def generate(
         DatasetError: if ``root`` holds a dataset with other settings.
     """
     root = Path(root)
+    if not frame_timeout > 0:
+        raise ValueError(f"frame_timeout must be > 0 seconds, got {frame_timeout}")
     catalog = catalog or build_catalog()
     if not catalog.instances(spec.instances):
         where = f"the manifest of {catalog.meshes} names no mesh with \"split\": \"{spec.instances}\"" if catalog.meshes else f"the catalog has no {spec.instances!r} instances"
@@ -537,12 +539,18 @@ def _render_in_pool(workers: int, init_args: tuple, todo: list[int], bar, split_
     """Render frames ``todo`` in a pool of ``workers`` processes, with a watchdog: when no frame has come back for
     ``timeout`` seconds (a worker stalled), the pool is terminated and a fresh one renders the frames still
     missing. A frame depends only on ``(seed, k)``, so a retried frame has the same bytes. Returns the number of
-    restarts."""
+    restarts.
+
+    Raises:
+        DatasetError: when :data:`_MAX_IDLE_POOLS` fresh pools in a row finish no frame (those frames would stall
+            every pool).
+    """
     # fork (where the OS has it) lets workers inherit the shapes already built here for write_models;
     # workers use numpy, OpenCV and pybullet only, never torch, so forking after importing torch is safe.
     context = multiprocessing.get_context("fork" if "fork" in multiprocessing.get_all_start_methods() else "spawn")
-    restarts, remaining = 0, list(todo)
+    restarts, idle, remaining = 0, 0, list(todo)
     while remaining:
+        counted = 0
         # maxtasksperchild restarts workers now and then: pybullet leaks a little memory per reset.
         with context.Pool(workers, initializer=_init_pool_worker, initargs=init_args, maxtasksperchild=2000) as pool:
             results = pool.imap_unordered(_generate_one, remaining, chunksize=1)
@@ -550,13 +558,23 @@ def _render_in_pool(workers: int, init_args: tuple, todo: list[int], bar, split_
                 for _ in remaining:
                     results.next(timeout=timeout)
                     bar.update()
+                    counted += 1
                 return restarts
             except multiprocessing.TimeoutError:
                 pool.terminate()
+        left = [k for k in remaining if not _frame_done(split_dir, k, frames_per_scene)]
+        bar.update(len(remaining) - len(left) - counted)  # frames that finished while the pool was stopped
+        idle = idle + 1 if len(left) == len(remaining) else 0
+        if idle >= _MAX_IDLE_POOLS:
+            raise DatasetError(f"frames {left[:10]} stalled {idle} fresh pools of workers in a row ({timeout:.0f} s each); "
+                               "render one alone to see why: generate ... --start K --scenes K+1 --workers 1")  # fmt: skip
         restarts += 1
-        remaining = [k for k in remaining if not _frame_done(split_dir, k, frames_per_scene)]
-        bar.write(f"generate: no frame finished for {timeout:.0f} s; restarted the workers for the {len(remaining)} frame(s) left")
+        remaining = left
+        bar.write(f"generate: no frame finished for {timeout:.0f} s; restarted the workers for the {len(left)} frame(s) left")
     return restarts
+
+
+_MAX_IDLE_POOLS = 2
 
 
 # ---------------------------------------------------------------------------------------------

@@ -267,8 +267,10 @@ def bop_box(xs: np.ndarray, ys: np.ndarray) -> list[int]:
     return [int(xs.min()), int(ys.min()), int(xs.max() - xs.min()), int(ys.max() - ys.min())]
 
 
-def silhouette_pixels(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, subpixels: int = 16) -> np.ndarray:
-    """Every pixel whose centre the unoccluded, projected mesh covers, also outside any image (BOP's
+def silhouette_pixels(
+    vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, image_size: tuple[int, int] | None = None, subpixels: int = 16
+) -> np.ndarray:
+    """Every pixel whose centre the unoccluded, projected mesh covers, also outside the image (BOP's
     ``px_count_all`` and ``bbox_obj`` count the truncated part of a silhouette too).
 
     The camera-facing triangles are projected with ``K`` and filled one by one (``cv2.fillPoly`` on many polygons
@@ -283,7 +285,10 @@ def silhouette_pixels(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray
         vertices_cam: (V, 3) vertices in the camera frame, metres.
         faces: (F, 3) vertex indices.
         K: (3, 3) intrinsics.
-        subpixels: canvas cells per pixel side (lowered for projections more than a few thousand pixels wide).
+        image_size: ``(W, H)``: count only pixels in ``[-W, 2W) x [-H, 2H)``, the canvas on which bop_toolkit's
+            ``calc_gt_info.py`` renders, and leave out triangles far beyond it (a mesh that reaches the camera
+            plane projects without bound). ``None``: no limit.
+        subpixels: canvas cells per pixel side (lowered for projections more than a few hundred pixels wide).
 
     Returns:
         (P, 2) int64 ``(u, v)`` pixel coordinates, each covered pixel once; empty when nothing projects.
@@ -294,12 +299,20 @@ def silhouette_pixels(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray
     facing = (normals * v[:, 0]).sum(-1) < 0
     if facing[keep].any() and (~facing[keep]).any():  # consistently wound: the facing half suffices
         keep &= facing
-    if not keep.any():
-        return np.zeros((0, 2), np.int64)
     uv = v[keep, :, :2] / v[keep, :, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]  # (F', 3, 2) pixels
+    if image_size is not None:
+        size = np.asarray(image_size)
+        uv = uv[((uv > -8 * size) & (uv < 9 * size)).all(axis=(1, 2))]  # no fixed-point overflow below
+    if not len(uv):
+        return np.zeros((0, 2), np.int64)
     lo = np.floor(uv.reshape(-1, 2).min(0)).astype(np.int64)
-    extent = np.ceil(uv.reshape(-1, 2).max(0)).astype(np.int64) - lo + 1  # pixels (w, h) around the projection
-    f = int(max(1, min(subpixels, 8192 // int(extent.max()))))  # canvas side <= 8192 cells
+    hi = np.ceil(uv.reshape(-1, 2).max(0)).astype(np.int64)
+    if image_size is not None:
+        lo, hi = np.maximum(lo, -size), np.minimum(hi, 2 * size - 1)
+        if (hi < lo).any():
+            return np.zeros((0, 2), np.int64)
+    extent = hi - lo + 1  # pixels (w, h) of the canvas
+    f = int(max(1, min(subpixels, 8192 // int(extent.max()))))  # canvas side <= 8192 cells (unless > 8192 pixels)
     canvas = np.zeros((int(extent[1]) * f, int(extent[0]) * f), np.uint8)
     shift = 4  # fixed-point bits of the canvas coordinates
     cells = np.round((uv - lo) * f * (1 << shift)).astype(np.int32)
@@ -311,7 +324,7 @@ def silhouette_pixels(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray
 
 def silhouette(vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, width: int, height: int) -> np.ndarray:
     """The part of :func:`silhouette_pixels` inside a ``width`` x ``height`` image, as an (H, W) bool mask."""
-    return pixels_to_mask(silhouette_pixels(vertices_cam, faces, K), width, height)
+    return pixels_to_mask(silhouette_pixels(vertices_cam, faces, K, (width, height)), width, height)
 
 
 def pixels_to_mask(pixels: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -574,9 +587,9 @@ class SceneRenderer:
             linkJointTypes=[pybullet.JOINT_FIXED] * n_links,
             linkJointAxis=[[0, 0, 1]] * n_links,
         )
-        p.changeDynamics(body, -1, lateralFriction=0.7, restitution=0.0, rollingFriction=_ROLLING_FRICTION, spinningFriction=_ROLLING_FRICTION)
-        for link in range(-1, n_links):
-            p.changeDynamics(body, link, collisionMargin=_COLLISION_MARGIN)
+        for link in range(-1, n_links):  # every part: the base is not always the one that touches
+            p.changeDynamics(body, link, lateralFriction=0.7, restitution=0.0, rollingFriction=_ROLLING_FRICTION, spinningFriction=_ROLLING_FRICTION)
+            p.changeDynamics(body, link, collisionMargin=_COLLISION_MARGIN)  # alone: beside it, a link's other values are dropped
         return body, T_obj_com
 
     def _object_pose(self, body: int, T_obj_com: np.ndarray) -> np.ndarray:
@@ -785,7 +798,7 @@ class SceneRenderer:
             class_mask[visible] = class_id(instance.category)
             T_cam_obj = T_cam_world @ T_world_obj
             vertices_cam = np.asarray(instance.mesh.vertices) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
-            pixels = silhouette_pixels(vertices_cam, np.asarray(instance.mesh.faces), K)
+            pixels = silhouette_pixels(vertices_cam, np.asarray(instance.mesh.faces), K, (cfg.width, cfg.height))
             mask = pixels_to_mask(pixels, cfg.width, cfg.height)
             missed = visible & ~mask  # rendered pixels the projection misses (rasterisers differ at the edges)
             mask |= visible

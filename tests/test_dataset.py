@@ -343,3 +343,16 @@ def test_a_dataset_of_the_old_format_reads_but_takes_no_new_frames(reference, tm
     assert len(FrameStore(root, "train")) == N  # version 1 datasets still read
     with pytest.raises(DatasetError, match="format version 1.*new --out folder"):
         generate(root, SPEC, N + 1, catalog=CATALOG, workers=1, progress=False)
+
+
+def test_frames_that_always_stall_end_with_a_clear_error(tmp_path, monkeypatch):
+    from caret import dataset
+
+    def hang(state, k):
+        time.sleep(3600)
+
+    monkeypatch.setattr(dataset, "render_frame_k", hang)
+    with pytest.raises(DatasetError, match=r"frames \[0, 1\] stalled 2 fresh pools.*--workers 1"):
+        generate(tmp_path, SPEC, 2, catalog=CATALOG, workers=2, progress=False, frame_timeout=2)
+    with pytest.raises(ValueError, match="frame_timeout"):
+        generate(tmp_path, SPEC, 2, catalog=CATALOG, workers=2, progress=False, frame_timeout=0)
