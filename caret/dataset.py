@@ -194,9 +194,20 @@ def check_existing(root: str | Path, spec: SplitSpec, catalog: Catalog) -> None:
     root = Path(root)
     _refuse_foreign_folder(root)
     if (root / "dataset.json").exists():
-        _check_record(root / "dataset.json", _catalog_record(catalog), "shapes (catalog)")
+        _check_catalog(root, catalog)
     if (root / spec.split / "split.json").exists():
         _check_record(root / spec.split / "split.json", spec.to_json(), "split settings")
+
+
+def _check_catalog(root: Path, catalog: Catalog) -> None:
+    """:func:`_check_record` of ``dataset.json`` against ``catalog``; a dataset of the user's meshes is the same
+    wherever their folder is now (another machine, a moved folder): the SHA-1 of the files decides, not the path."""
+    expected = _catalog_record(catalog)
+    found = _read_or_none(root / "dataset.json")
+    on_disk = found.get("catalog") if isinstance(found, dict) else None
+    if catalog.meshes and isinstance(on_disk, dict) and on_disk.get("meshes_sha1") == catalog.meshes_sha1:
+        expected["catalog"]["meshes"] = on_disk.get("meshes")
+    _check_record(root / "dataset.json", expected, "shapes (catalog)")
 
 
 def write_models(root: Path, catalog: Catalog) -> None:
@@ -206,11 +217,10 @@ def write_models(root: Path, catalog: Catalog) -> None:
     Raises:
         DatasetError: if ``root`` already holds a dataset built from another catalog.
     """
-    record = _catalog_record(catalog)
     if (root / "dataset.json").exists():
-        _check_record(root / "dataset.json", record, "shapes (catalog)")
+        _check_catalog(root, catalog)
     else:  # first, so that an interrupted run's models are never taken for another catalog's
-        write_json(root / "dataset.json", record)
+        write_json(root / "dataset.json", _catalog_record(catalog))
     categories, models_info = {}, {}
     for obj_id, instance in enumerate(catalog_instances(catalog), start=1):
         categories[str(obj_id)] = {

@@ -197,6 +197,11 @@ def test_own_meshes_generate_train_and_evaluate(tmp_path, capsys):
     report = _json.loads((run / "evaluation.json").read_text())
     assert report["splits"]["test_known"]["categories"]["bottle"]["n"] == 3
     assert report["splits"]["test"]["categories"]["camera"]["n"] == 3
+    import shutil
+
+    moved = shutil.copytree(meshes, tmp_path / "elsewhere")  # the same meshes in another folder (another machine)
+    assert main(["generate", "--split", "train", *common[:2], "--meshes", str(moved), "--scenes", "4", *common[6:]]) == 0
+    assert "wrote 1 frame(s), 3 already there" in capsys.readouterr().out
     (meshes / "my_bottle.stl").write_bytes(trimesh.creation.icosphere(radius=40).export(file_type="stl"))
-    assert main(["generate", "--split", "train", *common[:4], "--scenes", "4", *common[6:]]) == 1  # changed meshes
+    assert main(["generate", "--split", "train", *common[:4], "--scenes", "5", *common[6:]]) == 1  # changed meshes
     assert "meshes_sha1" in capsys.readouterr().err
