@@ -191,7 +191,7 @@ def bench_rest(frames: int = 100, size: int = 256, **_) -> str:
     then ``frames`` piles of the default scene are dropped (no object may sink below the ground; those on the
     ground touch it, the rest lie on others).
     """
-    from caret.scenes import SceneConfig, SceneRenderer, choose_scene
+    from caret.scenes import SceneConfig, SceneRenderer, choose_scene, height_above_ground
     from caret.shapes import CATEGORIES, build_catalog, distractor_paths
 
     catalog = build_catalog()
@@ -205,7 +205,7 @@ def bench_rest(frames: int = 100, size: int = 256, **_) -> str:
             for i in range(frames):
                 instance = instances[i % len(instances)]
                 pile = renderer.build_pile([instance], [], np.random.default_rng([0, c, i]))
-                alone[category].append(_lowest_mm(instance, pile.T_world_objs[0]))
+                alone[category].append(1000 * height_above_ground(instance, pile.T_world_objs[0]))
         pool = {c: catalog.instances("train", c) for c in CATEGORIES}
         distractors = distractor_paths()
         for i in range(frames):
@@ -213,7 +213,7 @@ def bench_rest(frames: int = 100, size: int = 256, **_) -> str:
             instances, extra = choose_scene(rng, pool, distractors, config)
             pile = renderer.build_pile(instances, extra, rng)
             for instance, T in zip(pile.instances, pile.T_world_objs):
-                piled[instance.category].append(_lowest_mm(instance, T))
+                piled[instance.category].append(1000 * height_above_ground(instance, T))
     lines = [f"rest: lowest vertex of each settled object above the ground (mm), {frames} objects alone and {frames} piles per category",
              f"{'category':<10}{'alone: median':>14}{'min':>8}{'max':>8}{'within 1 mm':>13}{'piles: min':>12}{'on ground':>11}"]  # fmt: skip
     for category in CATEGORIES:
@@ -222,12 +222,6 @@ def bench_rest(frames: int = 100, size: int = 256, **_) -> str:
                      f"{b.min():>12.2f}{np.mean(np.abs(b) <= 1):>11.0%}")  # fmt: skip
     lines.append(f"({time.perf_counter() - start:.0f} s)")
     return "\n".join(lines)
-
-
-def _lowest_mm(instance, T_world_obj) -> float:
-    """Height of an instance's lowest posed vertex above the ground plane z = 0, millimetres."""
-    vertices = np.asarray(instance.mesh.vertices) @ T_world_obj[:3, :3].T + T_world_obj[:3, 3]
-    return float(vertices[:, 2].min() * 1000)
 
 
 BENCHES: dict[str, Callable[..., str]] = {

@@ -513,9 +513,7 @@ def generate(
     check_existing(root, spec, catalog)  # before anything is written
     split_dir = root / spec.split
     write_models(root, catalog)
-    if (split_dir / "split.json").exists():
-        _check_record(split_dir / "split.json", spec.to_json(), "split settings")
-    else:
+    if not (split_dir / "split.json").exists():  # an existing one was compared by check_existing
         write_json(split_dir / "split.json", spec.to_json())
     write_camera(root, spec)
     _remove_stray_temporaries(split_dir)

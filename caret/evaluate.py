@@ -37,7 +37,7 @@ from caret.models import CaRET, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import repo_root
 from caret.shapes import CATEGORIES
-from caret.train import TrainConfig, _gather, category_slots, load_checkpoint
+from caret.train import TrainConfig, _gather, category_slots, load_checkpoint, slot_masks
 
 PIXEL_THRESHOLDS = tuple(range(0, 31))
 """Distance thresholds (px) of the heatmap pixel accuracy curve (Fig. 5.12)."""
@@ -169,7 +169,7 @@ def predict(
         if true_masks:
             if model.crop_branch is None:
                 raise ValueError("true_masks needs a model with the crop branch (rotation_input='crop')")
-            owner = (batch["instance_mask"].long()[:, None] == index[..., None, None]) & present[..., None, None]  # (B, N, H, W)
+            owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
             crops = tuple(x.to(device) for x in crop_inputs(batch["image"], owner, batch["K"], model.config.crop))
         outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device), crops=crops)
         for key, value in rows_from_outputs({k: v.float().cpu() for k, v in outputs.items()}, batch, N, first).items():

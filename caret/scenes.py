@@ -458,6 +458,11 @@ def _split_into_convex_parts(mesh, name: str) -> _BodyParts:
     )
 
 
+def height_above_ground(instance: Instance, T_world_obj: np.ndarray) -> float:
+    """Height of an instance's lowest posed vertex above the ground plane (world z = 0), metres."""
+    return float((np.asarray(instance.mesh.vertices) @ T_world_obj[:3, :3].T + T_world_obj[:3, 3])[:, 2].min())
+
+
 def _merge_small_parts(hulls: list, min_volume: float) -> list:
     """Convex hulls of the parts, largest first, each small part (a button, a lens, a trigger) merged into the
     hull of the nearest large one: a link fewer per small part, and the collision shape still holds every
@@ -800,13 +805,10 @@ class SceneRenderer:
             vertices_cam = np.asarray(instance.mesh.vertices) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
             pixels = silhouette_pixels(vertices_cam, np.asarray(instance.mesh.faces), K, (cfg.width, cfg.height))
             mask = pixels_to_mask(pixels, cfg.width, cfg.height)
-            missed = visible & ~mask  # rendered pixels the projection misses (rasterisers differ at the edges)
+            ys, xs = np.nonzero(visible & ~mask)  # rendered pixels the projection misses (rasterisers differ at edges)
+            pixels = np.concatenate([pixels, np.stack([xs, ys], axis=1)])
             mask |= visible
-            n_visib = int(visible.sum())
-            n_all = len(pixels) + int(missed.sum())
-            if missed.any():
-                ys, xs = np.nonzero(missed)
-                pixels = np.concatenate([pixels, np.stack([xs, ys], axis=1)])
+            n_all, n_visib = len(pixels), int(visible.sum())
             objects.append(
                 ObjectLabel(
                     instance_id=instance.instance_id,

@@ -980,8 +980,9 @@ def load_mesh_folder(folder: str | Path, *, num_points: int = 1024, max_faces: i
 def mesh_folder_sha1(folder: str | Path) -> str:
     """SHA-1 of a mesh folder's manifest and of every file it lists (in manifest order)."""
     folder = Path(folder)
-    digest = hashlib.sha1((folder / MANIFEST).read_bytes() if (folder / MANIFEST).is_file() else b"")
-    for entry in _manifest_entries(folder):
+    entries = _manifest_entries(folder)  # a MeshError for a missing or broken manifest
+    digest = hashlib.sha1((folder / MANIFEST).read_bytes())
+    for entry in entries:
         path = folder / str(entry["file"])
         digest.update(path.read_bytes() if path.is_file() else b"missing")
     return digest.hexdigest()

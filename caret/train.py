@@ -194,6 +194,12 @@ def category_slots(category: Tensor, num_categories: int) -> tuple[Tensor, Tenso
     return index, present
 
 
+def slot_masks(instance_mask: Tensor, index: Tensor, present: Tensor) -> Tensor:
+    """The true mask of each category slot's object: ``instance_mask`` (B, H, W) annotation index per pixel (-1
+    none), ``index``, ``present`` (B, N) from :func:`category_slots` -> (B, N, H, W) bool (empty where absent)."""
+    return (instance_mask.long()[:, None] == index[..., None, None]) & present[..., None, None]
+
+
 def _gather(x: Tensor, index: Tensor) -> Tensor:
     """``x[b, index[b, n]]`` for (B, M, ...) x and (B, N) index -> (B, N, ...)."""
     shape = index.shape + x.shape[2:]
@@ -246,7 +252,7 @@ def training_step(
 
     crops = None
     if net.config.rotation_input == "crop":  # ground-truth masks, jittered boxes, rolled crops
-        owner = (batch["instance_mask"].long()[:, None] == index[..., None, None]) & present[..., None, None]  # (B, N, H, W)
+        owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
         if config.crop_masks == "predicted":  # the crops the branches will see at test time
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
                 seg_logits = net.first_stage(images)[1]["seg_logits"]

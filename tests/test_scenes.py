@@ -209,14 +209,14 @@ def test_settled_objects_rest_on_the_ground(renderer):
     """The collision shapes follow the rendered meshes: an object dropped alone comes to rest with its lowest
     vertex within 1 mm of the ground (small parts such as a camera's lens used to sink 2 cm into it), and no
     object of a pile ends up below the ground."""
-    from caret.bench import _lowest_mm
+    from caret.scenes import height_above_ground
     from caret.shapes import CATEGORIES, build_catalog
 
     catalog = build_catalog(n_train=3, n_val=1, n_test=1)
     for c, category in enumerate(CATEGORIES):
         for i, instance in enumerate(catalog.instances("train", category)):
             pile = renderer.build_pile([instance], [], np.random.default_rng([5, c, i]))
-            assert abs(_lowest_mm(instance, pile.T_world_objs[0])) <= 1.0, instance.instance_id
+            assert abs(height_above_ground(instance, pile.T_world_objs[0])) <= 1e-3, instance.instance_id
     instances = [catalog.instances("train", category)[0] for category in CATEGORIES]
     pile = renderer.build_pile(instances, [], np.random.default_rng(6))
-    assert min(_lowest_mm(i, T) for i, T in zip(pile.instances, pile.T_world_objs)) >= -1.0
+    assert min(height_above_ground(i, T) for i, T in zip(pile.instances, pile.T_world_objs)) >= -1e-3
