@@ -48,6 +48,9 @@ class CropRotationConfig:
             head then scores every anchor (cross-entropy against soft labels around the truth) and predicts a
             residual rotation per anchor; the hypotheses are ``anchor @ residual`` (``hypotheses`` is unused).
         bin_sigma_deg: width of the soft labels, degrees (0: the anchors' median nearest-neighbour angle).
+        classify: also name the crop's category (a linear head on the crop's features, without the shape
+            signature): how CaRET with a class-agnostic foreground tells its objects apart
+            (:mod:`caret.instances`).
     """
 
     crop_size: int = 64
@@ -64,6 +67,7 @@ class CropRotationConfig:
     signature_features: int = 0
     bins: int = 0
     bin_sigma_deg: float = 0.0
+    classify: bool = False
 
     def __post_init__(self):
         if self.crop_size < 16 or self.crop_size % 16:
@@ -99,7 +103,8 @@ def _with_signature(features: Tensor, signature: Tensor | None, config: CropRota
 
 class CropRotationNet(nn.Module):
     """``crops (B, C, S, S)``, ``category (B,)`` class index 0..N-1 (and ``signature (B, F)`` when the config
-    has ``signature_features``) -> ``R`` (B, H, 3, 3) the rotations the crops show and ``score`` (B, H)."""
+    has ``signature_features``) -> ``R`` (B, H, 3, 3) the rotations the crops show and ``score`` (B, H); with
+    ``classify`` also ``category_logits`` (B, N), the crop's category as the crop alone shows it."""
 
     def __init__(self, config: CropRotationConfig = CropRotationConfig()):
         super().__init__()
@@ -107,6 +112,7 @@ class CropRotationNet(nn.Module):
         H, N = config.bins or config.hypotheses, config.num_categories
         self.encoder = CropEncoder(config)
         self.head = nn.Linear(config.hidden + config.signature_features, N * H * 7)
+        self.classifier = nn.Linear(config.hidden, N) if config.classify else None
         if config.bins:
             self.register_buffer("anchors", anchor_rotations(config.bins), persistent=False)  # (H, 3, 3), deterministic
             self.bin_sigma_deg = config.bin_sigma_deg or float(anchor_spacing_deg(self.anchors))  # once, not per step
@@ -115,7 +121,8 @@ class CropRotationNet(nn.Module):
                 self.head.bias.view(N, H, 7)[..., :6] = torch.tensor([1.0, 0, 0, 0, 1, 0])
 
     def forward(self, crops: Tensor, category: Tensor, signature: Tensor | None = None) -> dict[str, Tensor]:
-        features = _with_signature(self.encoder(crops), signature, self.config)  # (B, hidden [+ F])
+        encoded = self.encoder(crops)  # (B, hidden)
+        features = _with_signature(encoded, signature, self.config)  # (B, hidden [+ F])
         out = self.head(features).float()  # (B, N * H * 7); the maps to SO(3) in float32
         B, H = crops.shape[0], self.config.hypotheses
         out = out.reshape(B, self.config.num_categories, -1, 7)[torch.arange(B, device=crops.device), category]
@@ -123,7 +130,16 @@ class CropRotationNet(nn.Module):
         if self.config.bins:
             with torch.autocast(crops.device.type, enabled=False):
                 R = self.anchors @ R  # anchor @ residual, float32
-        return {"R": R, "score": out[..., 6]}
+        result = {"R": R, "score": out[..., 6]}
+        if self.classifier is not None:
+            result["category_logits"] = self.classifier(encoded).float()
+        return result
+
+    def classify(self, crops: Tensor) -> Tensor:
+        """``crops (B, C, S, S)`` -> ``category_logits`` (B, N) (needs ``config.classify``)."""
+        if self.classifier is None:
+            raise ValueError("this crop branch has no classifier (CropRotationConfig.classify=False)")
+        return self.classifier(self.encoder(crops)).float()
 
     @staticmethod
     def best(out: dict[str, Tensor]) -> Tensor:

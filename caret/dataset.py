@@ -847,7 +847,7 @@ class TargetSizes:
     heatmap_sigma: float = 1.0  # pixels of the heatmap
 
 
-def _resize_nearest(labels: torch.Tensor, size: int) -> torch.Tensor:
+def resize_labels(labels: torch.Tensor, size: int) -> torch.Tensor:
     """(B, H, W) integer labels -> (B, size, size), sampling the nearest pixel centre."""
     return torch.nn.functional.interpolate(labels[:, None].float(), size=(size, size), mode="nearest-exact")[:, 0].long()
 
@@ -883,9 +883,9 @@ def dense_targets(
     B, H, W = instance_mask.shape
     device = instance_mask.device
     padded_cats = torch.cat((torch.zeros(B, 1, dtype=torch.long, device=device), categories.long()), 1)  # index 0: background
-    seg = padded_cats.gather(1, (_resize_nearest(instance_mask, sizes.seg) + 1).flatten(1)).view(B, sizes.seg, sizes.seg)
+    seg = padded_cats.gather(1, (resize_labels(instance_mask, sizes.seg) + 1).flatten(1)).view(B, sizes.seg, sizes.seg)
 
-    small = _resize_nearest(instance_mask, sizes.zmap) + 1  # (B, Z, Z), 0 = background
+    small = resize_labels(instance_mask, sizes.zmap) + 1  # (B, Z, Z), 0 = background
     z_per_object = torch.cat((torch.zeros(B, 1, device=device), origins_cam[..., 2].float()), 1)
     z = z_per_object.gather(1, small.flatten(1)).view_as(small)
     cls = padded_cats.gather(1, small.flatten(1)).view_as(small)

@@ -159,7 +159,8 @@ def decode(outputs: dict[str, Tensor], K: Tensor, image_size: tuple[int, int]) -
     """Poses and their ingredients from CaRET's outputs.
 
     Args:
-        outputs: ``seg_logits`` (B, N + 1, S, S), ``zmap`` (B, N, Z, Z), ``heatmap_logits`` (B, N, R, R),
+        outputs: ``seg_logits`` (B, N + 1, S, S) (or the slots' ``masks`` (B, N, S, S) where the model found its
+            objects itself, :meth:`caret.models.CaRET.object_masks`), ``zmap`` (B, N, Z, Z), ``heatmap_logits`` (B, N, R, R),
             and, when present, ``R_cam_canon`` (B, N, 3, 3), ``T_canon_obj`` (B, N, 4, 4) and ``t_cam_canon``
             (B, N, 3) (a translation predicted directly, which then replaces the heatmap's and z-map's).
         K: (B, 3, 3) intrinsics of the input images.
@@ -169,7 +170,7 @@ def decode(outputs: dict[str, Tensor], K: Tensor, image_size: tuple[int, int]) -
         ``masks`` (B, N, S, S), ``found`` (B, N), ``boxes`` (B, N, 4) in image pixels, ``pixels`` (B, N, 2),
         ``depth`` (B, N), ``t_cam_canon`` (B, N, 3), and ``T_cam_obj`` (B, N, 4, 4) when rotations are given.
     """
-    masks = category_masks(outputs["seg_logits"])
+    masks = outputs["masks"] if "masks" in outputs else category_masks(outputs["seg_logits"])
     boxes, found = boxes_from_masks(masks)
     pixels, score = heatmap_peaks(outputs["heatmap_logits"], image_size)
     if "t_cam_canon" in outputs:  # the crop branch's translation (CaretConfig.translation_input == "crop")

@@ -27,6 +27,7 @@ from caret.crop_rotation import CropRotationConfig, CropRotationNet, CropTransla
 from caret.crops import crop_to_camera, decode_translation, object_extent
 from caret.decode import boxes_from_masks, category_masks, scale_boxes
 from caret.geometry import make_transform
+from caret.instances import assign_slots, foreground_mask, group_instances
 from caret.losses import FOCAL_PRIOR_BIAS
 from caret.rotations import get_representation
 
@@ -58,6 +59,10 @@ class CaretConfig:
             heatmap and z-map are still trained and output.
         crop_signature: the crop branch's head also reads the PointNet signature, as the thesis's rotation MLP
             does (``False``: the crop alone; docs/training.md, probe rows K).
+        segmentation: ``"category"`` (the thesis): an ``(N + 1)``-class segmentation, one mask per category;
+            ``"foreground"``: a two-class foreground and per-pixel offsets to the object's centre, split into
+            objects by their votes, each named by the crop branch's classifier (:mod:`caret.instances`; needs
+            ``rotation_input == "crop"``; docs/training.md, rows S).
     """
 
     num_categories: int = 4
@@ -75,6 +80,7 @@ class CaretConfig:
     translation_input: str = "heatmap"
     translation_width: int = 16
     crop_signature: bool = True
+    segmentation: str = "category"
 
     def __post_init__(self):
         get_representation(self.rotation)  # raises with the valid names
@@ -84,6 +90,10 @@ class CaretConfig:
             raise ValueError(f"rotation_input must be 'roi' or 'crop', not {self.rotation_input!r}")
         if self.translation_input not in ("heatmap", "crop"):
             raise ValueError(f"translation_input must be 'heatmap' or 'crop', not {self.translation_input!r}")
+        if self.segmentation not in ("category", "foreground"):
+            raise ValueError(f"segmentation must be 'category' or 'foreground', not {self.segmentation!r}")
+        if self.segmentation == "foreground" and self.rotation_input != "crop":
+            raise ValueError("segmentation='foreground' names its objects with the crop branch: set rotation_input='crop' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if self.rotation_input == "crop" and self.rotation != "6d":
@@ -298,9 +308,11 @@ class CaRET(nn.Module):
     """The full pipeline: ``images (B, 3, H, W)``, ``points (B, N, P, 3)`` (one object per category slot) ->
     outputs for the losses and :func:`caret.decode.decode`.
 
-    Outputs: ``seg_logits`` (B, N + 1, H/2, W/2); ``zmap`` (B, N, H/4, W/4); ``heatmap_logits``
-    (B, N, H/8, W/8); ``signature`` (B, N, F); ``T_canon_obj`` (B, N, 4, 4) (the identity for the baseline);
-    ``rois`` (B, N, 4) the boxes used, as edge fractions; ``R_cam_canon`` (B, N, 3, 3).
+    Outputs: ``seg_logits`` (B, N + 1, H/2, W/2) (2 classes with ``segmentation == "foreground"``, which adds
+    ``offsets`` (B, 2, H/2, W/2)); ``zmap`` (B, N, H/4, W/4); ``heatmap_logits`` (B, N, H/8, W/8); ``signature``
+    (B, N, F); ``T_canon_obj`` (B, N, 4, 4) (the identity for the baseline); ``rois`` (B, N, 4) the boxes used,
+    as edge fractions; ``R_cam_canon`` (B, N, 3, 3); ``masks`` (B, N, H/2, W/2) each slot's object where the crop
+    branch found them itself.
     """
 
     def __init__(self, config: CaretConfig = CaretConfig()):
@@ -308,7 +320,11 @@ class CaRET(nn.Module):
         self.config = config
         n, c = config.num_categories, config.refine_channels
         self.backbone = RefineNetBackbone(config.width, c)
-        self.seg_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n + 1, 1))
+        classes = 2 if config.segmentation == "foreground" else n + 1
+        self.seg_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, classes, 1))
+        self.offset_head = None
+        if config.segmentation == "foreground":  # per pixel, (du, dv) to its object's centre
+            self.offset_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, 2, 1))
         self.z_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
         self.heat_head = nn.Sequential(nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
         nn.init.constant_(self.z_head[-1].bias, config.initial_depth)
@@ -316,7 +332,8 @@ class CaRET(nn.Module):
         self.pointnet = PointNet(config.point_features)
         self.canonical = CanonicalModule(config) if config.canonical else None
         if config.rotation_input == "crop":
-            crop = replace(config.crop, num_categories=n, signature_features=config.point_features if config.crop_signature else 0)
+            crop = replace(config.crop, num_categories=n, signature_features=config.point_features if config.crop_signature else 0,
+                           classify=config.segmentation == "foreground")
             self.crop_branch = CropRotationNet(crop)
             self.crop_translation = CropTranslationNet(replace(crop, width=config.translation_width)) if config.translation_input == "crop" else None
             self.branches = nn.ModuleList()
@@ -325,10 +342,31 @@ class CaRET(nn.Module):
             self.branches = nn.ModuleList(RotationBranch(config, c) for _ in range(n))
 
     def first_stage(self, images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
-        """Backbone features (B, C, H/4, W/4) and the segmentation, z-map and heatmap outputs."""
+        """Backbone features (B, C, H/4, W/4) and the segmentation, z-map and heatmap outputs (and ``offsets``
+        (B, 2, H/2, W/2) with ``segmentation == "foreground"``)."""
         features = self.backbone(images)
-        seg = F.interpolate(self.seg_head(features), scale_factor=2, mode="bilinear", align_corners=False)
-        return features, {"seg_logits": seg, "zmap": self.z_head(features), "heatmap_logits": self.heat_head(features)}
+        up = lambda x: F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
+        out = {"seg_logits": up(self.seg_head(features)), "zmap": self.z_head(features), "heatmap_logits": self.heat_head(features)}
+        if self.offset_head is not None:
+            out["offsets"] = up(self.offset_head(features))
+        return features, out
+
+    def object_masks(self, images: Tensor, out: dict[str, Tensor], K: Tensor, slots: int) -> Tensor:
+        """Each category slot's mask from the first stage's outputs, (B, N, H/2, W/2) bool (empty: not found).
+
+        ``"category"``: the category's pixels (:func:`caret.decode.category_masks`). ``"foreground"``: the
+        foreground split into objects by their centre votes (:func:`caret.instances.group_instances`, up to
+        ``N + 2`` candidates), each candidate's crop classified, and each slot given its most likely candidate
+        (:func:`caret.instances.assign_slots`).
+        """
+        if self.config.segmentation == "category":
+            return category_masks(out["seg_logits"].detach())
+        candidates, valid = group_instances(foreground_mask(out["seg_logits"].detach()), out["offsets"].detach(), slots + 2)
+        patches = crop_inputs(images, candidates, K, self.config.crop)[0]  # (B, M, C, S, S)
+        logits = self.crop_branch.classify(patches.flatten(0, 1)).unflatten(0, patches.shape[:2])  # (B, M, N)
+        index, found = assign_slots(logits, valid, slots)
+        masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
+        return masks & found[..., None, None]
 
     def forward(
         self, images: Tensor, points: Tensor, rois: Tensor | None = None, *, K: Tensor | None = None, crops: tuple[Tensor, Tensor, Tensor] | None = None
@@ -362,8 +400,8 @@ class CaRET(nn.Module):
             if crops is None:
                 if K is None:
                     raise ValueError("CaRET with rotation_input='crop' needs K (or crops) in forward")
-                masks = category_masks(out["seg_logits"].detach())
-                crops = crop_inputs(images, masks, K, self.config.crop)
+                out["masks"] = self.object_masks(images, out, K, N)
+                crops = crop_inputs(images, out["masks"], K, self.config.crop)
             patches, R_crop_cam, K_crop = crops  # (B, N * k, ...): k crops of each category slot, slot-major
             k = patches.shape[1] // N
             category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
@@ -373,6 +411,8 @@ class CaRET(nn.Module):
             R = crop_to_camera(best, R_crop_cam)[:, ::k]  # the first crop of each slot
             extra = {"R_crop_canon": rotation["R"].unflatten(0, (B, N * k)), "score": rotation["score"].unflatten(0, (B, N * k)),
                      "R_crop_cam": R_crop_cam, "K_crop": K_crop}  # fmt: skip
+            if "category_logits" in rotation:
+                extra["category_logits"] = rotation["category_logits"].unflatten(0, (B, N * k))
             if self.crop_translation is not None:
                 code = self.crop_translation(*flat).unflatten(0, (B, N * k))  # (B, N * k, 3)
                 extent = object_extent(points.float())  # (B, N)

@@ -37,8 +37,8 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
-from caret.dataset import PoseDataset, TargetSizes, dense_targets
-from caret.decode import category_masks
+from caret.dataset import PoseDataset, TargetSizes, dense_targets, resize_labels
+from caret.instances import centroid_offsets
 from caret.crop_rotation import CropRotationConfig, branch_loss
 from caret.crops import encode_translation, object_extent
 from caret.errors import CaretError
@@ -49,7 +49,7 @@ from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import epoch_generator, seeded
 
-LOSS_TERMS = ("seg", "z", "heat", "scene", "translation", "canonical", "reg", "total")
+LOSS_TERMS = ("seg", "offset", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total")
 
 
 @dataclass(frozen=True)
@@ -150,10 +150,11 @@ PRESETS: dict[str, TrainConfig] = {
     ),
     # the 60-minute preset (docs/training.md, "The rotation ladder"): rotation and translation from a crop branch
     # on masked, allocentric zoom-in crops (512 anchors + residuals, scale-invariant translation), trained in
-    # units of the diameter from ground-truth masks, with a warm-up and AdamW; 72 epochs take about 56 minutes here
+    # units of the diameter from ground-truth masks, with a warm-up and AdamW; objects found by a class-agnostic
+    # foreground and centre votes, named by the crop branch (rows S); 72 epochs take about 56 minutes here
     "cpu": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
-                          rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512)),
+                          rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512), segmentation="foreground"),
         epochs=72, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
         canonical_points=96, precision="bf16", channels_last=True, rotation_loss="diameter", crop_repeats=2,
         warmup_steps=200, weight_decay=1e-4,
@@ -255,8 +256,8 @@ def training_step(
         owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
         if config.crop_masks == "predicted":  # the crops the branches will see at test time
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
-                seg_logits = net.first_stage(images)[1]["seg_logits"]
-            owner = category_masks(seg_logits.float()) & present[..., None, None]  # (B, N, H/2, W/2)
+                first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
+                owner = net.object_masks(images.float(), first, batch["K"], N) & present[..., None, None]  # (B, N, H/2, W/2)
         crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator, repeats=config.crop_repeats)
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
         out = model(images, noisy, crops=crops)
@@ -273,12 +274,16 @@ def training_step(
     targets = dense_targets(batch["instance_mask"].long(), batch["category"], origins, batch["K"], num_categories=N, sizes=sizes)
 
     terms = {
-        "seg": F.cross_entropy(out["seg_logits"], targets["seg"]),
+        "seg": F.cross_entropy(out["seg_logits"], targets["seg"].clamp_max(out["seg_logits"].shape[1] - 1)),  # foreground: 0 / 1
         "z": (((out["zmap"] - targets["zmap"]) ** 2) * targets["zmask"]).sum() / targets["zmask"].sum().clamp_min(1),
         "heat": focal_loss(out["heatmap_logits"], targets["heatmap"]),
     }
     zero = out["zmap"].sum() * 0
-    terms["translation"] = zero  # the crop branch's, when it has one
+    terms["offset"] = terms["category"] = terms["translation"] = zero  # the foreground's and the crop branch's
+    if "offsets" in out:  # L1 on the offsets to the centre of each object's visible pixels
+        offsets, on_object = centroid_offsets(resize_labels(batch["instance_mask"].long(), sizes.seg))
+        if bool(on_object.any()):
+            terms["offset"] = (out["offsets"] - offsets).abs().sum(1)[on_object].mean()
     if first_stage_only or not bool(present.any()):
         terms.update(scene=zero, canonical=zero, reg=zero)
     else:
@@ -296,6 +301,9 @@ def training_step(
             axis = (rotation_of(T_canon_noise.detach() @ T_noise_obj) @ axis[..., None])[..., 0]  # the canonical frame
             s = each(sel)
             hypotheses = {"R": out["R_crop_canon"][s], "score": out["score"][s]}
+            if "category_logits" in out:  # the crop names its slot's category
+                slot = torch.arange(N, device=device).repeat_interleave(k).expand(s.shape)
+                terms["category"] = F.cross_entropy(out["category_logits"][s], slot[s])
             terms["scene"] = branch_loss(net.crop_branch, hypotheses, R_crop_canon_true[s], canon_points[s], each(diameter)[s], each(symmetric)[s], each(axis)[s])
             if "t_code" in out:  # L1 on (du, dv, log rho) of the canonical origin in each crop
                 extent = each(object_extent(noisy))
@@ -315,7 +323,7 @@ def training_step(
     rotation = config.alpha * terms["scene"] + terms["translation"]
     if config.rotation_loss == "scene":
         metric, rotation = metric + rotation, 0.0  # SceneLoss is in m^2 too
-    loss = terms["seg"] + terms["heat"] + rotation + config.metric_loss_scale * metric
+    loss = terms["seg"] + terms["offset"] + terms["category"] + terms["heat"] + rotation + config.metric_loss_scale * metric
     return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
 
 

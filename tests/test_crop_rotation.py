@@ -201,3 +201,30 @@ def test_training_crops_from_the_predicted_segmentation(tiny, monkeypatch):
     true, predicted = seen
     assert true.shape[-1] == batch["image"].shape[-1] and predicted.shape[-1] == batch["image"].shape[-1] // 2  # the segmentation's grid
     assert not torch.equal(true[..., ::2, ::2], predicted)
+
+
+def test_foreground_segmentation_finds_and_names_its_objects(tiny):
+    """segmentation='foreground': a two-class mask and centre offsets are trained, the crop branch learns to name
+    each crop's category, and at test time every slot gets an object of its own (no pixel in two slots)."""
+    with pytest.raises(ValueError, match="rotation_input='crop'"):
+        CaretConfig(segmentation="foreground")
+    config = replace(PRESETS["smoke"], model=replace(CONFIG, segmentation="foreground"), rotation_loss="diameter", lr=3e-3)
+    torch.manual_seed(0)
+    model = CaRET(config.model)
+    batch = first_batch(tiny)
+    first = training_step(model, batch, config, torch.Generator().manual_seed(0))
+    assert first.terms["offset"] > 0 and first.terms["category"] > 0
+    assert first.terms["category"] == pytest.approx(torch.log(torch.tensor(4.0)).item(), abs=0.5)  # chance at the start
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    for step in range(40):
+        result = training_step(model, batch, config, torch.Generator().manual_seed(step))
+        optimizer.zero_grad()
+        result.loss.backward()
+        optimizer.step()
+    assert result.terms["category"] < 0.5 * first.terms["category"] and result.terms["offset"] < first.terms["offset"]
+    model.eval()
+    with torch.no_grad():
+        out = model(batch["image"], batch["points"][:, : CONFIG.num_categories], K=batch["K"])
+    assert out["seg_logits"].shape[1] == 2 and out["offsets"].shape[1] == 2
+    assert out["masks"].shape == (batch["image"].shape[0], CONFIG.num_categories, *out["seg_logits"].shape[-2:])
+    assert not (out["masks"].sum(1) > 1).any()

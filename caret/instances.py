@@ -1,0 +1,145 @@
+"""Class-agnostic instances: a foreground mask split into objects by centre votes, named by a crop classifier.
+
+The thesis's first stage segments every category (an ``(N + 1)``-class segmentation); one mask per category is
+also how it tells objects apart. At CPU scale that segmentation learns slowly while a one-class foreground learns
+fast (docs/training.md, rows S). With ``CaretConfig.segmentation = "foreground"`` the first stage instead predicts
+
+* a foreground mask (two classes: background and any category's object; distractors are background), and
+* per pixel, the 2D offset from the pixel to the centroid of its object's visible mask (as Panoptic-DeepLab
+  does), in units of :data:`OFFSET_UNIT` pixels of the mask's resolution.
+
+Each foreground pixel then votes for the centre ``pixel + offset``; the votes are counted on a coarse grid and the
+grid's local maxima are the objects (:func:`group_instances`), so objects that touch in the image (60% of the
+objects of a ``test_known`` frame share a connected component with another) still come apart. The crop branch
+names each candidate's category from its crop, and :func:`assign_slots` gives every category slot the candidate
+its classifier prefers (a linear assignment: one object per slot, one slot per object).
+
+Pixel coordinates follow the project's convention (pixel centres at integers) at the mask's own resolution.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.optimize import linear_sum_assignment
+from torch import Tensor
+
+OFFSET_UNIT = 16.0
+"""Offsets are predicted in units of this many pixels of the mask's resolution (so most lie in [-2, 2])."""
+
+
+def centroid_offsets(instance: Tensor) -> tuple[Tensor, Tensor]:
+    """Offset targets: from every pixel of an object to the centroid of the object's pixels.
+
+    Args:
+        instance: (B, h, w) integer labels, the object visible at each pixel (-1: none), at the mask's resolution.
+
+    Returns:
+        ``offsets`` (B, 2, h, w) float32 ``(du, dv)`` in units of :data:`OFFSET_UNIT` pixels (0 off the objects),
+        and ``valid`` (B, h, w) bool, the pixels that have an object.
+    """
+    B, h, w = instance.shape
+    valid = instance >= 0
+    labels = torch.where(valid, instance.long(), 0)
+    M = int(labels.max()) + 1 if valid.any() else 1
+    v, u = torch.meshgrid(torch.arange(h, device=instance.device), torch.arange(w, device=instance.device), indexing="ij")
+    flat = (labels + M * torch.arange(B, device=instance.device)[:, None, None]).flatten()  # one bin per (frame, object)
+    weight = valid.flatten().float()
+    count = torch.zeros(B * M, device=instance.device).index_add_(0, flat, weight).clamp_min(1)
+    centres = [torch.zeros(B * M, device=instance.device).index_add_(0, flat, weight * c.expand(B, h, w).flatten().float()) / count for c in (u, v)]
+    offsets = torch.stack([c[flat].view(B, h, w) - g.float() for c, g in zip(centres, (u, v))], 1) / OFFSET_UNIT
+    return offsets * valid[:, None], valid
+
+
+def foreground_mask(seg_logits: Tensor, open_kernel: int = 3) -> Tensor:
+    """The foreground of a two-class segmentation, cleaned by a morphological opening (as
+    :func:`caret.decode.category_masks`).
+
+    Args:
+        seg_logits: (B, 2, h, w), channel 0 the background.
+        open_kernel: side of the square structuring element (odd); 1 disables the opening.
+
+    Returns:
+        (B, h, w) bool.
+    """
+    mask = (seg_logits[:, 1] > seg_logits[:, 0]).float()[:, None]
+    if open_kernel > 1:
+        pad = open_kernel // 2
+        mask = F.max_pool2d(-F.max_pool2d(-mask, open_kernel, stride=1, padding=pad), open_kernel, stride=1, padding=pad)
+    return mask[:, 0] > 0.5
+
+
+def group_instances(
+    foreground: Tensor, offsets: Tensor, count: int, cell: int = 4, min_votes: int = 12
+) -> tuple[Tensor, Tensor]:
+    """Split a foreground into at most ``count`` objects by their pixels' centre votes.
+
+    Every foreground pixel votes for ``pixel + offset``; the votes are counted in ``cell x cell`` cells; the cells that are a
+    local maximum (3 x 3) of the counts smoothed by a tent and have at least ``min_votes`` votes within 3 x 3 cells
+    are the candidate centres, most votes first. Each foreground pixel joins the centre nearest to its vote.
+
+    Args:
+        foreground: (B, h, w) bool.
+        offsets: (B, 2, h, w) predicted offsets in units of :data:`OFFSET_UNIT` pixels.
+        count: M, the most candidates per image.
+        cell: side of a vote cell, pixels.
+        min_votes: fewest votes (pixels) a candidate needs.
+
+    Returns:
+        ``masks`` (B, M, h, w) bool, one object per candidate (empty where there are fewer), and ``valid``
+        (B, M) bool.
+    """
+    B, h, w = foreground.shape
+    device = foreground.device
+    v, u = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32), torch.arange(w, device=device, dtype=torch.float32), indexing="ij")
+    votes = torch.stack((u, v), 0) + offsets.float() * OFFSET_UNIT  # (B, 2, h, w) pixels
+    gh, gw = -(-h // cell), -(-w // cell)
+    cu = (votes[:, 0] / cell).round().long().clamp(0, gw - 1)
+    cv = (votes[:, 1] / cell).round().long().clamp(0, gh - 1)
+    index = (cv * gw + cu + gh * gw * torch.arange(B, device=device)[:, None, None]).flatten()
+    grid = torch.zeros(B * gh * gw, device=device).index_add_(0, index, foreground.flatten().float()).view(B, 1, gh, gw)
+    votes_near = F.avg_pool2d(grid, 3, stride=1, padding=1, count_include_pad=False) * 9  # votes within 3 x 3 cells
+    tent = torch.tensor([1.0, 2.0, 1.0], device=device)
+    smooth = F.conv2d(grid, (tent[:, None] * tent[None, :] / 4)[None, None], padding=1)  # peaks at the densest cell
+    smooth = smooth + torch.arange(gh * gw, device=device).view(1, 1, gh, gw) * 1e-6  # no plateaus: one peak each
+    peaks = (smooth == F.max_pool2d(smooth, 3, stride=1, padding=1)) & (votes_near >= min_votes)
+    score = torch.where(peaks, votes_near, torch.zeros_like(votes_near)).flatten(1)  # (B, gh * gw)
+    top, where = score.topk(min(count, score.shape[1]), dim=1)  # (B, M')
+    valid = top > 0
+    centres = torch.stack(((where % gw).float(), torch.div(where, gw, rounding_mode="floor").float()), -1) * cell  # (B, M', 2)
+    distance = (votes.flatten(2).transpose(1, 2)[:, :, None] - centres[:, None]).norm(dim=-1)  # (B, h * w, M')
+    distance = torch.where(valid[:, None], distance, torch.full_like(distance, float("inf")))
+    nearest = distance.argmin(-1).view(B, h, w)
+    masks = (nearest[:, None] == torch.arange(top.shape[1], device=device)[None, :, None, None]) & foreground[:, None] & valid[..., None, None]
+    if masks.shape[1] < count:  # fewer cells than candidates asked for
+        masks = torch.cat((masks, masks.new_zeros(B, count - masks.shape[1], h, w)), 1)
+        valid = torch.cat((valid, valid.new_zeros(B, count - valid.shape[1])), 1)
+    return masks, valid & masks.flatten(2).any(-1)
+
+
+def assign_slots(category_logits: Tensor, valid: Tensor, slots: int) -> tuple[Tensor, Tensor]:
+    """Give each category slot the candidate its classifier prefers, one candidate per slot.
+
+    The assignment maximises the summed log-probability of the chosen (candidate, category) pairs
+    (scipy's ``linear_sum_assignment``, per image).
+
+    Args:
+        category_logits: (B, M, N) the crop classifier's logits of each candidate.
+        valid: (B, M) bool, the candidates that exist.
+        slots: N, the category slots to fill.
+
+    Returns:
+        ``index`` (B, N) the candidate of each slot (0 where none) and ``found`` (B, N) bool.
+    """
+    B, M, N = category_logits.shape
+    log_p = category_logits.float().log_softmax(-1).detach().cpu().numpy()
+    keep = valid.cpu().numpy()
+    index, found = np.zeros((B, N), dtype=np.int64), np.zeros((B, N), dtype=bool)
+    for b in range(B):
+        candidates = np.flatnonzero(keep[b])
+        if len(candidates) == 0:
+            continue
+        rows, cols = linear_sum_assignment(-log_p[b, candidates][:, :slots])
+        index[b, cols], found[b, cols] = candidates[rows], True
+    return torch.from_numpy(index).to(category_logits.device), torch.from_numpy(found).to(category_logits.device)

@@ -1,0 +1,67 @@
+"""caret.instances: centre-offset targets, splitting a foreground into touching objects, slot assignment."""
+
+import torch
+
+from caret.instances import OFFSET_UNIT, assign_slots, centroid_offsets, foreground_mask, group_instances
+
+
+def touching_blocks():
+    """Two rectangles that share an edge (one connected foreground) and a lone square."""
+    labels = torch.full((1, 48, 48), -1)
+    labels[0, 10:20, 5:15] = 0
+    labels[0, 10:20, 15:27] = 1  # touches object 0 along column 15
+    labels[0, 35:43, 35:43] = 2
+    return labels
+
+
+def test_offsets_point_at_each_objects_centroid():
+    labels = touching_blocks()
+    offsets, valid = centroid_offsets(labels)
+    assert valid.sum() == 100 + 120 + 64
+    v, u = torch.meshgrid(torch.arange(48.0), torch.arange(48.0), indexing="ij")
+    for j, centre in enumerate([(9.5, 14.5), (20.5, 14.5), (38.5, 38.5)]):
+        inside = labels[0] == j
+        votes_u = u[inside] + offsets[0, 0][inside] * OFFSET_UNIT
+        votes_v = v[inside] + offsets[0, 1][inside] * OFFSET_UNIT
+        torch.testing.assert_close(votes_u, torch.full_like(votes_u, centre[0]))
+        torch.testing.assert_close(votes_v, torch.full_like(votes_v, centre[1]))
+    assert (offsets[0][:, ~valid[0]] == 0).all()
+
+
+def test_touching_objects_come_apart_from_their_votes():
+    labels = touching_blocks()
+    offsets, valid = centroid_offsets(labels)
+    noisy = offsets + 0.5 / OFFSET_UNIT * torch.randn(offsets.shape, generator=torch.Generator().manual_seed(0))  # half a pixel
+    masks, found = group_instances(valid, noisy * valid[:, None], count=5, cell=2)
+    assert masks.shape == (1, 5, 48, 48) and found.sum() == 3  # three objects, not one per component
+    for j in range(3):
+        truth = labels[0] == j
+        iou = (masks[0] & truth).flatten(1).sum(1) / (masks[0] | truth).flatten(1).sum(1)
+        assert iou.max() > 0.95, (j, iou)
+    assert not (masks[0].sum(0) > 1).any()  # every pixel belongs to one object at most
+
+
+def test_too_few_votes_make_no_object():
+    labels = torch.full((1, 32, 32), -1)
+    labels[0, 3:5, 3:5] = 0  # 4 pixels, under min_votes
+    offsets, valid = centroid_offsets(labels)
+    masks, found = group_instances(valid, offsets, count=2, min_votes=12)
+    assert not found.any() and not masks.any()
+
+
+def test_foreground_mask_is_opened():
+    logits = torch.zeros(1, 2, 16, 16)
+    logits[0, 1, 2:8, 2:8] = 5
+    logits[0, 1, 12, 12] = 5  # a stray pixel
+    mask = foreground_mask(logits)
+    assert mask[0, 2:8, 2:8].all() and mask.sum() == 36
+
+
+def test_assign_slots_is_one_to_one_and_prefers_the_classifier():
+    # three candidates (one invalid); candidate 0 looks like category 2, candidate 2 like 0 and 2 a bit
+    logits = torch.tensor([[[0.0, 0.0, 5.0], [9.0, 0.0, 0.0], [3.0, 0.0, 2.0]]])
+    index, found = assign_slots(logits, torch.tensor([[True, False, True]]), slots=3)
+    assert found.tolist() == [[True, False, True]]
+    assert index[0, 0] == 2 and index[0, 2] == 0  # not candidate 1: it does not exist
+    index, found = assign_slots(logits, torch.tensor([[False, False, False]]), slots=3)
+    assert not found.any()
