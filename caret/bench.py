@@ -112,6 +112,7 @@ TRAIN_MODES = {
     "fp32 channels-last": {"precision": "fp32", "channels_last": True},
     "bf16 autocast": {"precision": "bf16", "channels_last": False},
     "bf16 autocast + channels-last": {"precision": "bf16", "channels_last": True},
+    "bf16 + channels-last + torch.compile": {"precision": "bf16", "channels_last": True, "compile": True},
 }
 
 
@@ -126,7 +127,9 @@ def _train_mode(args: tuple) -> dict:
     from caret.train import PRESETS, training_step
 
     root, mode, steps, batch_size, preset = args
-    config = dataclasses.replace(PRESETS[preset], camera_noise=False, batch_size=batch_size, **TRAIN_MODES[mode])
+    options = dict(TRAIN_MODES[mode])
+    compiled = options.pop("compile", False)
+    config = dataclasses.replace(PRESETS[preset], camera_noise=False, batch_size=batch_size, **options)
     dataset = PoseDataset(root, "train", sizes=None)  # as in training: targets come from the step
     batches = [
         torch.utils.data.default_collate([dataset[(b * batch_size + i) % len(dataset)] for i in range(batch_size)])
@@ -137,12 +140,13 @@ def _train_mode(args: tuple) -> dict:
     if config.channels_last:
         model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    runner = torch.compile(model) if compiled else model  # the first steps compile (excluded from the timing)
     generator = torch.Generator().manual_seed(0)
     losses, start = [], None
     for step in range(steps + 2):
         if step == 2:  # two warm-up steps
             start = time.perf_counter()
-        result = training_step(model, batches[step % 4], config, generator)
+        result = training_step(runner, batches[step % 4], config, generator)
         optimizer.zero_grad(set_to_none=True)
         result.loss.backward()
         optimizer.step()

@@ -199,7 +199,7 @@ def _add_quickstart(sub: argparse._SubParsersAction) -> None:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from caret.dataset import SplitSpec, check_existing, generate, repair
+    from caret.dataset import SplitSpec, check_existing, generate, repair, stale_scene_files
     from caret.scenes import SceneConfig
     from caret.shapes import build_catalog
 
@@ -218,14 +218,21 @@ def _generate(args: argparse.Namespace) -> int:
     catalog = build_catalog(seed=args.catalog_seed, frames=args.frames, n_train=n_train, n_val=n_val, n_test=n_test, meshes=args.meshes)
     check_existing(out, spec, catalog)  # a refused command changes nothing, also with --repair
     if args.repair and (out / args.split / "split.json").exists():
+        stale = stale_scene_files(out, args.split)
         broken = repair(out, args.split)
         print(f"repair: {len(broken)} broken frame(s) will be rewritten" + (f": {broken[:20]}" if broken else ""))
+        if stale:
+            names = [str(p.relative_to(out / args.split)) for p in stale]
+            print(f"repair: {len(stale)} scene file(s) disagree with frame_gt/ and will be reassembled: {names[:10]}")
     report = generate(out, spec, frames, catalog=catalog, workers=args.workers, start=args.start, progress=not args.quiet)
     print(
         f"{report.split_dir}: wrote {report.written} frame(s), {report.skipped} already there; "
         f"{report.seconds:.1f} s ({report.frames_per_second:.1f} frames/s with {args.workers} worker(s))"
         + (f"; the workers stalled {report.restarts} time(s) and were replaced (the frames are the same)" if report.restarts else "")
     )
+    if report.models_rewritten:
+        names = [str(p.relative_to(out)) for p in report.models_rewritten]
+        print(f"rewrote {len(names)} missing, broken or edited model file(s): {names[:10]}")
     return 0
 
 
@@ -464,6 +471,7 @@ def _bench(args: argparse.Namespace) -> int:
     from caret.bench import BENCHES
 
     options = {"preset": args.preset} if args.target == "train" else {}
+    print(f"caret bench {args.target}: measuring (the figures follow when it is done)", flush=True)
     print(BENCHES[args.target](frames=args.frames, workers=args.workers, size=args.size, data=args.data, **options))
     return 0
 
@@ -493,6 +501,7 @@ def _rotation_ladder(args: argparse.Namespace) -> int:
                            eval_every_s=args.eval_every)  # fmt: skip
     out = Path(args.out) if args.out else runs_dir() / "rotation_ladder.json"
     out = _output_file(out, inputs=(args.data,), kind="ladder log (JSON)", is_kind=lambda p: _json_with(p, "log"))
+    print(f"caret rotation-ladder: reading the objects of {args.data}, then training for {args.seconds:g} s", flush=True)
     result = run_ladder(args.data, config, train_split=args.split, test_split=args.test_split, out=out)
     print(f"wrote {out} ({result['samples_per_second']} samples/s)")
     return 0

@@ -210,18 +210,23 @@ def _check_catalog(root: Path, catalog: Catalog) -> None:
     _check_record(root / "dataset.json", expected, "shapes (catalog)")
 
 
-def write_models(root: Path, catalog: Catalog) -> None:
+def write_models(root: Path, catalog: Catalog) -> list[Path]:
     """Write ``dataset.json``, ``categories.json``, ``models/`` and ``models_points/`` (rewriting only the files that
     are missing or differ from what the catalog gives).
+
+    Returns:
+        The model files of an existing dataset that were missing, broken or edited and were written again
+        (``models/*.ply``, ``models_points/*.npy``); none for a new dataset.
 
     Raises:
         DatasetError: if ``root`` already holds a dataset built from another catalog.
     """
-    if (root / "dataset.json").exists():
+    existed = (root / "dataset.json").exists()
+    if existed:
         _check_catalog(root, catalog)
     else:  # first, so that an interrupted run's models are never taken for another catalog's
         write_json(root / "dataset.json", _catalog_record(catalog))
-    categories, models_info = {}, {}
+    categories, models_info, rewritten = {}, {}, []
     for obj_id, instance in enumerate(catalog_instances(catalog), start=1):
         categories[str(obj_id)] = {
             "instance_id": instance.instance_id,
@@ -232,15 +237,16 @@ def write_models(root: Path, catalog: Catalog) -> None:
         }
         models_info[str(obj_id)] = _model_info(instance)
         ply, mesh = root / "models" / f"obj_{obj_id:06d}.ply", _ply_bytes(instance)
-        if not ply.is_file() or ply.read_bytes() != mesh:  # a missing, broken or edited model is written again
-            write_bytes(ply, mesh)
-        points = root / "models_points" / f"obj_{obj_id:06d}.npy"
-        if not _loads(points):
-            buffer = io.BytesIO()
-            np.save(buffer, np.asarray(instance.points, np.float32))
-            write_bytes(points, buffer.getvalue())
+        buffer = io.BytesIO()
+        np.save(buffer, np.asarray(instance.points, np.float32))
+        points, samples = root / "models_points" / f"obj_{obj_id:06d}.npy", buffer.getvalue()
+        for path, content in ((ply, mesh), (points, samples)):
+            if not path.is_file() or path.read_bytes() != content:  # a missing, broken or edited model is written again
+                write_bytes(path, content)
+                rewritten.append(path)
     write_json(root / "models" / "models_info.json", models_info)
     write_json(root / "categories.json", categories)
+    return rewritten if existed else []
 
 
 def camera_record(spec: SplitSpec) -> dict[str, float | int]:
@@ -288,15 +294,6 @@ def _read_or_none(path: Path) -> Any:
         return read_json(path)
     except ValueError:
         return None
-
-
-def _loads(path: Path) -> bool:
-    """Whether a ``.npy`` file exists and reads (a broken one is rewritten by :func:`write_models`)."""
-    try:
-        np.load(path)
-        return True
-    except (OSError, ValueError, EOFError):
-        return False
 
 
 def obj_ids_by_instance(catalog: Catalog) -> dict[str, int]:
@@ -386,13 +383,39 @@ def _frame_done(split_dir: Path, k: int, frames_per_scene: int) -> bool:
     return (split_dir / f"{scene:06d}" / "frame_gt" / f"{im:06d}.json").exists()
 
 
+def _scene_files(scene_dir: Path) -> dict[str, dict]:
+    """A scene folder's BOP JSON files (``scene_gt.json``, ``scene_camera.json``, ``scene_gt_info.json``) as its
+    ``frame_gt`` records say they must read."""
+    records = {int(p.stem): read_json(p) for p in sorted((scene_dir / "frame_gt").glob("*.json"))}
+    return {name: {str(im): r[key] for im, r in records.items()}
+            for name, key in (("scene_gt.json", "gt"), ("scene_camera.json", "camera"), ("scene_gt_info.json", "gt_info"))}  # fmt: skip
+
+
 def assemble_scene(scene_dir: Path) -> int:
     """Write a scene folder's BOP JSON files from its ``frame_gt`` records; returns the number of frames."""
-    records = {int(p.stem): read_json(p) for p in sorted((scene_dir / "frame_gt").glob("*.json"))}
-    write_json(scene_dir / "scene_gt.json", {str(im): r["gt"] for im, r in records.items()})
-    write_json(scene_dir / "scene_camera.json", {str(im): r["camera"] for im, r in records.items()})
-    write_json(scene_dir / "scene_gt_info.json", {str(im): r["gt_info"] for im, r in records.items()})
-    return len(records)
+    files = _scene_files(scene_dir)
+    for name, content in files.items():
+        write_json(scene_dir / name, content)
+    return len(files["scene_gt.json"])
+
+
+def stale_scene_files(root: str | Path, split: str) -> list[Path]:
+    """The scene JSON files of a split that disagree with the ``frame_gt`` records they are assembled from
+    (edited, truncated, missing, or listing other frames); :func:`generate` reassembles them."""
+    stale = []
+    for scene_dir in sorted(p.parent for p in (Path(root) / split).glob("*/frame_gt")):
+        try:
+            expected = _scene_files(scene_dir)
+        except (ValueError, KeyError, TypeError, OSError):  # a broken record: broken_frames() finds its frame
+            continue
+        for name, content in expected.items():
+            try:
+                same = read_json(scene_dir / name) == json.loads(json.dumps(content))
+            except (ValueError, OSError):
+                same = False
+            if not same:
+                stale.append(scene_dir / name)
+    return stale
 
 
 def _remove_stray_temporaries(split_dir: Path, older_than_s: float = 600.0) -> int:
@@ -466,6 +489,7 @@ class GenerateReport:
     seconds: float
     split_dir: Path
     restarts: int = 0  # times the watchdog replaced stalled workers
+    models_rewritten: list[Path] = field(default_factory=list)  # broken or edited model files written again
 
     @property
     def frames_per_second(self) -> float:
@@ -512,7 +536,7 @@ def generate(
         raise DatasetError(f"{where}: nothing to render in split {spec.split!r}; give those shapes, or another --instances")
     check_existing(root, spec, catalog)  # before anything is written
     split_dir = root / spec.split
-    write_models(root, catalog)
+    models_rewritten = write_models(root, catalog)
     if not (split_dir / "split.json").exists():  # an existing one was compared by check_existing
         write_json(split_dir / "split.json", spec.to_json())
     write_camera(root, spec)
@@ -540,7 +564,7 @@ def generate(
     for scene in scenes:
         if (split_dir / f"{scene:06d}" / "frame_gt").exists():
             assemble_scene(split_dir / f"{scene:06d}")
-    return GenerateReport(len(todo), num_frames - start - len(todo), seconds, split_dir, restarts)
+    return GenerateReport(len(todo), num_frames - start - len(todo), seconds, split_dir, restarts, models_rewritten)
 
 
 def _render_in_pool(workers: int, init_args: tuple, todo: list[int], bar, split_dir: Path, frames_per_scene: int, timeout: float) -> int:

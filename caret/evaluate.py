@@ -172,6 +172,8 @@ def predict(
             owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
             crops = tuple(x.to(device) for x in crop_inputs(batch["image"], owner, batch["K"], model.config.crop))
         outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device), crops=crops)
+        if true_masks:
+            outputs["masks"] = owner.to(device)  # the masks the crops were cut at: boxes and "found" follow them
         for key, value in rows_from_outputs({k: v.float().cpu() for k, v in outputs.items()}, batch, N, first).items():
             rows.setdefault(key, []).append(value)
         first += batch["image"].shape[0]

@@ -143,3 +143,25 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int) -> tuple[Te
         rows, cols = linear_sum_assignment(-log_p[b, candidates][:, :slots])
         index[b, cols], found[b, cols] = candidates[rows], True
     return torch.from_numpy(index).to(category_logits.device), torch.from_numpy(found).to(category_logits.device)
+
+
+def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> tuple[Tensor, Tensor]:
+    """For each true object, the candidate that overlaps it most (intersection over union), where one overlaps
+    it by at least ``min_iou``; the true mask elsewhere. Training crops cut at these masks look like the test
+    time's, and keep their true labels.
+
+    Args:
+        candidates: (B, M, h, w) bool, from :func:`group_instances`.
+        truth: (B, N, h, w) bool, each category slot's true mask (empty where absent).
+        min_iou: least overlap for a candidate to stand in for its object.
+
+    Returns:
+        ``masks`` (B, N, h, w) bool and ``matched`` (B, N) bool (False: the true mask was kept).
+    """
+    inter = torch.einsum("bmhw,bnhw->bnm", candidates.float(), truth.float())  # (B, N, M)
+    union = candidates.flatten(2).sum(-1)[:, None, :] + truth.flatten(2).sum(-1)[..., None] - inter
+    iou = inter / union.clamp_min(1)
+    best, index = iou.max(-1)  # (B, N)
+    matched = best >= min_iou
+    chosen = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
+    return torch.where(matched[..., None, None], chosen, truth), matched

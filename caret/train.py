@@ -38,7 +38,7 @@ from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets, resize_labels
-from caret.instances import centroid_offsets
+from caret.instances import centroid_offsets, foreground_mask, group_instances, match_to_truth
 from caret.crop_rotation import CropRotationConfig, branch_loss
 from caret.crops import encode_translation, object_extent
 from caret.errors import CaretError
@@ -84,8 +84,10 @@ class TrainConfig:
             point distance in units of the object's diameter, not squared, over the crop branch's hypotheses
             (:func:`caret.crop_rotation.branch_loss`; needs ``model.rotation_input == "crop"``).
         crop_masks: where the crop branches' training crops come from: ``"true"`` masks, or the network's own
-            ``"predicted"`` segmentation (detached), as at test time (docs/training.md, the cpu run); this costs
-            one more forward pass of the first stage per step, without gradients.
+            ``"predicted"`` segmentation (detached), as at test time (docs/training.md, the cpu run); or, with a
+            foreground model, the objects it finds itself, each ``"matched"`` to the true object it overlaps most
+            (the true mask where none overlaps it by a quarter; :func:`caret.instances.match_to_truth`), so the
+            labels stay true. Both cost one more forward pass of the first stage per step, without gradients.
         warmup_steps: the learning rate rises linearly over this many steps (0: none, the thesis).
         weight_decay: AdamW's decoupled weight decay (0: plain Adam, the thesis).
     """
@@ -128,8 +130,10 @@ class TrainConfig:
         if self.channels_last and self.model.width == 8:
             # torch 2.13's CPU backward of the 1x1 stride-2 shortcut with 8 channels aborts on channels-last input
             raise ValueError("channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width")
-        if self.crop_masks not in ("true", "predicted"):
-            raise ValueError(f"crop_masks must be 'true' or 'predicted', not {self.crop_masks!r}")
+        if self.crop_masks not in ("true", "predicted", "matched"):
+            raise ValueError(f"crop_masks must be 'true', 'predicted' or 'matched', not {self.crop_masks!r}")
+        if self.crop_masks == "matched" and self.model.segmentation != "foreground":
+            raise ValueError("crop_masks='matched' matches the foreground's objects: set model.segmentation='foreground'")
         if self.warmup_steps < 0 or not self.weight_decay >= 0:
             raise ValueError(f"warmup_steps and weight_decay must be >= 0: {self.warmup_steps}, {self.weight_decay}")
         if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
@@ -258,6 +262,12 @@ def training_step(
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
                 first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
                 owner = net.object_masks(images.float(), first, batch["K"], N) & present[..., None, None]  # (B, N, H/2, W/2)
+        elif config.crop_masks == "matched":  # the model's own objects, each with the labels of the truth it covers
+            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+                first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
+            candidates, _ = group_instances(foreground_mask(first["seg_logits"]), first["offsets"], N + 2)
+            truth = F.interpolate(owner.float(), size=candidates.shape[-2:], mode="nearest-exact") > 0.5
+            owner, _ = match_to_truth(candidates, truth)  # (B, N, H/2, W/2)
         crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator, repeats=config.crop_repeats)
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
         out = model(images, noisy, crops=crops)
@@ -544,7 +554,14 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
             for group, lr in zip(optimizer.param_groups, epoch_lr):
                 group["lr"] = lr * warm
         result = training_step(runner, batch, config, generator, first_stage_only)
-        if not math.isfinite(result.terms["total"]):
+        finite = math.isfinite(result.terms["total"])
+        if world > 1:  # every process stops at the same step (alone, one would leave the others waiting)
+            flag = torch.tensor([0.0 if finite else 1.0], device=device)
+            dist.all_reduce(flag)
+            if finite and float(flag) > 0:
+                raise TrainingError(f"non-finite loss on another process in epoch {epoch + 1}, step {steps + 1}; the checkpoint "
+                                    f"of epoch {epoch} is kept as it was (that process's error names the terms)")  # fmt: skip
+        if not finite:
             bad = ", ".join(f"{k} {v}" for k, v in result.terms.items() if not math.isfinite(v))
             raise TrainingError(f"non-finite loss in epoch {epoch + 1}, step {steps + 1} ({bad}); the checkpoint of epoch {epoch} is "
                                 "kept as it was. Check the data for NaN or inf values (python -m caret stats), or lower the learning rate")  # fmt: skip

@@ -65,6 +65,7 @@ def test_bench_rotations_prints_figures(capsys, monkeypatch):
     assert main(["bench", "rotations"]) == 0
     out = capsys.readouterr().out
     assert "6d -> matrix" in out and "ADD-S" in out
+    assert out.splitlines()[0].startswith("caret bench rotations: measuring")  # a line before the (long) measurement
 
 
 def test_smoke_flag_is_set_for_the_test_session():

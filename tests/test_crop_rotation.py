@@ -225,6 +225,11 @@ def test_foreground_segmentation_finds_and_names_its_objects(tiny):
     model.eval()
     with torch.no_grad():
         out = model(batch["image"], batch["points"][:, : CONFIG.num_categories], K=batch["K"])
+    matched = replace(config, crop_masks="matched")
+    assert torch.isfinite(training_step(model.train(), batch, matched, torch.Generator().manual_seed(0)).loss)
+    with pytest.raises(ValueError, match="segmentation='foreground'"):
+        replace(PRESETS["smoke"], model=CONFIG, rotation_loss="diameter", crop_masks="matched")
+    model.eval()
     assert out["seg_logits"].shape[1] == 2 and out["offsets"].shape[1] == 2
     assert out["masks"].shape == (batch["image"].shape[0], CONFIG.num_categories, *out["seg_logits"].shape[-2:])
     assert not (out["masks"].sum(1) > 1).any()

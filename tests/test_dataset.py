@@ -27,6 +27,7 @@ from caret.dataset import (
     dense_targets,
     generate,
     repair,
+    stale_scene_files,
 )
 from caret.scenes import SceneConfig
 from caret.shapes import build_catalog
@@ -215,9 +216,22 @@ def test_missing_truncated_files_are_named_and_repaired(reference, tmp_path):
     ply = root / "models" / "obj_000003.ply"
     ply.write_bytes(ply.read_bytes()[:-500])  # a truncated model, and an edited one
     (root / "models" / "obj_000004.ply").write_bytes((reference / "models" / "obj_000005.ply").read_bytes())
+    points = root / "models_points" / "obj_000002.npy"
+    np.save(points, np.load(points) * 1.01)  # loads, but is not the model's
+    report = generate(root, SPEC, N, catalog=CATALOG, workers=1, progress=False)
+    assert sorted(p.relative_to(root) for p in report.models_rewritten) == [
+        Path("models/obj_000003.ply"), Path("models/obj_000004.ply"), Path("models_points/obj_000002.npy")]  # fmt: skip
+    assert_same_tree(reference, root)
+    assert stale_scene_files(root, "train") == []
+    scene_gt = root / "train" / "000000" / "scene_gt.json"
+    edited = json.loads(scene_gt.read_text())
+    edited["1"][0]["cam_t_m2c"][2] += 10.0  # a pose 1 cm off: valid JSON that disagrees with frame_gt/
+    scene_gt.write_text(json.dumps(edited))
+    (root / "train" / "000001" / "scene_camera.json").unlink()
+    assert [p.relative_to(root) for p in stale_scene_files(root, "train")] == [
+        Path("train/000000/scene_gt.json"), Path("train/000001/scene_camera.json")]  # fmt: skip
     generate(root, SPEC, N, catalog=CATALOG, workers=1, progress=False)
     assert_same_tree(reference, root)
-    scene_gt = root / "train" / "000000" / "scene_gt.json"
     scene_gt.write_text(scene_gt.read_text()[:50])
     with pytest.raises(DatasetError, match="truncated.*reassembles"):
         FrameStore(root, "train")

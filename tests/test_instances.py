@@ -2,7 +2,7 @@
 
 import torch
 
-from caret.instances import OFFSET_UNIT, assign_slots, centroid_offsets, foreground_mask, group_instances
+from caret.instances import OFFSET_UNIT, assign_slots, centroid_offsets, foreground_mask, group_instances, match_to_truth
 
 
 def touching_blocks():
@@ -65,3 +65,19 @@ def test_assign_slots_is_one_to_one_and_prefers_the_classifier():
     assert index[0, 0] == 2 and index[0, 2] == 0  # not candidate 1: it does not exist
     index, found = assign_slots(logits, torch.tensor([[False, False, False]]), slots=3)
     assert not found.any()
+
+
+def test_match_to_truth_takes_the_best_overlap_or_keeps_the_truth():
+    truth = torch.zeros(1, 3, 16, 16, dtype=torch.bool)
+    truth[0, 0, 0:8, 0:8] = True
+    truth[0, 1, 8:16, 8:16] = True
+    truth[0, 2, 0:4, 12:16] = True
+    candidates = torch.zeros(1, 2, 16, 16, dtype=torch.bool)
+    candidates[0, 0, 9:16, 9:16] = True  # most of object 1
+    candidates[0, 1, 0:8, 0:3] = True  # a sliver of object 0: IoU 24/64 = 0.375
+    masks, matched = match_to_truth(candidates, truth, min_iou=0.25)
+    assert matched.tolist() == [[True, True, False]]
+    assert torch.equal(masks[0, 0], candidates[0, 1]) and torch.equal(masks[0, 1], candidates[0, 0])
+    assert torch.equal(masks[0, 2], truth[0, 2])  # nothing overlaps it: the true mask stays
+    masks, matched = match_to_truth(candidates, truth, min_iou=0.5)
+    assert matched.tolist() == [[False, True, False]] and torch.equal(masks[0, 0], truth[0, 0])

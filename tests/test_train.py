@@ -162,3 +162,53 @@ def test_two_process_ddp_with_gloo(data, tmp_path):
     state = load_checkpoint(tmp_path / "ddp" / "last.pt")
     assert state["epoch"] == 2
     assert sorted(p.name for p in (tmp_path / "ddp").iterdir()) == ["config.json", "last.pt", "log.jsonl"]
+
+
+def _poisoned_rank(rank: int, data: str, out: str, port: int, errors) -> None:
+    """One process of a 2-process gloo run whose rank 1 meets a NaN loss at its first step."""
+    import os
+
+    from caret import train as train_module
+
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank))
+    torch.set_num_threads(1)
+    real = train_module.training_step
+
+    def step(*args, **kwargs):
+        result = real(*args, **kwargs)
+        if rank == 1:
+            result.terms["total"] = float("nan")
+        return result
+
+    train_module.training_step = step
+    try:
+        train(data, out, dataclasses.replace(SMOKE, epochs=2), progress=False, device=torch.device("cpu"))
+        errors.put((rank, "no error"))
+    except train_module.TrainingError as err:
+        errors.put((rank, str(err)))
+    finally:
+        torch.distributed.destroy_process_group()
+
+
+def test_a_non_finite_loss_on_one_ddp_process_stops_every_process(data, tmp_path):
+    """Under DDP every process stops at the step where any of them meets a non-finite loss (none is left waiting in
+    an all-reduce), and no checkpoint is written."""
+    import socket
+
+    import torch.multiprocessing as mp
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    context = mp.get_context("spawn")
+    errors = context.Queue()
+    processes = [context.Process(target=_poisoned_rank, args=(r, str(data), str(tmp_path / "run"), port, errors)) for r in (0, 1)]
+    for p in processes:
+        p.start()
+    for p in processes:
+        p.join(timeout=300)
+        assert p.exitcode == 0, "a process hung or crashed"
+    messages = dict(errors.get(timeout=5) for _ in processes)
+    assert "non-finite loss in epoch 1, step 1" in messages[1] and "total nan" in messages[1]
+    assert "non-finite loss on another process in epoch 1, step 1" in messages[0]
+    assert not (tmp_path / "run" / "last.pt").exists()

@@ -1,4 +1,5 @@
-"""Probe: fine-tune a trained `cpu` CaRET with the crops cut at its own predicted segmentation.
+"""Probe: fine-tune a trained `cpu` CaRET with the crops cut at its own predicted segmentation (or, for a
+foreground model, ``--crop-masks matched``: at the objects it finds, with the labels of the true ones).
 
 The `cpu` run's crop branches were trained on crops masked by the true masks and fail on the predicted ones
 (docs/training.md, "The `cpu` run, measured"). This continues from its checkpoint for a wall-clock budget with
@@ -24,10 +25,11 @@ p.add_argument("--data", default="data/caret")
 p.add_argument("--seconds", type=float, default=720)
 p.add_argument("--lr", type=float, default=2e-4)
 p.add_argument("--out", required=True, help="folder for last.pt and log.json")
+p.add_argument("--crop-masks", default="predicted", choices=("predicted", "matched"), help="TrainConfig.crop_masks of the fine-tuning")
 args = p.parse_args()
 
 model, base, state = load_model(args.checkpoint, torch.device("cpu"))
-config = dataclasses.replace(base, crop_masks="predicted", workers=1)
+config = dataclasses.replace(base, crop_masks=args.crop_masks, workers=1)
 model.train().to(memory_format=torch.channels_last)
 optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=config.weight_decay)
 scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)

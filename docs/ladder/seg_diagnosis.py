@@ -1,8 +1,10 @@
-"""Diagnosis: how good is a checkpoint's category segmentation, per object, and where do its pixels go?
+"""Diagnosis: how good are a checkpoint's object masks, per object, and where do its pixels go?
 
-Per annotated object of the first --frames frames of a split: the IoU of its predicted category mask
-(:func:`caret.decode.category_masks`, at half the image size) with the true mask, and the IoU of the boxes around
-them; then, per category, the fraction of its true pixels that the network calls background or each category.
+Per annotated object of the first --frames frames of a split: the IoU of the mask the model gives its category
+slot (:meth:`caret.models.CaRET.object_masks`, at half the image size: the category's pixels, or with
+``segmentation="foreground"`` the foreground split by centre votes and named by the crop classifier) with the true
+mask, and the IoU of the boxes around them; then, for a category segmentation, the fraction of each category's
+true pixels that the network calls background or each category, and for a foreground one the foreground's IoU.
 Research script, kept as it ran; see docs/training.md, rows S.
 
     python docs/ladder/seg_diagnosis.py --checkpoint data/checkpoints/caret_cpu.pt --data data/caret --split test_known
@@ -15,7 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from caret.dataset import PoseDataset
-from caret.decode import boxes_from_masks, category_masks
+from caret.decode import boxes_from_masks
 from caret.evaluate import load_model
 from caret.shapes import CATEGORIES
 from caret.train import category_slots
@@ -42,13 +44,14 @@ def box_iou(a: list[float], b: list[float]) -> float:
     return w * h / (area(a) + area(b) - w * h)
 
 
-mask_iou, boxes_iou = [[] for _ in range(N)], [[] for _ in range(N)]
+mask_iou, boxes_iou, foreground_iou = [[] for _ in range(N)], [[] for _ in range(N)], []
 where = np.zeros((N, N + 1))  # true category -> predicted class (0 = background), pixel counts
 for batch in loader:
     index, present = category_slots(batch["category"], N)
     with torch.autocast("cpu", dtype=torch.bfloat16):
-        seg = model.first_stage(batch["image"])[1]["seg_logits"].float()
-    predicted, labels = category_masks(seg), seg.argmax(1)
+        out = {k: v.float() for k, v in model.first_stage(batch["image"])[1].items()}
+        predicted = model.object_masks(batch["image"], out, batch["K"], N)
+    labels = out["seg_logits"].argmax(1)
     owner = F.interpolate(batch["instance_mask"][:, None].float(), size=labels.shape[-2:], mode="nearest")[:, 0].long()
     for b in range(len(predicted)):
         for n in range(N):
@@ -60,11 +63,20 @@ for batch in loader:
             pred_box = boxes_from_masks(pred[None, None])[0][0, 0].tolist()
             true_box = boxes_from_masks(true[None, None])[0][0, 0].tolist()
             boxes_iou[n].append(box_iou(pred_box, true_box))
-            where[n] += np.bincount(labels[b][true].numpy(), minlength=N + 1)
+            where[n] += np.bincount(labels[b][true].numpy(), minlength=N + 1)[: N + 1]
+        if model.config.segmentation == "foreground":
+            truth = owner[b] >= 0
+            foreground_iou.append(float((truth & (labels[b] == 1)).sum() / (truth | (labels[b] == 1)).sum()))
 
 print(f"{args.checkpoint} on {args.split}, {len(loader.dataset)} frames")
 for n, name in enumerate(CATEGORIES):
     print(f"{name:8s} objects {len(mask_iou[n]):4d}  median mask IoU {np.median(mask_iou[n]):.2f}  median box IoU {np.median(boxes_iou[n]):.2f}")
-print("share of each category's true pixels predicted as: background, " + ", ".join(CATEGORIES))
+if foreground_iou:
+    print(f"foreground (all objects of a frame) median IoU {np.median(foreground_iou):.2f}")
+    print("share of each category's true pixels predicted as: background, foreground")
+    classes = ["background", "foreground"]
+else:
+    print("share of each category's true pixels predicted as: background, " + ", ".join(CATEGORIES))
+    classes = ["background", *CATEGORIES]
 for n, name in enumerate(CATEGORIES):
-    print(f"{name:8s} " + " ".join(f"{v:.2f}" for v in where[n] / where[n].sum()))
+    print(f"{name:8s} " + " ".join(f"{v:.2f}" for v in (where[n] / where[n].sum())[: len(classes)]))
