@@ -179,11 +179,11 @@ def bench_train(
     base = results["fp32 eager"]["samples_per_second"]
     lines = [
         f"train: {preset} preset, batch {batch_size}, {steps} timed steps after 2 warm-up, {torch.get_num_threads()} threads",
-        f"{'mode':<32}{'samples/s':>10}{'speed-up':>10}{'peak RSS MB':>13}{'loss, last 5':>14}",
+        f"{'mode':<38}{'samples/s':>10}{'speed-up':>10}{'peak RSS MB':>13}{'loss, last 5':>14}",
     ]
     for mode, r in results.items():
         lines.append(
-            f"{mode:<32}{r['samples_per_second']:>10.1f}{r['samples_per_second'] / base:>9.2f}x{r['peak_rss_mb']:>13.0f}{r['loss_end']:>14.4f}"
+            f"{mode:<38}{r['samples_per_second']:>10.1f}{r['samples_per_second'] / base:>9.2f}x{r['peak_rss_mb']:>13.0f}{r['loss_end']:>14.4f}"
         )
     return "\n".join(lines)
 

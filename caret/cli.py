@@ -389,6 +389,7 @@ def _export(args: argparse.Namespace) -> int:
 
         from caret.evaluate import check_figures
 
+        print("export: rendering the check split (16 new frames) and evaluating the exported weights on it", flush=True)
         with tempfile.TemporaryDirectory() as workdir:
             metadata["check"] = {**check_figures(path, workdir), "tolerance": CHECK_TOLERANCE}
         print(f"check figures (tests/test_shipped_checkpoint.py): {metadata['check']}")
