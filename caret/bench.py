@@ -175,13 +175,19 @@ def bench_train(
         results = {}
         for mode in TRAIN_MODES:
             with context.Pool(1) as pool:
-                results[mode] = pool.apply(_train_mode, ((str(root), mode, steps, batch_size, preset),))
+                try:
+                    results[mode] = pool.apply(_train_mode, ((str(root), mode, steps, batch_size, preset),))
+                except Exception as err:  # e.g. torch.compile without a working C++ compiler: report, go on
+                    results[mode] = {"error": f"{type(err).__name__}: {' '.join(str(err).split())[:120]}"}
     base = results["fp32 eager"]["samples_per_second"]
     lines = [
         f"train: {preset} preset, batch {batch_size}, {steps} timed steps after 2 warm-up, {torch.get_num_threads()} threads",
         f"{'mode':<38}{'samples/s':>10}{'speed-up':>10}{'peak RSS MB':>13}{'loss, last 5':>14}",
     ]
     for mode, r in results.items():
+        if "error" in r:
+            lines.append(f"{mode:<38} unavailable ({r['error']})")
+            continue
         lines.append(
             f"{mode:<38}{r['samples_per_second']:>10.1f}{r['samples_per_second'] / base:>9.2f}x{r['peak_rss_mb']:>13.0f}{r['loss_end']:>14.4f}"
         )

@@ -223,7 +223,8 @@ def _generate(args: argparse.Namespace) -> int:
         print(f"repair: {len(broken)} broken frame(s) will be rewritten" + (f": {broken[:20]}" if broken else ""))
         if stale:
             names = [str(p.relative_to(out / args.split)) for p in stale]
-            print(f"repair: {len(stale)} scene file(s) disagree with frame_gt/ and will be reassembled: {names[:10]}")
+            print(f"repair: {len(stale)} scene file(s) disagree with frame_gt/: {names[:10]}; a run over their scenes' frames "
+                  "reassembles them (this one does for the frames from --start on)")
     report = generate(out, spec, frames, catalog=catalog, workers=args.workers, start=args.start, progress=not args.quiet)
     print(
         f"{report.split_dir}: wrote {report.written} frame(s), {report.skipped} already there; "

@@ -94,15 +94,16 @@ def group_instances(
     device = foreground.device
     v, u = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32), torch.arange(w, device=device, dtype=torch.float32), indexing="ij")
     votes = torch.stack((u, v), 0) + offsets.float() * OFFSET_UNIT  # (B, 2, h, w) pixels
-    gh, gw = -(-h // cell), -(-w // cell)
+    gh, gw = h // cell + 1, w // cell + 1  # cells centred on multiples of ``cell``: the last one holds votes up to w - 0.5
     cu = (votes[:, 0] / cell).round().long().clamp(0, gw - 1)
     cv = (votes[:, 1] / cell).round().long().clamp(0, gh - 1)
     index = (cv * gw + cu + gh * gw * torch.arange(B, device=device)[:, None, None]).flatten()
     grid = torch.zeros(B * gh * gw, device=device).index_add_(0, index, foreground.flatten().float()).view(B, 1, gh, gw)
-    votes_near = F.avg_pool2d(grid, 3, stride=1, padding=1, count_include_pad=False) * 9  # votes within 3 x 3 cells
-    tent = torch.tensor([1.0, 2.0, 1.0], device=device)
+    grid = grid.double()  # whole counts: float64 keeps them and the tie-break below exact
+    votes_near = F.conv2d(grid, torch.ones(1, 1, 3, 3, dtype=grid.dtype, device=device), padding=1)  # votes within 3 x 3 cells
+    tent = torch.tensor([1.0, 2.0, 1.0], dtype=grid.dtype, device=device)
     smooth = F.conv2d(grid, (tent[:, None] * tent[None, :] / 4)[None, None], padding=1)  # peaks at the densest cell
-    smooth = smooth + torch.arange(gh * gw, device=device).view(1, 1, gh, gw) * 1e-6  # no plateaus: one peak each
+    smooth = smooth + torch.arange(gh * gw, device=device, dtype=grid.dtype).view(1, 1, gh, gw) * 1e-6  # no plateaus: one peak each
     peaks = (smooth == F.max_pool2d(smooth, 3, stride=1, padding=1)) & (votes_near >= min_votes)
     score = torch.where(peaks, votes_near, torch.zeros_like(votes_near)).flatten(1)  # (B, gh * gw)
     top, where = score.topk(min(count, score.shape[1]), dim=1)  # (B, M')
@@ -133,7 +134,7 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int) -> tuple[Te
         ``index`` (B, N) the candidate of each slot (0 where none) and ``found`` (B, N) bool.
     """
     B, M, N = category_logits.shape
-    log_p = category_logits.float().log_softmax(-1).detach().cpu().numpy()
+    log_p = np.nan_to_num(category_logits.float().log_softmax(-1).detach().cpu().numpy(), nan=-1e9, neginf=-1e9)  # a diverged model
     keep = valid.cpu().numpy()
     index, found = np.zeros((B, N), dtype=np.int64), np.zeros((B, N), dtype=bool)
     for b in range(B):
@@ -146,9 +147,10 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int) -> tuple[Te
 
 
 def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> tuple[Tensor, Tensor]:
-    """For each true object, the candidate that overlaps it most (intersection over union), where one overlaps
-    it by at least ``min_iou``; the true mask elsewhere. Training crops cut at these masks look like the test
-    time's, and keep their true labels.
+    """For each true object, a candidate of its own that overlaps it (intersection over union) by at least
+    ``min_iou``, one candidate per object (a linear assignment maximising the summed IoU, so a candidate that
+    merges two objects goes to one of them); the true mask elsewhere. Training crops cut at these masks look
+    like the test time's, and keep their true labels.
 
     Args:
         candidates: (B, M, h, w) bool, from :func:`group_instances`.
@@ -160,8 +162,12 @@ def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> 
     """
     inter = torch.einsum("bmhw,bnhw->bnm", candidates.float(), truth.float())  # (B, N, M)
     union = candidates.flatten(2).sum(-1)[:, None, :] + truth.flatten(2).sum(-1)[..., None] - inter
-    iou = inter / union.clamp_min(1)
-    best, index = iou.max(-1)  # (B, N)
-    matched = best >= min_iou
+    iou = (inter / union.clamp_min(1)).detach().cpu().numpy()
+    index, matched = np.zeros(iou.shape[:2], dtype=np.int64), np.zeros(iou.shape[:2], dtype=bool)
+    for b in range(iou.shape[0]):
+        objects, picked = linear_sum_assignment(-iou[b])
+        good = iou[b, objects, picked] >= min_iou
+        index[b, objects[good]], matched[b, objects[good]] = picked[good], True
+    index, matched = torch.from_numpy(index).to(truth.device), torch.from_numpy(matched).to(truth.device)
     chosen = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
     return torch.where(matched[..., None, None], chosen, truth), matched

@@ -132,6 +132,8 @@ class TrainConfig:
             raise ValueError("channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width")
         if self.crop_masks not in ("true", "predicted", "matched"):
             raise ValueError(f"crop_masks must be 'true', 'predicted' or 'matched', not {self.crop_masks!r}")
+        if self.model.segmentation == "foreground" and self.rotation_loss != "diameter":
+            raise ValueError("segmentation='foreground' trains its classifier with the crop branch's loss: set rotation_loss='diameter'")
         if self.crop_masks == "matched" and self.model.segmentation != "foreground":
             raise ValueError("crop_masks='matched' matches the foreground's objects: set model.segmentation='foreground'")
         if self.warmup_steps < 0 or not self.weight_decay >= 0:

@@ -233,3 +233,4 @@ def test_foreground_segmentation_finds_and_names_its_objects(tiny):
     assert out["seg_logits"].shape[1] == 2 and out["offsets"].shape[1] == 2
     assert out["masks"].shape == (batch["image"].shape[0], CONFIG.num_categories, *out["seg_logits"].shape[-2:])
     assert not (out["masks"].sum(1) > 1).any()
+    assert out["masks"].flatten(2).any(-1).sum() >= batch["image"].shape[0]  # it found objects: not vacuously disjoint

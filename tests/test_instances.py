@@ -81,3 +81,36 @@ def test_match_to_truth_takes_the_best_overlap_or_keeps_the_truth():
     assert torch.equal(masks[0, 2], truth[0, 2])  # nothing overlaps it: the true mask stays
     masks, matched = match_to_truth(candidates, truth, min_iou=0.5)
     assert matched.tolist() == [[False, True, False]] and torch.equal(masks[0, 0], truth[0, 0])
+
+
+def test_a_merged_candidate_goes_to_one_object_only():
+    truth = torch.zeros(1, 2, 16, 16, dtype=torch.bool)
+    truth[0, 0, 4:12, 0:8] = True
+    truth[0, 1, 4:12, 8:14] = True  # touches object 0
+    merged = (truth[0, 0] | truth[0, 1])[None, None]  # one candidate over both: IoU 0.57 and 0.43
+    masks, matched = match_to_truth(merged, truth, min_iou=0.25)
+    assert matched.tolist() == [[True, False]]
+    assert torch.equal(masks[0, 0], merged[0, 0]) and torch.equal(masks[0, 1], truth[0, 1])  # object 1 keeps its own
+
+
+def test_assign_slots_survives_non_finite_logits():
+    index, found = assign_slots(torch.full((1, 2, 3), float("nan")), torch.tensor([[True, True]]), slots=3)
+    assert found.sum() == 2
+
+
+def test_votes_split_evenly_between_two_cells_make_one_object():
+    """Hundreds of votes on two neighbouring cells in equal numbers: one peak (the tie is broken exactly)."""
+    foreground = torch.zeros(1, 48, 48, dtype=torch.bool)
+    foreground[0, 0:30, 0:20] = True  # 600 pixels
+    v, u = torch.meshgrid(torch.arange(48.0), torch.arange(48.0), indexing="ij")
+    target_u = torch.where(u < 10, 20.0, 22.0)  # half the pixels vote for (20, 24), half for (22, 24)
+    offsets = torch.stack((target_u - u, 24.0 - v))[None] / OFFSET_UNIT
+    masks, found = group_instances(foreground, offsets * foreground[:, None], count=3, cell=2)
+    assert found.sum() == 1 and masks[0][found[0]].sum() == 600
+
+
+def test_a_border_cell_needs_as_many_votes_as_any_other():
+    foreground = torch.zeros(1, 32, 32, dtype=torch.bool)
+    foreground[0, 0:2, 0:3] = True  # 6 pixels voting into the corner cell
+    masks, found = group_instances(foreground, torch.zeros(1, 2, 32, 32), count=2, cell=2, min_votes=12)
+    assert not found.any()

@@ -207,7 +207,10 @@ def test_a_non_finite_loss_on_one_ddp_process_stops_every_process(data, tmp_path
         p.start()
     for p in processes:
         p.join(timeout=300)
-        assert p.exitcode == 0, "a process hung or crashed"
+    hung = [p for p in processes if p.exitcode is None]
+    for p in hung:
+        p.kill()
+    assert not hung and all(p.exitcode == 0 for p in processes), "a process hung or crashed"
     messages = dict(errors.get(timeout=5) for _ in processes)
     assert "non-finite loss in epoch 1, step 1" in messages[1] and "total nan" in messages[1]
     assert "non-finite loss on another process in epoch 1, step 1" in messages[0]
