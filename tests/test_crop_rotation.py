@@ -225,8 +225,8 @@ def test_foreground_segmentation_finds_and_names_its_objects(tiny):
     model.eval()
     with torch.no_grad():
         out = model(batch["image"], batch["points"][:, : CONFIG.num_categories], K=batch["K"])
-    matched = replace(config, crop_masks="matched")
-    assert torch.isfinite(training_step(model.train(), batch, matched, torch.Generator().manual_seed(0)).loss)
+    for masks in ("matched", "predicted"):  # the model's own objects (labels from the truth, or from its classifier)
+        assert torch.isfinite(training_step(model.train(), batch, replace(config, crop_masks=masks), torch.Generator().manual_seed(0)).loss)
     with pytest.raises(ValueError, match="segmentation='foreground'"):
         replace(PRESETS["smoke"], model=CONFIG, rotation_loss="diameter", crop_masks="matched")
     model.eval()
