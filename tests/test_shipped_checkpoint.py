@@ -21,8 +21,8 @@ def test_metadata_names_its_origin(metadata):
     assert metadata["command"].startswith("python -m caret train") and len(metadata["code_version"]) >= 40
     config = TrainConfig.from_json(metadata["config"])
     assert config == TrainConfig.from_json(json.loads(state["config"])) and metadata["epoch"] == state["epoch"] == config.epochs
-    # the cpu preset's crop branch (a 512-anchor head per category) is most of its 25 MiB of bf16 weights
-    assert SHIPPED_CHECKPOINT.stat().st_size < 32 * 2**20, "the shipped checkpoint should stay a few tens of MB"
+    # the cpu preset's crop branch (a 512-anchor head per category) is most of its 24 MiB of bf16 weights, packed to 18
+    assert SHIPPED_CHECKPOINT.stat().st_size < 20 * 10**6, "tracked files stay under 20 MB"
 
 
 def test_checkpoint_reaches_its_recorded_figures(metadata, tmp_path):

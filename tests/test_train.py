@@ -215,3 +215,16 @@ def test_a_non_finite_loss_on_one_ddp_process_stops_every_process(data, tmp_path
     assert "non-finite loss in epoch 1, step 1" in messages[1] and "total nan" in messages[1]
     assert "non-finite loss on another process in epoch 1, step 1" in messages[0]
     assert not (tmp_path / "run" / "last.pt").exists()
+
+
+def test_exported_weights_are_the_checkpoints_in_bfloat16(data, tmp_path):
+    """export_weights packs the bf16 weights (byte planes, zlib) without loss: they read back bit for bit."""
+    from caret.train import export_weights
+
+    train(data, tmp_path / "run", SMOKE, progress=False)
+    export_weights(tmp_path / "run" / "last.pt", tmp_path / "exported.pt", {"code_version": "test"})
+    original, exported = load_checkpoint(tmp_path / "run" / "last.pt")["model"], load_checkpoint(tmp_path / "exported.pt")["model"]
+    assert exported.keys() == original.keys()
+    for name, value in original.items():
+        expected = value.to(torch.bfloat16) if value.is_floating_point() else value
+        assert exported[name].dtype == expected.dtype and torch.equal(exported[name], expected), name
