@@ -266,7 +266,7 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
 def _train(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from caret.train import PRESETS, train
+    from caret.train import PRESETS, override, train
 
     preset = args.preset or ("smoke" if SMOKE else "cpu")
     config = PRESETS[preset]
@@ -275,6 +275,7 @@ def _train(args: argparse.Namespace) -> int:
     if args.no_canonical:
         model_overrides["canonical"] = False
     config = dataclasses.replace(config, **overrides, model=dataclasses.replace(config.model, **model_overrides))
+    config = override(config, *args.set)
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out) if args.out else runs_dir() / f"train_{preset}"
     if out.exists() and not out.is_dir():
@@ -302,6 +303,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-canonical", action="store_true", help="the baseline without the canonical module")
     p.add_argument("--precision", choices=("fp32", "bf16"), default=None)
     p.add_argument("--seed", type=SEED, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
+                   help="any TrainConfig field, nested ones dotted, after the flags above (repeatable): --set lr=3e-4 "
+                        "--set crop_masks='\"matched\"' --set model.crop.reject=true")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many epochs (resume later)")
     p.add_argument("--quiet", action="store_true")

@@ -51,6 +51,10 @@ class CropRotationConfig:
         classify: also name the crop's category (a linear head on the crop's features, without the shape
             signature): how CaRET with a class-agnostic foreground tells its objects apart
             (:mod:`caret.instances`).
+        reject: the classifier also has a "no object" class (index ``num_categories``), trained on the candidates
+            that stand in for no object (distractors, fragments, duplicates; :func:`caret.instances.match_to_truth`
+            with ``TrainConfig.crop_masks == "matched"``), so that a slot prefers a real object (with ``classify``; CaRET
+            sets ``classify`` with ``segmentation == "foreground"``).
     """
 
     crop_size: int = 64
@@ -68,6 +72,7 @@ class CropRotationConfig:
     bins: int = 0
     bin_sigma_deg: float = 0.0
     classify: bool = False
+    reject: bool = False
 
     def __post_init__(self):
         if self.crop_size < 16 or self.crop_size % 16:
@@ -104,7 +109,9 @@ def _with_signature(features: Tensor, signature: Tensor | None, config: CropRota
 class CropRotationNet(nn.Module):
     """``crops (B, C, S, S)``, ``category (B,)`` class index 0..N-1 (and ``signature (B, F)`` when the config
     has ``signature_features``) -> ``R`` (B, H, 3, 3) the rotations the crops show and ``score`` (B, H); with
-    ``classify`` also ``category_logits`` (B, N), the crop's category as the crop alone shows it."""
+    ``classify`` also ``category_logits`` (B, N) (B, N + 1 with ``reject``: the last is "no object"), the crop's
+    category as the crop alone shows it, and for ``reject_crops`` (R, C, S, S) (training: candidates that are no
+    object) their ``reject_logits`` (R, N + 1)."""
 
     def __init__(self, config: CropRotationConfig = CropRotationConfig()):
         super().__init__()
@@ -112,7 +119,7 @@ class CropRotationNet(nn.Module):
         H, N = config.bins or config.hypotheses, config.num_categories
         self.encoder = CropEncoder(config)
         self.head = nn.Linear(config.hidden + config.signature_features, N * H * 7)
-        self.classifier = nn.Linear(config.hidden, N) if config.classify else None
+        self.classifier = nn.Linear(config.hidden, N + int(config.reject)) if config.classify else None
         if config.bins:
             self.register_buffer("anchors", anchor_rotations(config.bins), persistent=False)  # (H, 3, 3), deterministic
             self.bin_sigma_deg = config.bin_sigma_deg or float(anchor_spacing_deg(self.anchors))  # once, not per step
@@ -120,11 +127,14 @@ class CropRotationNet(nn.Module):
                 self.head.weight.view(N, H, 7, -1)[..., :6, :].mul_(0.01)
                 self.head.bias.view(N, H, 7)[..., :6] = torch.tensor([1.0, 0, 0, 0, 1, 0])
 
-    def forward(self, crops: Tensor, category: Tensor, signature: Tensor | None = None) -> dict[str, Tensor]:
-        encoded = self.encoder(crops)  # (B, hidden)
+    def forward(self, crops: Tensor, category: Tensor, signature: Tensor | None = None, reject_crops: Tensor | None = None) -> dict[str, Tensor]:
+        B = crops.shape[0]
+        if reject_crops is not None and len(reject_crops):  # one encoder pass: one set of BatchNorm statistics, as at test time
+            encoded, rejected = self.encoder(torch.cat((crops, reject_crops.to(crops.dtype)))).split((B, len(reject_crops)))
+        else:
+            encoded, rejected = self.encoder(crops), None  # (B, hidden)
         features = _with_signature(encoded, signature, self.config)  # (B, hidden [+ F])
         out = self.head(features).float()  # (B, N * H * 7); the maps to SO(3) in float32
-        B, H = crops.shape[0], self.config.hypotheses
         out = out.reshape(B, self.config.num_categories, -1, 7)[torch.arange(B, device=crops.device), category]
         R = sixd_to_matrix(out[..., :6])
         if self.config.bins:
@@ -133,10 +143,13 @@ class CropRotationNet(nn.Module):
         result = {"R": R, "score": out[..., 6]}
         if self.classifier is not None:
             result["category_logits"] = self.classifier(encoded).float()
+            if rejected is not None:
+                result["reject_logits"] = self.classifier(rejected).float()
         return result
 
     def classify(self, crops: Tensor) -> Tensor:
-        """``crops (B, C, S, S)`` -> ``category_logits`` (B, N) (needs ``config.classify``)."""
+        """``crops (B, C, S, S)`` -> ``category_logits`` (B, N), or (B, N + 1) with ``config.reject`` (needs
+        ``config.classify``)."""
         if self.classifier is None:
             raise ValueError("this crop branch has no classifier (CropRotationConfig.classify=False)")
         return self.classifier(self.encoder(crops)).float()

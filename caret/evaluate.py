@@ -37,7 +37,7 @@ from caret.models import CaRET, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import repo_root
 from caret.shapes import CATEGORIES
-from caret.train import TrainConfig, _gather, category_slots, load_checkpoint, slot_masks
+from caret.train import TrainConfig, gather_slots, category_slots, load_checkpoint, slot_masks
 
 PIXEL_THRESHOLDS = tuple(range(0, 31))
 """Distance thresholds (px) of the heatmap pixel accuracy curve (Fig. 5.12)."""
@@ -83,7 +83,7 @@ def rows_from_outputs(outputs: dict[str, Tensor], batch: dict[str, Tensor], num_
         first: index of the batch's first frame in the split (for the ``frame`` column).
     """
     index, present = category_slots(batch["category"], num_categories)  # (B, N)
-    pick = lambda key: _gather(batch[key], index)  # noqa: E731  (B, M, ...) -> (B, N, ...)
+    pick = lambda key: gather_slots(batch[key], index)  # noqa: E731  (B, M, ...) -> (B, N, ...)
     res = decode(outputs, batch["K"], tuple(batch["image"].shape[-2:]))
     T_gt = pick("T_cam_obj").double()
     T_canon_obj = outputs["T_canon_obj"].double()
@@ -164,7 +164,7 @@ def predict(
     first = 0
     for batch in tqdm(loader, desc="evaluate", disable=not progress, leave=False):
         index, present = category_slots(batch["category"], N)
-        points = _gather(batch["points"], index)[..., :num_points, :].contiguous()  # (B, N, P', 3)
+        points = gather_slots(batch["points"], index)[..., :num_points, :].contiguous()  # (B, N, P', 3)
         crops = None
         if true_masks:
             if model.crop_branch is None:

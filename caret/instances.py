@@ -71,13 +71,14 @@ def foreground_mask(seg_logits: Tensor, open_kernel: int = 3) -> Tensor:
 
 
 def group_instances(
-    foreground: Tensor, offsets: Tensor, count: int, cell: int = 4, min_votes: int = 12
+    foreground: Tensor, offsets: Tensor, count: int, cell: int = 4, min_votes: int = 12, max_distance: float | None = None
 ) -> tuple[Tensor, Tensor]:
     """Split a foreground into at most ``count`` objects by their pixels' centre votes.
 
     Every foreground pixel votes for ``pixel + offset``; the votes are counted in ``cell x cell`` cells; the cells that are a
     local maximum (3 x 3) of the counts smoothed by a tent and have at least ``min_votes`` votes within 3 x 3 cells
-    are the candidate centres, most votes first. Each foreground pixel joins the centre nearest to its vote.
+    are the candidate centres, most votes first. Each foreground pixel joins the centre nearest to its vote (when
+    that is within ``max_distance``).
 
     Args:
         foreground: (B, h, w) bool.
@@ -85,11 +86,15 @@ def group_instances(
         count: M, the most candidates per image.
         cell: side of a vote cell, pixels.
         min_votes: fewest votes (pixels) a candidate needs.
+        max_distance: pixels whose vote lies farther than this (pixels) from every centre join no candidate
+            (stray foreground would otherwise swell a candidate's box); ``None``: no limit.
 
     Returns:
         ``masks`` (B, M, h, w) bool, one object per candidate (empty where there are fewer), and ``valid``
         (B, M) bool.
     """
+    if max_distance is not None and not max_distance > 0:
+        raise ValueError(f"max_distance must be > 0 pixels (or None), not {max_distance}")
     B, h, w = foreground.shape
     device = foreground.device
     v, u = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32), torch.arange(w, device=device, dtype=torch.float32), indexing="ij")
@@ -111,8 +116,9 @@ def group_instances(
     centres = torch.stack(((where % gw).float(), torch.div(where, gw, rounding_mode="floor").float()), -1) * cell  # (B, M', 2)
     distance = (votes.flatten(2).transpose(1, 2)[:, :, None] - centres[:, None]).norm(dim=-1)  # (B, h * w, M')
     distance = torch.where(valid[:, None], distance, torch.full_like(distance, float("inf")))
-    nearest = distance.argmin(-1).view(B, h, w)
-    masks = (nearest[:, None] == torch.arange(top.shape[1], device=device)[None, :, None, None]) & foreground[:, None] & valid[..., None, None]
+    closest, nearest = distance.min(-1)
+    near = foreground if max_distance is None else foreground & (closest.view(B, h, w) <= max_distance)
+    masks = (nearest.view(B, h, w)[:, None] == torch.arange(top.shape[1], device=device)[None, :, None, None]) & near[:, None] & valid[..., None, None]
     if masks.shape[1] < count:  # fewer cells than candidates asked for
         masks = torch.cat((masks, masks.new_zeros(B, count - masks.shape[1], h, w)), 1)
         valid = torch.cat((valid, valid.new_zeros(B, count - valid.shape[1])), 1)
@@ -126,17 +132,18 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int) -> tuple[Te
     (scipy's ``linear_sum_assignment``, per image).
 
     Args:
-        category_logits: (B, M, N) the crop classifier's logits of each candidate.
+        category_logits: (B, M, N) the crop classifier's logits of each candidate, or (B, M, N + 1) with a "no
+            object" class last (its probability lowers every category's).
         valid: (B, M) bool, the candidates that exist.
         slots: N, the category slots to fill.
 
     Returns:
         ``index`` (B, N) the candidate of each slot (0 where none) and ``found`` (B, N) bool.
     """
-    B, M, N = category_logits.shape
+    B = category_logits.shape[0]
     log_p = np.nan_to_num(category_logits.float().log_softmax(-1).detach().cpu().numpy(), nan=-1e9, neginf=-1e9)  # a diverged model
     keep = valid.cpu().numpy()
-    index, found = np.zeros((B, N), dtype=np.int64), np.zeros((B, N), dtype=bool)
+    index, found = np.zeros((B, slots), dtype=np.int64), np.zeros((B, slots), dtype=bool)
     for b in range(B):
         candidates = np.flatnonzero(keep[b])
         if len(candidates) == 0:
@@ -146,7 +153,7 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int) -> tuple[Te
     return torch.from_numpy(index).to(category_logits.device), torch.from_numpy(found).to(category_logits.device)
 
 
-def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> tuple[Tensor, Tensor]:
+def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> tuple[Tensor, Tensor, Tensor]:
     """For each true object, a candidate of its own that overlaps it (intersection over union) by at least
     ``min_iou``, one candidate per object (a linear assignment maximising the summed IoU, so a candidate that
     merges two objects goes to one of them); the true mask elsewhere. Training crops cut at these masks look
@@ -158,16 +165,19 @@ def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> 
         min_iou: least overlap for a candidate to stand in for its object.
 
     Returns:
-        ``masks`` (B, N, h, w) bool and ``matched`` (B, N) bool (False: the true mask was kept).
+        ``masks`` (B, N, h, w) bool, ``matched`` (B, N) bool (False: the true mask was kept) and ``claimed``
+        (B, M) bool, the candidates that stand in for an object (the others are distractors, fragments or
+        duplicates: a classifier with a "no object" class learns them as such).
     """
     inter = torch.einsum("bmhw,bnhw->bnm", candidates.float(), truth.float())  # (B, N, M)
     union = candidates.flatten(2).sum(-1)[:, None, :] + truth.flatten(2).sum(-1)[..., None] - inter
     iou = (inter / union.clamp_min(1)).detach().cpu().numpy()
     index, matched = np.zeros(iou.shape[:2], dtype=np.int64), np.zeros(iou.shape[:2], dtype=bool)
+    claimed = np.zeros((iou.shape[0], iou.shape[2]), dtype=bool)
     for b in range(iou.shape[0]):
         objects, picked = linear_sum_assignment(-iou[b])
         good = iou[b, objects, picked] >= min_iou
-        index[b, objects[good]], matched[b, objects[good]] = picked[good], True
+        index[b, objects[good]], matched[b, objects[good]], claimed[b, picked[good]] = picked[good], True, True
     index, matched = torch.from_numpy(index).to(truth.device), torch.from_numpy(matched).to(truth.device)
     chosen = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
-    return torch.where(matched[..., None, None], chosen, truth), matched
+    return torch.where(matched[..., None, None], chosen, truth), matched, torch.from_numpy(claimed).to(truth.device)

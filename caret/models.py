@@ -30,6 +30,7 @@ from caret.geometry import make_transform
 from caret.instances import assign_slots, foreground_mask, group_instances
 from caret.losses import FOCAL_PRIOR_BIAS
 from caret.rotations import get_representation
+from caret.runtime import evaluating
 
 
 @dataclass(frozen=True)
@@ -94,6 +95,8 @@ class CaretConfig:
             raise ValueError(f"segmentation must be 'category' or 'foreground', not {self.segmentation!r}")
         if self.segmentation == "foreground" and self.rotation_input != "crop":
             raise ValueError("segmentation='foreground' names its objects with the crop branch: set rotation_input='crop' too")
+        if self.crop.reject and self.segmentation != "foreground":
+            raise ValueError("crop.reject adds a 'no object' class to the foreground's classifier: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if self.rotation_input == "crop" and self.rotation != "6d":
@@ -351,6 +354,12 @@ class CaRET(nn.Module):
             out["offsets"] = up(self.offset_head(features))
         return features, out
 
+    def candidates(self, out: dict[str, Tensor], slots: int) -> tuple[Tensor, Tensor]:
+        """The objects a foreground model finds: its foreground split by the centre votes into at most
+        ``slots + 2`` candidates (:func:`caret.instances.group_instances`), ``masks`` (B, slots + 2, H/2, W/2)
+        bool and ``valid`` (B, slots + 2) bool, from the first stage's outputs ``out``."""
+        return group_instances(foreground_mask(out["seg_logits"].detach()), out["offsets"].detach(), slots + 2)
+
     def object_masks(self, images: Tensor, out: dict[str, Tensor], K: Tensor, slots: int) -> Tensor:
         """Each category slot's mask from the first stage's outputs, (B, N, H/2, W/2) bool (empty: not found).
 
@@ -361,15 +370,23 @@ class CaRET(nn.Module):
         """
         if self.config.segmentation == "category":
             return category_masks(out["seg_logits"].detach())
-        candidates, valid = group_instances(foreground_mask(out["seg_logits"].detach()), out["offsets"].detach(), slots + 2)
+        candidates, valid = self.candidates(out, slots)
         patches = crop_inputs(images, candidates, K, self.config.crop)[0]  # (B, M, C, S, S)
-        logits = self.crop_branch.classify(patches.flatten(0, 1)).unflatten(0, patches.shape[:2])  # (B, M, N)
+        with evaluating(self.crop_branch):  # as at test time, also inside a training step (crop_masks="predicted")
+            logits = self.crop_branch.classify(patches.flatten(0, 1)).unflatten(0, patches.shape[:2])  # (B, M, N [+ 1])
         index, found = assign_slots(logits, valid, slots)
         masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
         return masks & found[..., None, None]
 
     def forward(
-        self, images: Tensor, points: Tensor, rois: Tensor | None = None, *, K: Tensor | None = None, crops: tuple[Tensor, Tensor, Tensor] | None = None
+        self,
+        images: Tensor,
+        points: Tensor,
+        rois: Tensor | None = None,
+        *,
+        K: Tensor | None = None,
+        crops: tuple[Tensor, Tensor, Tensor] | None = None,
+        reject_crops: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Run both stages.
 
@@ -382,12 +399,15 @@ class CaRET(nn.Module):
             crops: crop branch only: ``(crops (B, N * k, C, S, S), R_crop_cam, K_crop (B, N * k, 3, 3))`` made
                 by the caller, ``k`` crops per category slot (training: ground-truth masks, jittered boxes and rolls,
                 :func:`crop_inputs`); by default one per slot, cut at the boxes of the predicted segmentation.
+            reject_crops: crop branch with ``crop.reject`` only: (R, C, S, S) crops of candidates that are no
+                object, to be classified (training).
 
         Returns:
             The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N * k, H, 3, 3)
             (its hypotheses for every crop), ``score`` (B, N * k, H), ``R_crop_cam`` and ``K_crop`` (B, N * k, 3, 3);
             ``R_cam_canon`` is read from the first crop of each slot. With ``translation_input == "crop"`` also
-            ``t_code`` (B, N * k, 3) and ``t_cam_canon`` (B, N, 3) from the first crop of each slot.
+            ``t_code`` (B, N * k, 3) and ``t_cam_canon`` (B, N, 3) from the first crop of each slot. With
+            ``reject_crops`` also ``reject_logits`` (R, N + 1).
         """
         features, out = self.first_stage(images)
         signature = self.pointnet(points)  # (B, N, F)
@@ -406,13 +426,15 @@ class CaRET(nn.Module):
             k = patches.shape[1] // N
             category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
             flat = patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1)  # (B * N * k, ...)
-            rotation = self.crop_branch(*flat)
+            rotation = self.crop_branch(*flat, reject_crops=reject_crops)
             best = CropRotationNet.best(rotation).unflatten(0, (B, N * k))  # (B, N * k, 3, 3)
             R = crop_to_camera(best, R_crop_cam)[:, ::k]  # the first crop of each slot
             extra = {"R_crop_canon": rotation["R"].unflatten(0, (B, N * k)), "score": rotation["score"].unflatten(0, (B, N * k)),
                      "R_crop_cam": R_crop_cam, "K_crop": K_crop}  # fmt: skip
             if "category_logits" in rotation:
                 extra["category_logits"] = rotation["category_logits"].unflatten(0, (B, N * k))
+            if "reject_logits" in rotation:
+                extra["reject_logits"] = rotation["reject_logits"]
             if self.crop_translation is not None:
                 code = self.crop_translation(*flat).unflatten(0, (B, N * k))  # (B, N * k, 3)
                 extent = object_extent(points.float())  # (B, N)

@@ -88,6 +88,19 @@ def seeded(seed: int) -> Iterator[None]:
         yield
 
 
+@contextmanager
+def evaluating(module: torch.nn.Module) -> Iterator[torch.nn.Module]:
+    """Run a block with ``module`` in eval mode (BatchNorm's running statistics, no dropout), then restore the
+    mode it had: test-time behaviour inside a training step, with no trace on the running statistics."""
+    modes = [(m, m.training) for m in module.modules()]  # each submodule's own mode comes back
+    module.eval()
+    try:
+        yield module
+    finally:
+        for m, training in modes:
+            m.training = training
+
+
 def numpy_generator(seed: int | np.random.Generator) -> np.random.Generator:
     """A ``numpy.random.Generator`` from ``seed`` (returned unchanged if it already is one)."""
     if isinstance(seed, np.random.Generator):

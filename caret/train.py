@@ -25,6 +25,8 @@ import json
 import math
 import os
 import time
+import types
+import typing
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -40,7 +42,7 @@ from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets, resize_labels
-from caret.instances import centroid_offsets, foreground_mask, group_instances, match_to_truth
+from caret.instances import centroid_offsets, match_to_truth
 from caret.crop_rotation import CropRotationConfig, branch_loss
 from caret.crops import encode_translation, object_extent
 from caret.errors import CaretError
@@ -49,7 +51,7 @@ from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
 from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.runtime import device as default_device
-from caret.runtime import epoch_generator, seeded
+from caret.runtime import epoch_generator, evaluating, seeded
 
 LOSS_TERMS = ("seg", "offset", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total")
 
@@ -90,6 +92,9 @@ class TrainConfig:
             foreground model, the objects it finds itself, each ``"matched"`` to the true object it overlaps most
             (the true mask where none overlaps it by a quarter; :func:`caret.instances.match_to_truth`), so the
             labels stay true. Both cost one more forward pass of the first stage per step, without gradients.
+        true_crop_epochs: epochs whose training crops are cut at the true masks before ``crop_masks`` takes over (a
+            curriculum: the pose branches leave their plateau on clean crops first, docs/training.md rows F; 0:
+            ``crop_masks`` from the first epoch).
         warmup_steps: the learning rate rises linearly over this many steps (0: none, the thesis).
         weight_decay: AdamW's decoupled weight decay (0: plain Adam, the thesis).
     """
@@ -117,6 +122,7 @@ class TrainConfig:
     rotation_loss: str = "scene"
     crop_repeats: int = 1
     crop_masks: str = "true"
+    true_crop_epochs: int = 0
     warmup_steps: int = 0
     weight_decay: float = 0.0
 
@@ -138,6 +144,18 @@ class TrainConfig:
             raise ValueError("segmentation='foreground' trains its classifier with the crop branch's loss: set rotation_loss='diameter'")
         if self.crop_masks == "matched" and self.model.segmentation != "foreground":
             raise ValueError("crop_masks='matched' matches the foreground's objects: set model.segmentation='foreground'")
+        if self.true_crop_epochs and self.crop_masks == "true":
+            raise ValueError(f"true_crop_epochs={self.true_crop_epochs} comes before crop_masks 'predicted' or 'matched'; with 'true' set it to 0")
+        if self.model.crop.reject and self.crop_masks != "matched":
+            raise ValueError("model.crop.reject learns 'no object' from the unmatched candidates: set crop_masks='matched'")
+        if not (math.isfinite(self.lr) and self.lr > 0 and math.isfinite(self.metric_loss_scale) and self.metric_loss_scale > 0):
+            raise ValueError(f"lr and metric_loss_scale must be finite and > 0: {self.lr}, {self.metric_loss_scale}")
+        if not all(math.isfinite(w) and w >= 0 for w in (self.alpha, self.beta, self.gamma, self.reg_threshold)):
+            raise ValueError(f"alpha, beta, gamma and reg_threshold must be finite and >= 0: {self.alpha}, {self.beta}, {self.gamma}, {self.reg_threshold}")
+        if not 0 <= self.point_noise_deg <= 180:
+            raise ValueError(f"point_noise_deg must be 0 to 180 degrees, not {self.point_noise_deg}")
+        if not 0 <= self.seed < 2**32 or min(self.workers, self.first_stage_epochs, self.true_crop_epochs, self.freeze_canonical_after or 0) < 0:
+            raise ValueError(f"seed (0 to 2^32 - 1), workers, first_stage_epochs, true_crop_epochs and freeze_canonical_after must be >= 0: {self}")
         if self.warmup_steps < 0 or not self.weight_decay >= 0:
             raise ValueError(f"warmup_steps and weight_decay must be >= 0: {self.warmup_steps}, {self.weight_decay}")
         if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
@@ -149,6 +167,88 @@ class TrainConfig:
     @classmethod
     def from_json(cls, record: dict[str, Any]) -> "TrainConfig":
         return cls(**{**record, "model": CaretConfig(**record["model"])})  # CaretConfig reads its nested crop dict
+
+
+def override(config: TrainConfig, *settings: str) -> TrainConfig:
+    """``config`` with fields set from ``"field=JSON"`` strings; nested fields are dotted.
+
+    ``override(PRESETS["cpu"], 'crop_masks="matched"', "model.crop.reject=true")``. Each value is JSON (strings in
+    double quotes, ``true``/``false``/``null``) of the field's declared type (an integer where a float is declared
+    becomes a float; ``null`` only where the field may be ``None``). Every setting is applied before the config
+    checks itself, so their order does not matter.
+
+    Raises:
+        CaretError: for an unknown field, a value that is not JSON or not of the field's type, or a config that
+            refuses the values, with what to do.
+    """
+    record = config.to_json()
+    for setting in settings:
+        dotted, value = _parse_setting(setting)
+        node, kind, names = record, type(config), dotted.split(".")
+        for depth, name in enumerate(names):
+            hints = typing.get_type_hints(kind)
+            fields = [f.name for f in dataclasses.fields(kind)]
+            if name not in fields:
+                raise CaretError(f"--set {dotted}: {kind.__name__} has no field {name!r}; its fields: {', '.join(fields)}")
+            hint = hints[name]
+            if depth < len(names) - 1:
+                if not dataclasses.is_dataclass(hint):
+                    raise CaretError(f"--set {dotted}: {name!r} is a value, not a group of fields")
+                node, kind = node[name], hint
+            elif dataclasses.is_dataclass(hint):
+                first = dataclasses.fields(hint)[0].name
+                raise CaretError(f"--set {dotted}: {name!r} is a group of fields: set them one by one, e.g. --set {dotted}.{first}=...")
+            else:
+                node[name] = _of_type(value, hint, dotted)
+    try:
+        return TrainConfig.from_json(record)
+    except (TypeError, ValueError) as error:
+        raise CaretError(f"--set {' '.join(settings)}: {error}") from None
+
+
+def _parse_setting(setting: str) -> tuple[str, Any]:
+    """``"field=JSON"`` -> ``(field, value)``; NaN and infinities are refused."""
+    dotted, sep, text = setting.partition("=")
+    if not sep or not dotted:
+        raise CaretError(f"--set {setting!r}: write FIELD=VALUE, e.g. --set lr=3e-4 or --set crop_masks='\"matched\"'")
+
+    def no_constant(name: str) -> None:
+        raise ValueError(name)
+
+    try:
+        return dotted, json.loads(text, parse_constant=no_constant)
+    except ValueError:
+        pass
+    if text in ("True", "False", "None"):
+        hint = "write " + {"True": "true", "False": "false", "None": "null"}[text]
+    elif _is_number(text):
+        hint = f"write numbers as JSON, e.g. {float(text)!r}" if math.isfinite(float(text)) else "give a finite number"
+    else:
+        hint = f"strings in double quotes: {dotted}='\"{text}\"'"
+    raise CaretError(f"--set {setting!r}: {text!r} is not a JSON value ({hint})")
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
+def _of_type(value: Any, hint: Any, name: str) -> Any:
+    """``value`` as the declared type ``hint`` (``float``, ``int``, ``bool``, ``str``, or a union of them with
+    ``None``), or a :class:`CaretError`."""
+    kinds = typing.get_args(hint) if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union else (hint,)
+    if value is None and type(None) in kinds:
+        return None
+    for kind in kinds:
+        if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        if kind in (int, bool, str) and type(value) is kind:
+            return value
+    wanted = " or ".join("null" if k is type(None) else k.__name__ for k in kinds)
+    raise CaretError(f"--set {name}: expected {wanted}, got {json.dumps(value)}")
 
 
 PRESETS: dict[str, TrainConfig] = {
@@ -209,8 +309,9 @@ def slot_masks(instance_mask: Tensor, index: Tensor, present: Tensor) -> Tensor:
     return (instance_mask.long()[:, None] == index[..., None, None]) & present[..., None, None]
 
 
-def _gather(x: Tensor, index: Tensor) -> Tensor:
-    """``x[b, index[b, n]]`` for (B, M, ...) x and (B, N) index -> (B, N, ...)."""
+def gather_slots(x: Tensor, index: Tensor) -> Tensor:
+    """Each category slot's row of a per-object tensor: ``x[b, index[b, n]]`` for (B, M, ...) ``x`` and the
+    (B, N) ``index`` of :func:`category_slots` -> (B, N, ...)."""
     shape = index.shape + x.shape[2:]
     return x.gather(1, index.reshape(*index.shape, *([1] * (x.dim() - 2))).expand(shape))
 
@@ -231,7 +332,12 @@ class StepResult:
 
 
 def training_step(
-    model: CaRET, batch: dict[str, Tensor], config: TrainConfig, generator: torch.Generator, first_stage_only: bool = False
+    model: CaRET,
+    batch: dict[str, Tensor],
+    config: TrainConfig,
+    generator: torch.Generator,
+    first_stage_only: bool = False,
+    crop_masks: str | None = None,
 ) -> StepResult:
     """The loss of one batch (see the module docstring); call ``.loss.backward()`` on the result.
 
@@ -241,7 +347,10 @@ def training_step(
         config: loss weights and noise settings.
         generator: CPU generator for the point sub-sampling and the noise.
         first_stage_only: only the segmentation, z-map and heatmap losses (staged training).
+        crop_masks: where the crops come from in this step (``None``: ``config.crop_masks``; the training loop
+            passes ``"true"`` during ``config.true_crop_epochs``).
     """
+    crop_masks = crop_masks or config.crop_masks
     net = model.module if isinstance(model, DistributedDataParallel) else model
     N = net.config.num_categories
     device = batch["image"].device
@@ -251,30 +360,36 @@ def training_step(
     if config.channels_last:
         images = images.contiguous(memory_format=torch.channels_last)
     index, present = category_slots(batch["category"], N)
-    points = _subsample(_gather(batch["points"], index), config.num_points, generator)  # (B, N, P, 3), object frames
-    T_cam_obj = _gather(batch["T_cam_obj"], index)  # (B, N, 4, 4)
+    points = _subsample(gather_slots(batch["points"], index), config.num_points, generator)  # (B, N, P, 3), object frames
+    T_cam_obj = gather_slots(batch["T_cam_obj"], index)  # (B, N, 4, 4)
     if config.point_noise_deg > 0:
         noisy, T_noise_obj = rotate_points_noise(points.cpu(), max_angle_deg=config.point_noise_deg, generator=generator)
         noisy, T_noise_obj = noisy.to(device), T_noise_obj.to(device)
     else:
         noisy, T_noise_obj = points, torch.eye(4, device=device).expand(*points.shape[:2], 4, 4)
 
-    crops = None
+    crops = reject_crops = None
     if net.config.rotation_input == "crop":  # ground-truth masks, jittered boxes, rolled crops
         owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
-        if config.crop_masks == "predicted":  # the crops the branches will see at test time
+        if crop_masks == "predicted":  # the crops the branches will see at test time
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
                 first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
                 owner = net.object_masks(images.float(), first, batch["K"], N) & present[..., None, None]  # (B, N, H/2, W/2)
-        elif config.crop_masks == "matched":  # the model's own objects, each with the labels of the truth it covers
+        elif crop_masks == "matched":  # the model's own objects, each with the labels of the truth it covers
             with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
                 first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
-            candidates, _ = group_instances(foreground_mask(first["seg_logits"]), first["offsets"], N + 2)
+            candidates, valid = net.candidates(first, N)
             truth = F.interpolate(owner.float(), size=candidates.shape[-2:], mode="nearest-exact") > 0.5
-            owner, _ = match_to_truth(candidates, truth)  # (B, N, H/2, W/2)
+            owner, _, claimed = match_to_truth(candidates, truth)  # (B, N, H/2, W/2)
+            if net.config.crop.reject and not first_stage_only:  # the candidates on no annotated object at all
+                labels = resize_labels(batch["instance_mask"].long(), candidates.shape[-1])  # (B, H/2, W/2)
+                every = labels[:, None] == torch.arange(batch["category"].shape[1], device=device)[None, :, None, None]  # (B, M, ...)
+                unclaimed = valid & ~claimed & ~match_to_truth(candidates, every)[2]  # (B, N + 2): distractors, fragments, duplicates
+                if bool(unclaimed.any()):
+                    reject_crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator)[0][unclaimed]
         crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator, repeats=config.crop_repeats)
     with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
-        out = model(images, noisy, crops=crops)
+        out = model(images, noisy, crops=crops, reject_crops=reject_crops)
     out = {k: v.float() for k, v in out.items()}
 
     # eq. 4.6-4.7: targets follow the predicted canonical origin (the prediction itself is not trained by them)
@@ -301,7 +416,7 @@ def training_step(
     if first_stage_only or not bool(present.any()):
         terms.update(scene=zero, canonical=zero, reg=zero)
     else:
-        symmetric = _gather(batch["symmetric"], index)
+        symmetric = gather_slots(batch["symmetric"], index)
         T_cam_noise_true = T_cam_obj @ invert_transform(T_noise_obj)
         T_cam_canon_pred = make_transform(out["R_cam_canon"], translation_of(T_cam_canon_true))
         T_cam_noise_pred = T_cam_canon_pred @ T_canon_noise
@@ -311,13 +426,17 @@ def training_step(
             each = lambda x: x.repeat_interleave(k, 1)  # noqa: E731  (B, N, ...) -> (B, N * k, ...), slot-major
             R_crop_canon_true = out["R_crop_cam"] @ each(rotation_of(T_cam_canon_true))  # (B, N * k, 3, 3)
             canon_points = each(apply_transform(T_canon_noise, noisy))  # (B, N * k, P, 3)
-            diameter, axis = _gather(batch["diameter"], index), _gather(batch["symmetry_axis"], index)
+            diameter, axis = gather_slots(batch["diameter"], index), gather_slots(batch["symmetry_axis"], index)
             axis = (rotation_of(T_canon_noise.detach() @ T_noise_obj) @ axis[..., None])[..., 0]  # the canonical frame
             s = each(sel)
             hypotheses = {"R": out["R_crop_canon"][s], "score": out["score"][s]}
             if "category_logits" in out:  # the crop names its slot's category
                 slot = torch.arange(N, device=device).repeat_interleave(k).expand(s.shape)
-                terms["category"] = F.cross_entropy(out["category_logits"][s], slot[s])
+                logits, labels = out["category_logits"][s], slot[s]
+                if "reject_logits" in out:  # and the candidates that are no object say so (class N)
+                    logits = torch.cat((logits, out["reject_logits"]))
+                    labels = torch.cat((labels, labels.new_full(out["reject_logits"].shape[:1], N)))
+                terms["category"] = F.cross_entropy(logits, labels)
             terms["scene"] = branch_loss(net.crop_branch, hypotheses, R_crop_canon_true[s], canon_points[s], each(diameter)[s], each(symmetric)[s], each(axis)[s])
             if "t_code" in out:  # L1 on (du, dv, log rho) of the canonical origin in each crop
                 extent = each(object_extent(noisy))
@@ -550,13 +669,11 @@ def canonical_poses(model: CaRET, points: dict[int, Tensor], num_points: int) ->
     thesis Fig. 5.5-5.7). Empty for the baseline."""
     if model.canonical is None or not points:
         return {}
-    was_training = model.training
-    model.eval()
     device = next(model.parameters()).device
     ids = list(points)
     cloud = torch.stack([points[k][:num_points] for k in ids]).to(device)  # (I, P, 3)
-    T = model.canonical(model.pointnet(cloud)).cpu()
-    model.train(was_training)
+    with evaluating(model):
+        T = model.canonical(model.pointnet(cloud)).cpu()
     return {str(k): [[round(float(x), 5) for x in row] for row in T[i]] for i, k in enumerate(ids)}
 
 
@@ -567,6 +684,7 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
         frozen = config.freeze_canonical_after is not None and epoch >= config.freeze_canonical_after
         model.canonical.requires_grad_(not frozen)
     first_stage_only = epoch < config.first_stage_epochs
+    crop_masks = "true" if epoch < config.true_crop_epochs else config.crop_masks
     subset = torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch)[rank::world])
     loader = torch.utils.data.DataLoader(subset, batch_size=config.batch_size, shuffle=False, num_workers=config.workers, drop_last=False)
     generator = epoch_generator(config.seed, epoch, 1 + 2 * rank)
@@ -579,7 +697,7 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
             warm = min(1.0, (epoch * len(loader) + steps + 1) / config.warmup_steps)
             for group, lr in zip(optimizer.param_groups, epoch_lr):
                 group["lr"] = lr * warm
-        result = training_step(runner, batch, config, generator, first_stage_only)
+        result = training_step(runner, batch, config, generator, first_stage_only, crop_masks)
         finite = math.isfinite(result.terms["total"])
         if world > 1:  # every process stops at the same step (alone, one would leave the others waiting)
             flag = torch.tensor([0.0 if finite else 1.0], device=device)
@@ -610,6 +728,7 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
     return {
         "epoch": epoch + 1,
         "stage": "first" if first_stage_only else "full",
+        "crop_masks": crop_masks,
         **{f"loss_{k}": float(v) for k, v in zip(LOSS_TERMS, means[:-1])},
         "frames_per_second": float(means[-1]) / seconds if seconds > 0 else math.nan,
         "seconds": seconds,

@@ -33,3 +33,19 @@ def first_batch(root, split: str = "train", count: int = 2) -> dict:
 
     data = PoseDataset(root, split, sizes=None)
     return torch.utils.data.default_collate([data[i] for i in range(count)])
+
+
+def fit(model, batch: dict, config, steps: int) -> list[dict]:
+    """``steps`` Adam steps of :func:`caret.train.training_step` on one batch (step k's noise seeded by k), at
+    ``config.lr``; returns each step's loss terms."""
+    from caret.train import training_step
+
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    terms = []
+    for step in range(steps):
+        result = training_step(model, batch, config, torch.Generator().manual_seed(step))
+        optimizer.zero_grad()
+        result.loss.backward()
+        optimizer.step()
+        terms.append(result.terms)
+    return terms

@@ -127,6 +127,12 @@ CASES = [
     ("train out inside the dataset", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/data/train/run"]),
     ("train resume without a checkpoint", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/user", "--resume"]),
     ("train over an existing run", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/run"]),
+    ("train set an unknown field", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--set", "learning_rate=0.1"]),
+    ("train set an unknown nested field", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--set", "model.crop.depth=3"]),
+    ("train set a value that is not JSON", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--set", "crop_masks=matched"]),
+    ("train set a value of another type", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--set", "epochs=\"5\""]),
+    ("train set a value the config refuses", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--set", "batch_size=0"]),
+    ("train set without a value", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--set", "lr"]),
     ("train resume with other settings", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/run", "--resume", "--beta", "0.3"]),
     # evaluate
     ("evaluate batch size zero", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--batch-size", "0"]),

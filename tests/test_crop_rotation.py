@@ -4,6 +4,7 @@ from dataclasses import replace
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from caret.crop_rotation import CropRotationConfig, hypothesis_loss, point_distance
 from caret.crops import crop_to_camera
@@ -12,7 +13,7 @@ from caret.ladder import LadderConfig, load_objects, run_ladder
 from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.rotations import random_rotations
 from caret.train import PRESETS, TrainConfig, training_step
-from tests.helpers import first_batch, small_dataset
+from tests.helpers import first_batch, fit, small_dataset
 
 SMALL_CROP = CropRotationConfig(crop_size=32, width=8, hidden=32)
 CONFIG = replace(PRESETS["smoke"].model, rotation_input="crop", crop=SMALL_CROP)
@@ -157,14 +158,7 @@ def test_crop_translation_is_decoded_and_fits_a_tiny_set(tiny):
     batch = first_batch(tiny)
     torch.manual_seed(0)
     model = CaRET(model_config)
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    losses = []
-    for step in range(100):
-        result = training_step(model, batch, config, torch.Generator().manual_seed(step))
-        optimizer.zero_grad()
-        result.loss.backward()
-        optimizer.step()
-        losses.append(result.terms["translation"])
+    losses = [terms["translation"] for terms in fit(model, batch, config, 100)]
     assert losses[0] > 0 and sum(losses[-10:]) / 10 < 0.5 * losses[0], losses
     points = torch.randn(2, model_config.num_categories, 64, 3) * 0.05
     out = model.eval()(batch["image"], points, K=batch["K"])
@@ -215,13 +209,8 @@ def test_foreground_segmentation_finds_and_names_its_objects(tiny):
     first = training_step(model, batch, config, torch.Generator().manual_seed(0))
     assert first.terms["offset"] > 0 and first.terms["category"] > 0
     assert first.terms["category"] == pytest.approx(torch.log(torch.tensor(4.0)).item(), abs=0.5)  # chance at the start
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    for step in range(40):
-        result = training_step(model, batch, config, torch.Generator().manual_seed(step))
-        optimizer.zero_grad()
-        result.loss.backward()
-        optimizer.step()
-    assert result.terms["category"] < 0.5 * first.terms["category"] and result.terms["offset"] < first.terms["offset"]
+    last = fit(model, batch, config, 40)[-1]
+    assert last["category"] < 0.5 * first.terms["category"] and last["offset"] < first.terms["offset"]
     model.eval()
     with torch.no_grad():
         out = model(batch["image"], batch["points"][:, : CONFIG.num_categories], K=batch["K"])
@@ -234,3 +223,73 @@ def test_foreground_segmentation_finds_and_names_its_objects(tiny):
     assert out["masks"].shape == (batch["image"].shape[0], CONFIG.num_categories, *out["seg_logits"].shape[-2:])
     assert not (out["masks"].sum(1) > 1).any()
     assert out["masks"].flatten(2).any(-1).sum() >= batch["image"].shape[0]  # it found objects: not vacuously disjoint
+
+
+def test_a_no_object_class_learns_the_candidates_that_are_no_object(tiny, monkeypatch):
+    """crop.reject: a candidate on no annotated object is classified too, as class N ("no object"), in the same
+    encoder pass as the slots' crops, and the classifier learns to say so."""
+    from caret.dataset import resize_labels
+
+    model_config = replace(CONFIG, segmentation="foreground", crop=replace(SMALL_CROP, reject=True))
+    with pytest.raises(ValueError, match="segmentation='foreground'"):
+        replace(CONFIG, crop=replace(SMALL_CROP, reject=True))
+    with pytest.raises(ValueError, match="crop_masks='matched'"):
+        replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter")
+    config = replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter", crop_masks="matched", lr=3e-3)
+    torch.manual_seed(0)
+    model = CaRET(model_config)
+    N = model_config.num_categories
+    assert model.crop_branch.classifier.out_features == N + 1
+    batch = first_batch(tiny)
+    # fixed candidates: each frame's first object, and a square of background that holds no object
+    labels = resize_labels(batch["instance_mask"].long(), batch["image"].shape[-1] // 2)  # (B, h, w)
+    B, h, w = labels.shape
+    candidates = torch.zeros(B, N + 2, h, w, dtype=torch.bool)
+    candidates[:, 0] = labels == 0
+    for b in range(B):
+        empty = F.max_pool2d((labels[b] >= 0).float()[None, None], 9, stride=1, padding=4)[0, 0] == 0  # 9 x 9 of background
+        v, u = [int(x) for x in empty.nonzero()[0]]
+        candidates[b, 1, max(v - 3, 0) : v + 4, max(u - 3, 0) : u + 4] = True
+    valid = candidates.flatten(2).any(-1)
+    monkeypatch.setattr(model, "candidates", lambda out, slots: (candidates, valid))
+    p_none = []
+    real = model.crop_branch.forward
+
+    def forward(crops, category, signature=None, reject_crops=None):
+        out = real(crops, category, signature, reject_crops=reject_crops)
+        assert reject_crops.shape == (B, 4, SMALL_CROP.crop_size, SMALL_CROP.crop_size)  # the background squares only
+        p_none.append(float(out["reject_logits"].detach().softmax(-1)[:, N].mean()))
+        return out
+
+    monkeypatch.setattr(model.crop_branch, "forward", forward)
+    fit(model, batch, config, 15)
+    assert sum(p_none[-5:]) / 5 > max(0.5, p_none[0] + 0.3), p_none
+    monkeypatch.setattr(model.crop_branch, "forward", real)
+    with torch.no_grad():  # at test time each slot still takes one candidate: N slots, not N + 1
+        out = model.eval()(batch["image"], batch["points"][:, :N], K=batch["K"])
+    assert out["masks"].shape == (B, N, h, w) and out["R_cam_canon"].shape == (B, N, 3, 3)
+
+
+def test_object_masks_classify_as_at_test_time_inside_a_training_step(tiny):
+    """crop_masks='predicted' finds the objects inside a training step: the classifier runs with BatchNorm's running
+    statistics (eval mode), leaves them untouched, and the model stays in training mode."""
+    model = CaRET(replace(CONFIG, segmentation="foreground")).train()
+    batch = first_batch(tiny)
+    statistics = {k: v.clone() for k, v in model.crop_branch.state_dict().items() if "running" in k}
+    with torch.no_grad():
+        _, first = model.first_stage(batch["image"])
+        masks = model.object_masks(batch["image"], first, batch["K"], CONFIG.num_categories)
+    assert masks.dtype == torch.bool and model.training and model.crop_branch.training
+    assert all(torch.equal(v, model.crop_branch.state_dict()[k]) for k, v in statistics.items())
+
+
+def test_true_crop_epochs_come_before_the_models_own_crops(tiny, tmp_path):
+    """A curriculum: the first true_crop_epochs cut the training crops at the true masks, then crop_masks applies."""
+    from caret.train import train
+
+    with pytest.raises(ValueError, match="true_crop_epochs"):
+        replace(PRESETS["smoke"], true_crop_epochs=1)
+    model = replace(CONFIG, segmentation="foreground")
+    config = replace(PRESETS["smoke"], model=model, rotation_loss="diameter", crop_masks="matched", true_crop_epochs=1, epochs=3, frames_per_epoch=2, batch_size=2)
+    log = list(train(tiny, tmp_path / "run", config, progress=False))
+    assert [row["crop_masks"] for row in log] == ["true", "matched", "matched"]

@@ -15,7 +15,7 @@ from caret.geometry import invert_transform, make_transform, translation_of
 from caret.rotations import random_rotations
 from caret.scenes import SceneConfig
 from caret.shapes import CATEGORIES, build_catalog
-from caret.train import PRESETS, CheckpointError, _gather, category_slots, train
+from caret.train import PRESETS, CheckpointError, gather_slots, category_slots, train
 
 N = len(CATEGORIES)
 
@@ -36,7 +36,7 @@ def _batch(root):
 def _oracle_outputs(batch, T_canon_obj):
     """Network outputs made from the ground truth, for a given canonical transform per (frame, category)."""
     index, _ = category_slots(batch["category"], N)
-    T_cam_obj = _gather(batch["T_cam_obj"], index).double()
+    T_cam_obj = gather_slots(batch["T_cam_obj"], index).double()
     T_cam_canon = T_cam_obj @ invert_transform(T_canon_obj)
     origins = translation_of(batch["T_cam_obj"]).double().clone()
     origins.scatter_(1, index[..., None].expand(-1, -1, 3), translation_of(T_cam_canon))

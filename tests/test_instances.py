@@ -49,6 +49,18 @@ def test_too_few_votes_make_no_object():
     assert not found.any() and not masks.any()
 
 
+def test_stray_foreground_far_from_every_centre_joins_no_object_within_max_distance():
+    labels = touching_blocks()
+    offsets, valid = centroid_offsets(labels)
+    foreground = valid.clone()
+    foreground[0, 44:46, 2:4] = True  # 4 stray pixels (too few to be an object) that vote where they stand
+    unlimited, _ = group_instances(foreground, offsets, count=5, cell=2)
+    assert unlimited[0, :, 44:46, 2:4].any(0).all()  # they swell the nearest object's box across the image
+    limited, found = group_instances(foreground, offsets, count=5, cell=2, max_distance=8.0)
+    assert found.sum() == 3 and not limited[0, :, 44:46, 2:4].any()
+    assert torch.equal(limited.any(1), valid)  # the objects' own pixels all stay
+
+
 def test_foreground_mask_is_opened():
     logits = torch.zeros(1, 2, 16, 16)
     logits[0, 1, 2:8, 2:8] = 5
@@ -65,6 +77,11 @@ def test_assign_slots_is_one_to_one_and_prefers_the_classifier():
     assert index[0, 0] == 2 and index[0, 2] == 0  # not candidate 1: it does not exist
     index, found = assign_slots(logits, torch.tensor([[False, False, False]]), slots=3)
     assert not found.any()
+    # a "no object" class last: with more candidates than slots, one that is most likely no object is left out
+    with_none = torch.tensor([[[2.0, 0.0, 5.0], [1.0, 0.0, -5.0], [0.0, 3.0, -5.0]]])  # candidate 0 looks like 0 but is no object
+    index, found = assign_slots(with_none, torch.ones(1, 3, dtype=torch.bool), slots=2)
+    assert index.shape == (1, 2) and index.tolist() == [[1, 2]] and found.all()
+    assert assign_slots(with_none[..., :2], torch.ones(1, 3, dtype=torch.bool), slots=2)[0].tolist() == [[0, 2]]  # without it: taken
 
 
 def test_match_to_truth_takes_the_best_overlap_or_keeps_the_truth():
@@ -75,12 +92,13 @@ def test_match_to_truth_takes_the_best_overlap_or_keeps_the_truth():
     candidates = torch.zeros(1, 2, 16, 16, dtype=torch.bool)
     candidates[0, 0, 9:16, 9:16] = True  # most of object 1
     candidates[0, 1, 0:8, 0:3] = True  # a sliver of object 0: IoU 24/64 = 0.375
-    masks, matched = match_to_truth(candidates, truth, min_iou=0.25)
-    assert matched.tolist() == [[True, True, False]]
+    masks, matched, claimed = match_to_truth(candidates, truth, min_iou=0.25)
+    assert matched.tolist() == [[True, True, False]] and claimed.tolist() == [[True, True]]
     assert torch.equal(masks[0, 0], candidates[0, 1]) and torch.equal(masks[0, 1], candidates[0, 0])
     assert torch.equal(masks[0, 2], truth[0, 2])  # nothing overlaps it: the true mask stays
-    masks, matched = match_to_truth(candidates, truth, min_iou=0.5)
+    masks, matched, claimed = match_to_truth(candidates, truth, min_iou=0.5)
     assert matched.tolist() == [[False, True, False]] and torch.equal(masks[0, 0], truth[0, 0])
+    assert claimed.tolist() == [[True, False]]  # the sliver stands in for nothing: a "no object" crop
 
 
 def test_a_merged_candidate_goes_to_one_object_only():
@@ -88,7 +106,7 @@ def test_a_merged_candidate_goes_to_one_object_only():
     truth[0, 0, 4:12, 0:8] = True
     truth[0, 1, 4:12, 8:14] = True  # touches object 0
     merged = (truth[0, 0] | truth[0, 1])[None, None]  # one candidate over both: IoU 0.57 and 0.43
-    masks, matched = match_to_truth(merged, truth, min_iou=0.25)
+    masks, matched, claimed = match_to_truth(merged, truth, min_iou=0.25)
     assert matched.tolist() == [[True, False]]
     assert torch.equal(masks[0, 0], merged[0, 0]) and torch.equal(masks[0, 1], truth[0, 1])  # object 1 keeps its own
 

@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import math
+import re
 
 import pytest
 import torch
@@ -13,7 +14,8 @@ from caret.models import CaRET
 from caret.rotations import random_rotations
 from caret.scenes import SceneConfig
 from caret.shapes import build_catalog
-from caret.train import PRESETS, CheckpointError, TrainConfig, category_slots, load_checkpoint, train, training_step
+from caret.errors import CaretError
+from caret.train import PRESETS, CheckpointError, TrainConfig, category_slots, load_checkpoint, override, train, training_step
 
 SMOKE = dataclasses.replace(PRESETS["smoke"], camera_noise=False)
 
@@ -140,6 +142,22 @@ def test_config_round_trip_and_validation():
         assert TrainConfig.from_json(json.loads(json.dumps(preset.to_json()))) == preset
     with pytest.raises(ValueError, match="precision"):
         TrainConfig(precision="fp16")
+
+
+def test_override_sets_any_field_nested_ones_too():
+    cpu = PRESETS["cpu"]
+    config = override(cpu, "model.crop.reject=true", 'crop_masks="matched"', "lr=1")  # reject needs matched: one check at the end
+    assert config.crop_masks == "matched" and config.model.crop.reject and config.lr == 1.0 and isinstance(config.lr, float)
+    assert dataclasses.replace(config, crop_masks=cpu.crop_masks, lr=cpu.lr, model=cpu.model) == cpu  # nothing else moved
+    assert override(cpu, "freeze_canonical_after=10").freeze_canonical_after == 10  # an int or null field
+    assert override(cpu) == cpu
+    for bad, says in [("lr=fast", "double quotes"), ("lr=.001", "e.g. 0.001"), ("camera_noise=True", "write true"), ("lr=NaN", "finite"),
+                      ("speed=1", "no field 'speed'"), ("lr.x=1", "not a group"), ("model={}", "set them one by one"),
+                      ("epochs=2.5", "expected int"), ("camera_noise=null", "expected bool"), ("epochs=true", "expected int"),
+                      ("model.crop.reject=true", "crop_masks='matched'"), ("model.width=0", "positive"), ("beta=-1", ">= 0"),
+                      ("point_noise_deg=500", "0 to 180"), ("lr=0", "> 0")]:
+        with pytest.raises(CaretError, match=re.escape(says)):
+            override(cpu, bad)
 
 
 def test_two_process_ddp_with_gloo(data, tmp_path):

@@ -16,9 +16,8 @@ import torch.nn.functional as F
 
 from caret.dataset import PoseDataset, resize_labels
 from caret.evaluate import load_model, rows_from_outputs
-from caret.instances import foreground_mask, group_instances
 from caret.models import crop_inputs
-from caret.train import _gather, category_slots, slot_masks
+from caret.train import gather_slots, category_slots, slot_masks
 
 p = argparse.ArgumentParser()
 p.add_argument("--checkpoint", required=True)
@@ -38,7 +37,7 @@ held = {"nothing": 0, "another object": 0, "mostly no object": 0, "its own objec
 candidates_seen = []  # (true category or -1, IoU with the object under it, predicted category, pixels)
 for batch in loader:
     index, present = category_slots(batch["category"], N)
-    points = _gather(batch["points"], index)[..., : config.num_points, :].contiguous()
+    points = gather_slots(batch["points"], index)[..., : config.num_points, :].contiguous()
     out = model(batch["image"], points, K=batch["K"])
     owner = resize_labels(batch["instance_mask"].long(), out["masks"].shape[-1])
     truth = F.interpolate(slot_masks(batch["instance_mask"], index, present).float(), size=out["masks"].shape[-2:], mode="nearest-exact") > 0.5
@@ -63,7 +62,7 @@ for batch in loader:
             held["another object"] += 1
     # the classifier on every candidate
     first = model.first_stage(batch["image"])[1]
-    cand, valid = group_instances(foreground_mask(first["seg_logits"]), first["offsets"], N + 2)
+    cand, valid = model.candidates(first, N)
     patches = crop_inputs(batch["image"], cand, batch["K"], model.config.crop)[0]
     named = model.crop_branch.classify(patches.flatten(0, 1)).unflatten(0, patches.shape[:2]).argmax(-1)
     for bb, c in valid.nonzero().tolist():
@@ -88,4 +87,7 @@ print(f"{len(c)} candidates, {(~on_object).sum()} mostly on no object (median {n
       f"pixels; on objects {np.median(c[on_object, 3]):.0f})")
 for lo, hi in ((0, 0.5), (0.5, 0.75), (0.75, 1.01)):
     s = on_object & (c[:, 1] >= lo) & (c[:, 1] < hi)
-    print(f"candidates with IoU {lo}-{min(hi, 1)} of the object under them: {s.sum()}, named right {np.mean(c[s, 0] == c[s, 2]):.2f}")
+    print(f"candidates with IoU {lo}-{min(hi, 1)} of the object under them: {s.sum()}, named right {np.mean(c[s, 0] == c[s, 2]):.2f}"
+          + (f", called no object {np.mean(c[s, 2] == N):.2f}" if model.config.crop.reject else ""))
+if model.config.crop.reject:  # the "no object" class (crop.reject): how often it says so on candidates mostly on no object
+    print(f"candidates mostly on no object called no object: {np.mean(c[~on_object, 2] == N) if (~on_object).any() else float('nan'):.2f}")
