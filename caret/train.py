@@ -259,13 +259,14 @@ PRESETS: dict[str, TrainConfig] = {
     # the 60-minute preset (docs/training.md, "The rotation ladder"): rotation and translation from a crop branch
     # on masked, allocentric zoom-in crops (512 anchors + residuals, scale-invariant translation), trained in
     # units of the diameter from ground-truth masks, with a warm-up and AdamW; objects found by a class-agnostic
-    # foreground and centre votes, named by the crop branch (rows S); 72 epochs take about 56 minutes here
+    # foreground and centre votes, named by the crop branch (rows S); 46 epochs on crops at the true masks, then
+    # 20 on the objects it finds itself (row F4); 66 epochs take about 53 minutes here
     "cpu": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
                           rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512), segmentation="foreground"),
-        epochs=72, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
+        epochs=66, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
         canonical_points=96, precision="bf16", channels_last=True, rotation_loss="diameter", crop_repeats=2,
-        warmup_steps=200, weight_decay=1e-4,
+        crop_masks="matched", true_crop_epochs=46, warmup_steps=200, weight_decay=1e-4,
     ),
     # the thesis's network at cpu scale (RoI features, heatmap and z-map, SceneLoss): docs/results.md's tables
     "cpu_roi": TrainConfig(

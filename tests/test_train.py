@@ -145,7 +145,8 @@ def test_config_round_trip_and_validation():
 
 
 def test_override_sets_any_field_nested_ones_too():
-    cpu = PRESETS["cpu"]
+    cpu = override(PRESETS["cpu"], 'crop_masks="true"', "true_crop_epochs=0")
+    assert cpu.crop_masks == "true" and cpu.true_crop_epochs == 0 and cpu.epochs == PRESETS["cpu"].epochs
     config = override(cpu, "model.crop.reject=true", 'crop_masks="matched"', "lr=1")  # reject needs matched: one check at the end
     assert config.crop_masks == "matched" and config.model.crop.reject and config.lr == 1.0 and isinstance(config.lr, float)
     assert dataclasses.replace(config, crop_masks=cpu.crop_masks, lr=cpu.lr, model=cpu.model) == cpu  # nothing else moved
