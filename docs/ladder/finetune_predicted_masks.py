@@ -17,6 +17,7 @@ import torch
 
 from caret.dataset import PoseDataset
 from caret.evaluate import load_model
+from caret.models import CaRET
 from caret.train import PRESETS, _epoch_indices, save_checkpoint, training_step
 
 p = argparse.ArgumentParser()
@@ -26,10 +27,21 @@ p.add_argument("--seconds", type=float, default=720)
 p.add_argument("--lr", type=float, default=2e-4)
 p.add_argument("--out", required=True, help="folder for last.pt and log.json")
 p.add_argument("--crop-masks", default="predicted", choices=("predicted", "matched"), help="TrainConfig.crop_masks of the fine-tuning")
+p.add_argument("--reject", action="store_true", help="add the classifier's 'no object' class (model.crop.reject; needs --crop-masks matched)")
 args = p.parse_args()
 
 model, base, state = load_model(args.checkpoint, torch.device("cpu"))
 config = dataclasses.replace(base, crop_masks=args.crop_masks, workers=1)
+if args.reject:  # the same weights, and a "no object" row of zeros in the classifier (no preference at first)
+    crop = dataclasses.replace(base.model.crop, reject=True)
+    config = dataclasses.replace(config, model=dataclasses.replace(base.model, crop=crop))
+    weights = model.state_dict()
+    model = CaRET(config.model)
+    for name in ("crop_branch.classifier.weight", "crop_branch.classifier.bias"):
+        grown = torch.zeros_like(model.state_dict()[name])
+        grown[: weights[name].shape[0]] = weights[name]
+        weights[name] = grown
+    model.load_state_dict(weights)
 model.train().to(memory_format=torch.channels_last)
 optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr, weight_decay=config.weight_decay)
 scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda step: 1.0)
