@@ -37,7 +37,7 @@ from caret.models import CaRET, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import repo_root
 from caret.shapes import CATEGORIES
-from caret.train import TrainConfig, gather_slots, category_slots, load_checkpoint, slot_masks
+from caret.train import TrainConfig, category_slots, gather_slots, load_checkpoint, slot_masks
 
 PIXEL_THRESHOLDS = tuple(range(0, 31))
 """Distance thresholds (px) of the heatmap pixel accuracy curve (Fig. 5.12)."""
