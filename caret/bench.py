@@ -17,6 +17,7 @@ import torch
 from caret.geometry import make_transform
 from caret.metrics import add, adds
 from caret.rotations import REPRESENTATIONS, random_rotations
+from caret.runtime import native_bf16
 
 
 def _rate(fn: Callable[[], object], items: int, min_seconds: float = 0.5) -> float:
@@ -83,6 +84,59 @@ def bench_generate(frames: int = 64, workers: int = 2, size: int = 256, data: st
             f"  1000 frames would take about {1000 / report.frames_per_second / 60:.1f} min",
         ]
     )
+
+
+# Where a generated frame's time goes: (label, function name as cProfile reports it). The top-level phases do not
+# overlap; indented ones are part of the phase above them.
+_GENERATE_PHASES = (
+    ("settling the pile (physics)", "_settle"),
+    ("resetting the world (ground, texture)", "_reset_world"),
+    ("building the bodies", "_add_instance"),
+    ("  of which convex parts (first use of an instance in a process)", "_split_into_convex_parts"),
+    ("loading the distractors", "loadURDF"),
+    ("rendering (pybullet, shadows)", "getCameraImage"),
+    ("silhouettes (px_count_all, mask/)", "silhouette_pixels"),
+    ("encoding JPEG / PNG", "_encode"),
+    ("writing the files (fsync each)", "write_bytes"),
+    ("writing the JSON record", "write_json"),
+)
+
+
+def bench_generate_profile(frames: int = 64, workers: int = 1, size: int = 256, data: str | None = None, warmup: int = 8) -> str:
+    """Where the time of one frame goes: ``frames`` frames generated in this process under cProfile (after
+    ``warmup`` frames that fill the texture cache), with the share of each phase in :data:`_GENERATE_PHASES`.
+    ``workers`` is ignored (the profile is of one process) and ``data`` too (it writes a temporary dataset)."""
+    import cProfile
+    import pstats
+
+    from caret.dataset import SplitSpec, generate, write_models
+    from caret.scenes import SceneConfig
+    from caret.shapes import build_catalog
+
+    catalog = build_catalog()
+    spec = SplitSpec("train", "train", seed=0, scene=SceneConfig(width=size, height=size, focal=280.0 * size / 256))
+    profiler = cProfile.Profile()
+    with tempfile.TemporaryDirectory() as tmp:
+        write_models(Path(tmp), catalog)
+        generate(tmp, spec, warmup, catalog=catalog, workers=1, progress=False)
+        start = time.perf_counter()
+        profiler.runcall(generate, tmp, spec, warmup + frames, catalog=catalog, workers=1, progress=False)
+        total = time.perf_counter() - start
+    cumulative: dict[str, float] = {}
+    for (_, _, name), (_, _, _, seconds, _) in pstats.Stats(profiler).stats.items():  # type: ignore[attr-defined]
+        for _, wanted in _GENERATE_PHASES:
+            if wanted in name:
+                cumulative[wanted] = cumulative.get(wanted, 0.0) + seconds
+    per_frame = 1000 * total / frames
+    lines = [f"generate, profiled: {frames} frames in one process after {warmup} warm-up, {size}x{size}: {per_frame:.0f} ms a frame "
+             f"(profiler included)", f"{'phase':<66}{'ms/frame':>9}{'share':>8}"]  # fmt: skip
+    accounted = 0.0
+    for label, wanted in _GENERATE_PHASES:
+        ms = 1000 * cumulative.get(wanted, 0.0) / frames
+        accounted += 0.0 if label.startswith(" ") else ms
+        lines.append(f"{label:<66}{ms:>9.1f}{ms / per_frame:>8.0%}")
+    lines.append(f"{'the rest (scene choice, poses, annotations, start-up)':<66}{per_frame - accounted:>9.1f}{(per_frame - accounted) / per_frame:>8.0%}")
+    return "\n".join(lines)
 
 
 def bench_load(frames: int = 64, workers: int = 2, size: int = 256, data: str | None = None) -> str:
@@ -174,6 +228,9 @@ def bench_train(
         context = multiprocessing.get_context("spawn")
         results = {}
         for mode in TRAIN_MODES:
+            if TRAIN_MODES[mode]["precision"] == "bf16" and not native_bf16("cpu"):  # emulated: ~10x slower, 30 min a mode
+                results[mode] = {"error": "skipped: this CPU has no native bf16 (AMX or AVX512-BF16); precision='auto' trains in fp32 here"}
+                continue
             with context.Pool(1) as pool:
                 try:
                     results[mode] = pool.apply(_train_mode, ((str(root), mode, steps, batch_size, preset),))
@@ -181,7 +238,8 @@ def bench_train(
                     results[mode] = {"error": f"{type(err).__name__}: {' '.join(str(err).split())[:120]}"}
     base = results["fp32 eager"]["samples_per_second"]
     lines = [
-        f"train: {preset} preset, batch {batch_size}, {steps} timed steps after 2 warm-up, {torch.get_num_threads()} threads",
+        f"train: {preset} preset, batch {batch_size}, {steps} timed steps after 2 warm-up, {torch.get_num_threads()} threads, "
+        f"CPU {torch.backends.cpu.get_cpu_capability()}, native bf16: {'yes' if native_bf16('cpu') else 'no'}",
         f"{'mode':<38}{'samples/s':>10}{'speed-up':>10}{'peak RSS MB':>13}{'loss, last 5':>14}",
     ]
     for mode, r in results.items():
@@ -237,6 +295,7 @@ def bench_rest(frames: int = 100, size: int = 256, **_) -> str:
 BENCHES: dict[str, Callable[..., str]] = {
     "rotations": bench_rotations,
     "generate": bench_generate,
+    "generate_profile": bench_generate_profile,
     "load": bench_load,
     "train": bench_train,
     "rest": bench_rest,

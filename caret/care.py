@@ -71,7 +71,7 @@ from caret.losses import canonical_loss, ploss
 from caret.metrics import accuracy_under, add, rotation_error
 from caret.models import CaRE, CaretConfig
 from caret.rotations import axis_angle_to_matrix
-from caret.runtime import data_dir, epoch_generator, runs_dir, seeded
+from caret.runtime import PRECISIONS, autocast, data_dir, epoch_generator, runs_dir, seeded
 from caret.runtime import device as default_device
 from caret.scenes import SceneConfig, SceneRenderer, look_at
 from caret.shapes import build_catalog
@@ -564,7 +564,8 @@ class CareTrainConfig:
             ``[-inplane_deg, inplane_deg]`` (exact for objects on the axis, :func:`rotate_images`), with the target
             turned to match; 180 keeps uniformly distributed rotations uniform (not in the thesis; 0: off).
         seed: seeds the weights, the frame order, the point subsets and the noise.
-        precision: ``"fp32"`` or ``"bf16"`` (autocast of the network; the losses in float32).
+        precision: ``"fp32"``, ``"bf16"`` (autocast of the network; the losses in float32) or ``"auto"`` (bf16 where
+            the hardware has it natively: :func:`caret.runtime.native_bf16`).
         eval_batch_size: frames per forward pass in evaluation.
     """
 
@@ -586,8 +587,8 @@ class CareTrainConfig:
     def __post_init__(self):
         if self.model.num_categories != 1:
             raise ValueError(f"CaRE learns one category: model.num_categories must be 1, got {self.model.num_categories}")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', not {self.precision!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, not {self.precision!r}")
         if min(self.epochs, self.batch_size, self.num_points, self.loss_points, self.canonical_points, self.eval_batch_size) < 1:
             raise ValueError(f"epochs, batch sizes and point counts must be >= 1: {self}")
         if self.beta < 0:
@@ -630,7 +631,7 @@ def predict(model: CaRE, data: CareData, batch_size: int = 128, precision: str =
         model: a trained :class:`caret.models.CaRE`.
         data: the frames.
         batch_size: frames per forward pass.
-        precision: ``"fp32"`` or ``"bf16"`` (autocast).
+        precision: one of :data:`caret.runtime.PRECISIONS` (autocast).
         num_points: each object's PointNet input is the first ``num_points`` of its farthest-point samples
             (evenly spread over the surface).
 
@@ -645,7 +646,7 @@ def predict(model: CaRE, data: CareData, batch_size: int = 128, precision: str =
         for start in range(0, len(data), batch_size):
             index = torch.arange(start, min(start + batch_size, len(data)))
             images = data.image_batch(index).to(device)
-            with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
+            with autocast(device, precision):
                 R = model(images, points[data.instance[index]].to(device))["R_cam_obj"]
             out.append(R.float().cpu())
     return torch.cat(out)
@@ -713,7 +714,7 @@ def care_step(model: CaRE, data: CareData, index: Tensor, config: CareTrainConfi
         images = rotate_images(images, angles, data.K)
         R_true = rotation_about_optical_axis(angles).float() @ R_true
     images = images.to(device)
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+    with autocast(device, config.precision):
         out = model(images, net_points.to(device))
     R_pred = out["R_cam_obj"].float()
     T_canon = out["T_canon_obj"].float()

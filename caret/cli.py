@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 
 from caret.errors import CaretError
-from caret.runtime import SMOKE, data_dir, runs_dir
+from caret.runtime import PRECISIONS, SMOKE, data_dir, runs_dir
 
 EPILOG = "Start with: python -m caret quickstart (then the notebooks, in order). --debug (or CARET_DEBUG=1) shows tracebacks."
 
@@ -301,7 +301,7 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--rotation", choices=("quat", "6d", "9d"), default=None)
     p.add_argument("--point-noise", type=_number(float, 0, 180), default=None, metavar="DEG", help="largest rotational noise on the input points (0: none)")
     p.add_argument("--no-canonical", action="store_true", help="the baseline without the canonical module")
-    p.add_argument("--precision", choices=("fp32", "bf16"), default=None)
+    p.add_argument("--precision", choices=PRECISIONS, default=None, help="auto (the presets): bf16 where the hardware has it natively, else fp32")
     p.add_argument("--seed", type=SEED, default=None)
     p.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
                    help="any TrainConfig field, nested ones dotted, after the flags above (repeatable): --set lr=3e-4 "

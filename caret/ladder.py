@@ -24,6 +24,7 @@ from caret.crop_rotation import CropRotationConfig, CropRotationNet, branch_loss
 from caret.crops import camera_to_crop, crop_to_camera
 from caret.dataset import FrameStore
 from caret.io import read_json, write_json
+from caret.runtime import autocast
 from caret.shapes import CATEGORIES
 
 
@@ -84,7 +85,7 @@ def load_objects(root: str | Path, split: str, max_frames: int, min_visib: float
 
 
 @torch.no_grad()
-def predict_rotations(model: CropRotationNet, objects: ObjectSet, batch_size: int = 256, precision: str = "bf16") -> Tensor:
+def predict_rotations(model: CropRotationNet, objects: ObjectSet, batch_size: int = 256, precision: str = "auto") -> Tensor:
     """``R_cam_obj`` (O, 3, 3) predicted from un-augmented crops at the objects' boxes."""
     was_training = model.training
     model.eval()
@@ -92,7 +93,7 @@ def predict_rotations(model: CropRotationNet, objects: ObjectSet, batch_size: in
     for start in range(0, len(objects), batch_size):
         index = torch.arange(start, min(start + batch_size, len(objects)))
         crops, R_crop_cam, _ = objects.crops(index, model.config)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+        with autocast("cpu", precision):
             R_crop_obj = CropRotationNet.best(model(crops.contiguous(memory_format=torch.channels_last), objects.category[index]))
         out.append(crop_to_camera(R_crop_obj, R_crop_cam))
     model.train(was_training)
@@ -126,6 +127,7 @@ class LadderConfig:
     fit_objects: int = 400
     seed: int = 0
     max_steps: int | None = None  # stop after this many steps even within the budget (tests)
+    precision: str = "auto"  # caret.runtime.PRECISIONS; the ladder's rows ran in bf16 on a CPU with AMX
 
 
 def run_ladder(root: str | Path, config: LadderConfig, train_split: str = "train", test_split: str = "test_known",
@@ -164,7 +166,7 @@ def run_ladder(root: str | Path, config: LadderConfig, train_split: str = "train
             group["lr"] = lr
         index = torch.randint(len(train), (config.batch_size,), generator=generator)
         crops, R_crop_cam, _ = train.crops(index, config.branch, generator)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast("cpu", config.precision):
             out_ = model(crops.contiguous(memory_format=torch.channels_last), train.category[index])
         R_true = camera_to_crop(train.R_cam_obj[index], R_crop_cam)
         loss = branch_loss(model, out_, R_true, train.points[index], train.diameter[index], train.symmetric[index], train.axis[index])

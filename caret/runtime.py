@@ -6,6 +6,8 @@ Everything that depends on the machine or the environment is decided here and no
   (``1``, ``true``, ``yes``). Notebooks and presets shrink to a few seconds of work under it; the
   test session sets it for every notebook kernel.
 * :func:`device`: the one place that picks CUDA when present, else the CPU.
+* :func:`autocast`: bfloat16 autocast for a config's ``precision`` (``"auto"``: only where the hardware computes
+  in bfloat16 natively; emulated, it is ten times slower than float32).
 * :func:`torch_generator` / :func:`numpy_generator`: explicit random generators from a seed; the
   library never touches global RNG state.
 * :func:`repo_root`, :func:`data_dir`, :func:`runs_dir`: absolute paths, so that a notebook (which
@@ -59,6 +61,41 @@ def device(prefer: str | None = None) -> torch.device:
             "unset CARET_DEVICE or use 'cpu'"
         )
     return dev
+
+
+PRECISIONS = ("fp32", "bf16", "auto")
+"""The values of every config's ``precision`` field."""
+
+
+def native_bf16(dev: torch.device | str) -> bool:
+    """Whether ``dev`` computes bfloat16 matrix products in hardware.
+
+    On the CPU that needs AMX or AVX512-BF16: elsewhere (AVX2 laptops, AMD EPYC up to Zen 3) oneDNN emulates
+    bfloat16, and a training step of the ``cpu`` preset took 58 s under autocast against 5.6 s in float32
+    (2026-12-17, 2-core AMD EPYC, AVX2; ``docs/training.md``). On CUDA it needs compute capability 8.0 or more.
+    """
+    dev = torch.device(dev)
+    if dev.type == "cuda":
+        return torch.cuda.is_bf16_supported(including_emulation=False)
+    if dev.type != "cpu":
+        return False
+    checks = ("_is_amx_tile_supported", "_is_avx512_bf16_supported")  # torch.cpu's own probes (private, hence getattr)
+    return any(bool(getattr(torch.cpu, name, lambda: False)()) for name in checks)
+
+
+def uses_bf16(precision: str, dev: torch.device | str) -> bool:
+    """Whether a config's ``precision`` (one of :data:`PRECISIONS`) runs the network under bfloat16 autocast on
+    ``dev``: ``"bf16"`` always, ``"auto"`` where :func:`native_bf16`, ``"fp32"`` never."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, not {precision!r}")
+    return precision == "bf16" or (precision == "auto" and native_bf16(dev))
+
+
+def autocast(dev: torch.device | str, precision: str) -> torch.autocast:
+    """The autocast context of a config's ``precision`` on ``dev`` (disabled for float32): wrap the network's
+    forward pass in it; losses stay in float32."""
+    dev = torch.device(dev)
+    return torch.autocast(dev.type, dtype=torch.bfloat16, enabled=uses_bf16(precision, dev))
 
 
 def torch_generator(seed: int | torch.Generator, device: str | torch.device = "cpu") -> torch.Generator:

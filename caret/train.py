@@ -51,7 +51,7 @@ from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
 from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.runtime import device as default_device
-from caret.runtime import epoch_generator, evaluating, seeded
+from caret.runtime import PRECISIONS, autocast, epoch_generator, evaluating, seeded, uses_bf16
 
 LOSS_TERMS = ("seg", "offset", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total")
 
@@ -80,7 +80,8 @@ class TrainConfig:
         canonical_points: points per object in CanonicalLoss.
         seed: seeds the initialisation, the sampling and the noise.
         workers: DataLoader processes.
-        precision: ``"fp32"`` or ``"bf16"`` (autocast of the network; losses stay in float32).
+        precision: ``"fp32"``, ``"bf16"`` (autocast of the network; losses stay in float32) or ``"auto"``: bf16 where
+            the hardware has it natively (:func:`caret.runtime.native_bf16`; emulated it is 10x slower), else fp32.
         channels_last: use the channels-last memory layout for the images and convolutions.
         crop_repeats: crops of each object per step for the crop branch, each with its own jitter and roll
             (1: one; the thesis has no crops).
@@ -133,8 +134,8 @@ class TrainConfig:
             raise ValueError("rotation_loss='diameter' trains the crop branch's hypotheses: set model.rotation_input='crop'")
         if self.model.translation_input == "crop" and self.rotation_loss != "diameter":
             raise ValueError("model.translation_input='crop' is trained with the crop branch's loss: set rotation_loss='diameter'")
-        if self.precision not in ("fp32", "bf16"):
-            raise ValueError(f"precision must be 'fp32' or 'bf16', not {self.precision!r}")
+        if self.precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, not {self.precision!r}")
         if self.channels_last and self.model.width == 8:
             # torch 2.13's CPU backward of the 1x1 stride-2 shortcut with 8 channels aborts on channels-last input
             raise ValueError("channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width")
@@ -265,14 +266,14 @@ PRESETS: dict[str, TrainConfig] = {
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
                           rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512), segmentation="foreground"),
         epochs=66, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
-        canonical_points=96, precision="bf16", channels_last=True, rotation_loss="diameter", crop_repeats=2,
+        canonical_points=96, precision="auto", channels_last=True, rotation_loss="diameter", crop_repeats=2,
         crop_masks="matched", true_crop_epochs=46, warmup_steps=200, weight_decay=1e-4,
     ),
     # the thesis's network at cpu scale (RoI features, heatmap and z-map, SceneLoss): docs/results.md's tables
     "cpu_roi": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128),
         epochs=40, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=5, workers=2,
-        num_points=256, canonical_points=96, precision="bf16", channels_last=True,  # fastest here: python -m caret bench train
+        num_points=256, canonical_points=96, precision="auto", channels_last=True,  # fastest here: python -m caret bench train
     ),
     "paper": TrainConfig(  # the thesis's settings (section 4.3, 5.2), for a GPU
         model=CaretConfig(width=64, refine_channels=256, roi_size=32, branch_channels=128, point_features=512, hidden=512),
@@ -373,11 +374,11 @@ def training_step(
     if net.config.rotation_input == "crop":  # ground-truth masks, jittered boxes, rolled crops
         owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
         if crop_masks == "predicted":  # the crops the branches will see at test time
-            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+            with torch.no_grad(), autocast(device, config.precision):
                 first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
                 owner = net.object_masks(images.float(), first, batch["K"], N) & present[..., None, None]  # (B, N, H/2, W/2)
         elif crop_masks == "matched":  # the model's own objects, each with the labels of the truth it covers
-            with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+            with torch.no_grad(), autocast(device, config.precision):
                 first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
             candidates, valid = net.candidates(first, N)
             truth = F.interpolate(owner.float(), size=candidates.shape[-2:], mode="nearest-exact") > 0.5
@@ -389,7 +390,7 @@ def training_step(
                 if bool(unclaimed.any()):
                     reject_crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator)[0][unclaimed]
         crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator, repeats=config.crop_repeats)
-    with torch.autocast(device.type, dtype=torch.bfloat16, enabled=config.precision == "bf16"):
+    with autocast(device, config.precision):
         out = model(images, noisy, crops=crops, reject_crops=reject_crops)
     out = {k: v.float() for k, v in out.items()}
 
@@ -643,6 +644,7 @@ def train(
     for epoch in range(start_epoch, min(config.epochs, stop_after or config.epochs)):
         row = _train_epoch(runner, model, optimizer, dataset, config, epoch, device, progress and rank == 0, rank, world)
         row["lr"] = optimizer.param_groups[0]["lr"]
+        row["bf16"] = uses_bf16(config.precision, device)  # what precision="auto" chose on this machine
         if not all(bool(torch.isfinite(v).all()) for v in model.state_dict().values() if v.is_floating_point()):
             raise TrainingError(f"the weights became non-finite in epoch {epoch + 1}; {checkpoint} is kept as it was: lower the learning rate")
         row["canonical_poses"] = canonical_poses(model, known, config.num_points)

@@ -81,6 +81,21 @@ def test_device_is_cpu_without_cuda_and_refuses_missing_cuda(monkeypatch):
             runtime.device("cuda")
 
 
+def test_auto_precision_uses_bf16_only_where_the_hardware_has_it(monkeypatch):
+    def inside(precision):
+        with runtime.autocast("cpu", precision):
+            return torch.is_autocast_enabled("cpu") and torch.get_autocast_dtype("cpu") == torch.bfloat16
+
+    assert runtime.native_bf16("meta") is False
+    for native in (False, True):
+        monkeypatch.setattr(runtime, "native_bf16", lambda dev, native=native: native)
+        assert inside("auto") == native
+        assert inside("bf16") and not inside("fp32")
+    assert not torch.is_autocast_enabled("cpu")  # the context leaves nothing behind
+    with pytest.raises(ValueError, match="precision"):
+        runtime.uses_bf16("fp16", "cpu")
+
+
 def test_paths_are_absolute_and_overridable(monkeypatch, tmp_path):
     monkeypatch.delenv("CARET_DATA_DIR", raising=False)
     assert runtime.data_dir() == runtime.repo_root() / "data"

@@ -68,7 +68,7 @@ def test_training_step_terms(data):
 def test_short_run_loss_falls(data, tmp_path):
     config = dataclasses.replace(SMOKE, epochs=6, frames_per_epoch=8, batch_size=4, lr=3e-3)
     log = train(data, tmp_path / "run", config, progress=False)
-    assert len(log) == 6
+    assert len(log) == 6 and not any(r["bf16"] for r in log)  # the smoke preset trains in fp32 everywhere
     assert log[-1]["loss_total"] < 0.7 * log[0]["loss_total"], [round(r["loss_total"], 3) for r in log]
     lines = (tmp_path / "run" / "log.jsonl").read_text().splitlines()
     assert [json.loads(line)["epoch"] for line in lines] == [1, 2, 3, 4, 5, 6]
