@@ -87,25 +87,28 @@ def bench_generate(frames: int = 64, workers: int = 2, size: int = 256, data: st
 
 
 # Where a generated frame's time goes: (label, function name as cProfile reports it). The top-level phases do not
-# overlap; indented ones are part of the phase above them.
+# overlap; indented ones are part of the phase above them. pybullet's own calls go through functools.partial
+# (bullet_client), which cProfile does not see: they count in the Python function that makes them.
 _GENERATE_PHASES = (
     ("settling the pile (physics)", "_settle"),
     ("resetting the world (ground, texture)", "_reset_world"),
     ("building the bodies", "_add_instance"),
     ("  of which convex parts (first use of an instance in a process)", "_split_into_convex_parts"),
-    ("loading the distractors", "loadURDF"),
-    ("rendering (pybullet, shadows)", "getCameraImage"),
-    ("silhouettes (px_count_all, mask/)", "silhouette_pixels"),
+    ("rendering and annotating", "_render"),
+    ("  of which silhouettes (px_count_all, mask/)", "silhouette_pixels"),
     ("encoding JPEG / PNG", "_encode"),
     ("writing the files (fsync each)", "write_bytes"),
     ("writing the JSON record", "write_json"),
 )
 
 
-def bench_generate_profile(frames: int = 64, workers: int = 1, size: int = 256, data: str | None = None, warmup: int = 8) -> str:
+def bench_generate_profile(
+    frames: int = 64, workers: int = 1, size: int = 256, data: str | None = None, warmup: int = 8, catalog=None
+) -> str:
     """Where the time of one frame goes: ``frames`` frames generated in this process under cProfile (after
     ``warmup`` frames that fill the texture cache), with the share of each phase in :data:`_GENERATE_PHASES`.
-    ``workers`` is ignored (the profile is of one process) and ``data`` too (it writes a temporary dataset)."""
+    ``workers`` is ignored (the profile is of one process) and ``data`` too (it writes a temporary dataset);
+    ``catalog``: the shapes (default: :func:`caret.shapes.build_catalog`'s)."""
     import cProfile
     import pstats
 
@@ -113,7 +116,7 @@ def bench_generate_profile(frames: int = 64, workers: int = 1, size: int = 256, 
     from caret.scenes import SceneConfig
     from caret.shapes import build_catalog
 
-    catalog = build_catalog()
+    catalog = catalog or build_catalog()
     spec = SplitSpec("train", "train", seed=0, scene=SceneConfig(width=size, height=size, focal=280.0 * size / 256))
     profiler = cProfile.Profile()
     with tempfile.TemporaryDirectory() as tmp:

@@ -96,7 +96,7 @@ class SplitSpec:
     @classmethod
     def from_json(cls, record: dict[str, Any]) -> "SplitSpec":
         try:
-            scene = SceneConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in record["scene"].items()})
+            scene = SceneConfig(**{**_IMPLIED_SCENE_SETTINGS, **{k: tuple(v) if isinstance(v, list) else v for k, v in record["scene"].items()}})
             return cls(record["split"], record["instances"], record["seed"], record["frames_per_scene"], scene)
         except (KeyError, TypeError) as err:
             raise DatasetError(
@@ -123,9 +123,15 @@ def _describe_mismatch(found: dict, expected: dict, prefix: str = "", partial: b
     return lines
 
 
+_IMPLIED_SCENE_SETTINGS = {"physics_hz": 240}
+"""``SceneConfig`` fields added after datasets were written without them, with the value those datasets used."""
+
+
 def _check_record(path: Path, expected: dict, what: str) -> None:
     """Raise a :class:`DatasetError` listing the differences if ``path`` holds other settings than ``expected``."""
     found = read_json(path)
+    if isinstance(found, dict) and isinstance(found.get("scene"), dict):  # a split.json of an earlier caret
+        found["scene"] = {**_IMPLIED_SCENE_SETTINGS, **found["scene"]}
     if isinstance(found, dict) and "format_version" in expected and found.get("format_version") != expected["format_version"]:
         raise DatasetError(f"{path.parent} was written by another caret (dataset format version {found.get('format_version')}; "
                            f"this one writes {expected['format_version']}, see caret.dataset.FORMAT_VERSION): it still reads, "

@@ -60,8 +60,11 @@ class SceneConfig:
         camera_elevation_deg: range of the camera's elevation above the ground plane, degrees.
         camera_roll_deg: largest roll of the camera about its optical axis, degrees.
         texture_pool: number of procedural ground textures.
-        settle_steps: most physics steps (240 Hz) to wait for the pile to come to rest.
+        settle_steps: how long to wait at most for the pile to come to rest, in steps of 1/240 s (480: 2 s).
         redrops: how often an object that fell off the ground is dropped again.
+        physics_hz: physics steps per simulated second (pybullet's default: 240). 120 halves the steps and cut the
+            settling time by about a third, objects alone resting within 0.7 mm of the ground (docs/dataset.md);
+            it changes every frame, so the default stays 240, under which every recorded result was measured.
     """
 
     width: int = 256
@@ -80,6 +83,7 @@ class SceneConfig:
     texture_pool: int = 32
     settle_steps: int = 480
     redrops: int = 2
+    physics_hz: int = 240
 
     def __post_init__(self):
         if self.container not in ("plane", "bin"):
@@ -88,6 +92,8 @@ class SceneConfig:
             raise ValueError(f"image size {self.width}x{self.height} is too small (>= 16 x 16)")
         if not 0 < self.near < self.far:
             raise ValueError(f"need 0 < near < far, got near={self.near}, far={self.far}")
+        if self.physics_hz not in (120, 240, 480, 960):  # whole numbers of the at-rest checks (12 per second)
+            raise ValueError(f"SceneConfig.physics_hz must be 120, 240, 480 or 960 steps per second, not {self.physics_hz!r}")
 
     @property
     def intrinsics(self) -> np.ndarray:
@@ -523,7 +529,9 @@ class SceneRenderer:
         p.setGravity(0, 0, -9.81)
         # Kubric's settling settings: no bounce, no warm start, no slop.
         # 10 solver iterations instead of 50 settle piles as well here at 2/3 of the cost (measured).
-        p.setPhysicsEngineParameter(restitutionVelocityThreshold=0, warmStartingFactor=0, contactSlop=0, numSolverIterations=10)
+        p.setPhysicsEngineParameter(
+            fixedTimeStep=1.0 / self.config.physics_hz, restitutionVelocityThreshold=0, warmStartingFactor=0, contactSlop=0, numSolverIterations=10
+        )
         half, tiles = 2.0, 8.0  # 4 m x 4 m, so the camera never sees past it; one texture tile per 0.5 m
         ground_visual = p.createVisualShape(
             pybullet.GEOM_MESH,
@@ -628,11 +636,12 @@ class SceneRenderer:
         return [r * math.cos(a), r * math.sin(a), height], quat.tolist()
 
     def _settle(self, bodies: list[int]) -> None:
-        """Step the physics until every body is at rest (or ``settle_steps`` have passed)."""
-        p = self.client
-        for step in range(1, self.config.settle_steps + 1):
+        """Step the physics until every body is at rest, checked 12 times a simulated second (or until
+        ``settle_steps / 240`` seconds have passed)."""
+        p, hz = self.client, self.config.physics_hz
+        for step in range(1, self.config.settle_steps * hz // 240 + 1):
             p.stepSimulation()
-            if step % 20 == 0:
+            if step % (hz // 12) == 0:
                 speeds = [np.linalg.norm(v) + 0.05 * np.linalg.norm(w) for v, w in (p.getBaseVelocity(b) for b in bodies)]
                 if max(speeds, default=0.0) < 0.01:
                     return

@@ -1,5 +1,6 @@
 """caret.dataset: BOP layout, determinism across workers, resume after SIGKILL, clear errors, targets."""
 
+import dataclasses
 import filecmp
 import json
 import os
@@ -29,6 +30,7 @@ from caret.dataset import (
     repair,
     stale_scene_files,
 )
+from caret.io import read_json, write_json
 from caret.scenes import SceneConfig
 from caret.shapes import build_catalog
 
@@ -159,6 +161,23 @@ def test_other_settings_are_refused(reference, tmp_path):
     with pytest.raises(DatasetError, match="scene.width: 96 on disk, 256 asked for"):
         FrameStore(tmp_path / "d", "train", expect={"scene": {"width": 256}})
     assert len(FrameStore(tmp_path / "d", "train", expect={"scene": {"width": 96}, "seed": 3})) == N  # partial is fine
+
+
+def test_a_split_written_before_physics_hz_existed_still_resumes(reference, tmp_path):
+    """Datasets written before ``SceneConfig.physics_hz`` (all at 240 Hz) have no such key: they resume at 240 and
+    refuse 120, whose frames would differ."""
+    import shutil
+
+    shutil.copytree(reference, tmp_path / "d")
+    path = tmp_path / "d" / "train" / "split.json"
+    record = read_json(path)
+    assert record["scene"].pop("physics_hz") == 240
+    write_json(path, record)
+    assert generate(tmp_path / "d", SPEC, N, catalog=CATALOG, workers=1, progress=False).skipped == N
+    assert SplitSpec.from_json(record).scene.physics_hz == 240
+    faster = SplitSpec("train", "train", seed=3, frames_per_scene=4, scene=dataclasses.replace(SCENE, physics_hz=120))
+    with pytest.raises(DatasetError, match="scene.physics_hz: 240 on disk, 120 asked for"):
+        generate(tmp_path / "d", faster, N, catalog=CATALOG, workers=1, progress=False)
 
 
 def test_split_spec_validation():

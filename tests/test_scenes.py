@@ -220,3 +220,18 @@ def test_settled_objects_rest_on_the_ground(renderer):
     instances = [catalog.instances("train", category)[0] for category in CATEGORIES]
     pile = renderer.build_pile(instances, [], np.random.default_rng(6))
     assert min(height_above_ground(i, T) for i, T in zip(pile.instances, pile.T_world_objs)) >= -1e-3
+
+
+def test_objects_rest_on_the_ground_at_120_hz_too(tmp_path):
+    """physics_hz=120 (half the steps): objects dropped alone still rest within 1 mm of the ground."""
+    from caret.scenes import height_above_ground
+    from caret.shapes import CATEGORIES, build_catalog
+
+    with pytest.raises(ValueError, match="physics_hz"):
+        SceneConfig(physics_hz=100)
+    catalog = build_catalog(n_train=2, n_val=1, n_test=1)
+    with SceneRenderer(SceneConfig(physics_hz=120), tmp_path) as renderer:
+        for c, category in enumerate(CATEGORIES):
+            for i, instance in enumerate(catalog.instances("train", category)):
+                pile = renderer.build_pile([instance], [], np.random.default_rng([5, c, i]))
+                assert abs(height_above_ground(instance, pile.T_world_objs[0])) <= 1e-3, instance.instance_id
