@@ -97,23 +97,22 @@ _GENERATE_PHASES = (
     ("rendering and annotating", "_render"),
     ("  of which silhouettes (px_count_all, mask/)", "silhouette_pixels"),
     ("encoding JPEG / PNG", "_encode"),
-    ("writing the files (fsync each)", "write_bytes"),
-    ("writing the JSON record", "write_json"),
+    ("writing the files, the JSON record too (fsync each)", "write_bytes"),
 )
 
 
 def bench_generate_profile(
     frames: int = 64, workers: int = 1, size: int = 256, data: str | None = None, warmup: int = 8, catalog=None
 ) -> str:
-    """Where the time of one frame goes: ``frames`` frames generated in this process under cProfile (after
-    ``warmup`` frames that fill the texture cache), with the share of each phase in :data:`_GENERATE_PHASES`.
+    """Where the time of one frame goes: ``frames`` frames generated in this process under cProfile (after the
+    ground textures and ``warmup`` frames), with the share of each phase in :data:`_GENERATE_PHASES`.
     ``workers`` is ignored (the profile is of one process) and ``data`` too (it writes a temporary dataset);
     ``catalog``: the shapes (default: :func:`caret.shapes.build_catalog`'s)."""
     import cProfile
     import pstats
 
     from caret.dataset import SplitSpec, generate, write_models
-    from caret.scenes import SceneConfig
+    from caret.scenes import SceneConfig, texture_file
     from caret.shapes import build_catalog
 
     catalog = catalog or build_catalog()
@@ -121,21 +120,23 @@ def bench_generate_profile(
     profiler = cProfile.Profile()
     with tempfile.TemporaryDirectory() as tmp:
         write_models(Path(tmp), catalog)
+        for index in range(spec.scene.texture_pool):  # made once per dataset: kept out of the frames' figures
+            texture_file(str(Path(tmp) / ".cache"), index)
         generate(tmp, spec, warmup, catalog=catalog, workers=1, progress=False)
         start = time.perf_counter()
         profiler.runcall(generate, tmp, spec, warmup + frames, catalog=catalog, workers=1, progress=False)
         total = time.perf_counter() - start
     cumulative: dict[str, float] = {}
+    wanted = {name for _, name in _GENERATE_PHASES}
     for (_, _, name), (_, _, _, seconds, _) in pstats.Stats(profiler).stats.items():  # type: ignore[attr-defined]
-        for _, wanted in _GENERATE_PHASES:
-            if wanted in name:
-                cumulative[wanted] = cumulative.get(wanted, 0.0) + seconds
+        if name in wanted:  # none of them is recursive, so cumulative times add up
+            cumulative[name] = cumulative.get(name, 0.0) + seconds
     per_frame = 1000 * total / frames
     lines = [f"generate, profiled: {frames} frames in one process after {warmup} warm-up, {size}x{size}: {per_frame:.0f} ms a frame "
              f"(profiler included)", f"{'phase':<66}{'ms/frame':>9}{'share':>8}"]  # fmt: skip
     accounted = 0.0
-    for label, wanted in _GENERATE_PHASES:
-        ms = 1000 * cumulative.get(wanted, 0.0) / frames
+    for label, name in _GENERATE_PHASES:
+        ms = 1000 * cumulative.get(name, 0.0) / frames
         accounted += 0.0 if label.startswith(" ") else ms
         lines.append(f"{label:<66}{ms:>9.1f}{ms / per_frame:>8.0%}")
     lines.append(f"{'the rest (scene choice, poses, annotations, start-up)':<66}{per_frame - accounted:>9.1f}{(per_frame - accounted) / per_frame:>8.0%}")

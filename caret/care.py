@@ -71,7 +71,7 @@ from caret.losses import canonical_loss, ploss
 from caret.metrics import accuracy_under, add, rotation_error
 from caret.models import CaRE, CaretConfig
 from caret.rotations import axis_angle_to_matrix
-from caret.runtime import PRECISIONS, autocast, data_dir, epoch_generator, runs_dir, seeded
+from caret.runtime import autocast, check_precision, data_dir, epoch_generator, runs_dir, seeded
 from caret.runtime import device as default_device
 from caret.scenes import SceneConfig, SceneRenderer, look_at
 from caret.shapes import build_catalog
@@ -587,8 +587,7 @@ class CareTrainConfig:
     def __post_init__(self):
         if self.model.num_categories != 1:
             raise ValueError(f"CaRE learns one category: model.num_categories must be 1, got {self.model.num_categories}")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, not {self.precision!r}")
+        check_precision(self.precision)
         if min(self.epochs, self.batch_size, self.num_points, self.loss_points, self.canonical_points, self.eval_batch_size) < 1:
             raise ValueError(f"epochs, batch sizes and point counts must be >= 1: {self}")
         if self.beta < 0:

@@ -254,8 +254,8 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--size", type=_number(int, 32, MAX_IMAGE_SIZE), default=256, help=f"image width and height, pixels (32 to {MAX_IMAGE_SIZE})")
     p.add_argument("--focal", type=_number(float, 0, 1e5, above=True), default=280.0, help="focal length in pixels at 256 px (scaled with --size)")
     p.add_argument("--no-shadows", action="store_true")
-    p.add_argument("--physics-hz", type=int, choices=(120, 240, 480, 960), default=240,
-                   help="physics steps per second: 120 settles piles about a third faster, objects within 0.7 mm of the ground (docs/dataset.md); every recorded result used 240")
+    p.add_argument("--physics-hz", type=int, choices=(120, 240, 480, 960), default=240,  # caret.scenes.PHYSICS_HZ, not imported: +3 s to start
+                   help="physics steps per second: 120 generated 18%% faster, objects alone within 0.7 mm of the ground (docs/dataset.md); every recorded result used 240")
     p.add_argument("--frames", choices=("prealigned", "permuted", "scattered"), default="prealigned", help="authoring frames of the shapes")
     p.add_argument("--catalog-seed", type=SEED, default=0, help="seed of the shapes")
     p.add_argument("--meshes", default=None, help="your own meshes: a folder with a manifest.json (category, symmetry, scale, split per file) instead of the parametric shapes")

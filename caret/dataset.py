@@ -64,6 +64,10 @@ class DatasetError(CaretError, RuntimeError):
 # ---------------------------------------------------------------------------------------------
 
 
+_IMPLIED_SCENE_SETTINGS = {"physics_hz": 240}
+"""``SceneConfig`` fields added after datasets were written without them, with the value those datasets used."""
+
+
 @dataclass(frozen=True)
 class SplitSpec:
     """What one split of a dataset is: stored as ``<split>/split.json`` and checked on every later write.
@@ -121,10 +125,6 @@ def _describe_mismatch(found: dict, expected: dict, prefix: str = "", partial: b
         elif a != b:
             lines.append(f"{prefix}{key}: {a!r} on disk, {b!r} asked for")
     return lines
-
-
-_IMPLIED_SCENE_SETTINGS = {"physics_hz": 240}
-"""``SceneConfig`` fields added after datasets were written without them, with the value those datasets used."""
 
 
 def _check_record(path: Path, expected: dict, what: str) -> None:

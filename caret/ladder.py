@@ -24,7 +24,7 @@ from caret.crop_rotation import CropRotationConfig, CropRotationNet, branch_loss
 from caret.crops import camera_to_crop, crop_to_camera
 from caret.dataset import FrameStore
 from caret.io import read_json, write_json
-from caret.runtime import autocast
+from caret.runtime import autocast, check_precision
 from caret.shapes import CATEGORIES
 
 
@@ -100,9 +100,9 @@ def predict_rotations(model: CropRotationNet, objects: ObjectSet, batch_size: in
     return torch.cat(out)
 
 
-def error_summary(model: CropRotationNet, objects: ObjectSet) -> dict[str, dict[str, float]]:
+def error_summary(model: CropRotationNet, objects: ObjectSet, precision: str = "auto") -> dict[str, dict[str, float]]:
     """Per category: median error (deg; bottle: axis), % under 30 deg, % over 150 deg (flips), n."""
-    errors = rotation_errors_deg(predict_rotations(model, objects), objects.R_cam_obj, objects.symmetric, objects.axis)
+    errors = rotation_errors_deg(predict_rotations(model, objects, precision=precision), objects.R_cam_obj, objects.symmetric, objects.axis)
     summary = {}
     for c, name in enumerate(CATEGORIES):
         e = errors[objects.category == c]
@@ -129,13 +129,16 @@ class LadderConfig:
     max_steps: int | None = None  # stop after this many steps even within the budget (tests)
     precision: str = "auto"  # caret.runtime.PRECISIONS; the ladder's rows ran in bf16 on a CPU with AMX
 
+    def __post_init__(self):
+        check_precision(self.precision)
+
 
 def run_ladder(root: str | Path, config: LadderConfig, train_split: str = "train", test_split: str = "test_known",
                out: str | Path | None = None, progress: bool = True) -> dict[str, Any]:  # fmt: skip
     """Train a crop rotation branch for ``config.seconds`` of wall time and log errors as it goes.
 
-    AdamW, linear warm-up then a cosine over the wall-clock budget, bf16 autocast with channels-last on the
-    CPU. Returns (and writes to ``out`` as JSON) ``{"config", "log"}``; each log row has the elapsed seconds,
+    AdamW, linear warm-up then a cosine over the wall-clock budget, channels-last, autocast as ``config.precision``
+    says (``"auto"``: bf16 where the CPU has it natively). Returns (and writes to ``out`` as JSON) ``{"config", "log"}``; each log row has the elapsed seconds,
     the samples seen and :func:`error_summary` on the fixed training objects and on the test split.
     """
     torch.manual_seed(config.seed)
@@ -154,7 +157,7 @@ def run_ladder(root: str | Path, config: LadderConfig, train_split: str = "train
         done = elapsed >= config.seconds or (config.max_steps is not None and step >= config.max_steps)
         if elapsed - last_eval >= config.eval_every_s or done:
             last_eval = elapsed
-            row = {"seconds": round(elapsed, 1), "samples": seen, "train": error_summary(model, fit), "test": error_summary(model, test)}
+            row = {"seconds": round(elapsed, 1), "samples": seen, "train": error_summary(model, fit, config.precision), "test": error_summary(model, test, config.precision)}
             log.append(row)
             if progress:
                 print(json.dumps(row), flush=True)

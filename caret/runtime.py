@@ -67,12 +67,25 @@ PRECISIONS = ("fp32", "bf16", "auto")
 """The values of every config's ``precision`` field."""
 
 
+def check_precision(precision: str) -> None:
+    """Raise ``ValueError`` unless ``precision`` is one of :data:`PRECISIONS`."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, not {precision!r}")
+
+
 def native_bf16(dev: torch.device | str) -> bool:
     """Whether ``dev`` computes bfloat16 matrix products in hardware.
 
     On the CPU that needs AMX or AVX512-BF16: elsewhere (AVX2 laptops, AMD EPYC up to Zen 3) oneDNN emulates
     bfloat16, and a training step of the ``cpu`` preset took 58 s under autocast against 5.6 s in float32
-    (2026-12-17, 2-core AMD EPYC, AVX2; ``docs/training.md``). On CUDA it needs compute capability 8.0 or more.
+    (2026-12-17, 2-core AMD EPYC, AVX2; ``docs/training.md``). The fast case was measured on AMX; AVX512-BF16
+    alone is expected to be fast too (not measured). On CUDA it needs compute capability 8.0 or more.
+
+    Args:
+        dev: a device or its name (``"cpu"``, ``"cuda:0"``).
+
+    Returns:
+        ``True`` where bf16 autocast is fast; ``False`` on other device types.
     """
     dev = torch.device(dev)
     if dev.type == "cuda":
@@ -84,16 +97,30 @@ def native_bf16(dev: torch.device | str) -> bool:
 
 
 def uses_bf16(precision: str, dev: torch.device | str) -> bool:
-    """Whether a config's ``precision`` (one of :data:`PRECISIONS`) runs the network under bfloat16 autocast on
-    ``dev``: ``"bf16"`` always, ``"auto"`` where :func:`native_bf16`, ``"fp32"`` never."""
-    if precision not in PRECISIONS:
-        raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, not {precision!r}")
+    """Whether a config's ``precision`` runs the network under bfloat16 autocast on ``dev``.
+
+    Args:
+        precision: one of :data:`PRECISIONS`: ``"bf16"`` always, ``"auto"`` where :func:`native_bf16`, ``"fp32"`` never.
+        dev: the device the network runs on.
+
+    Raises:
+        ValueError: for another ``precision``.
+    """
+    check_precision(precision)
     return precision == "bf16" or (precision == "auto" and native_bf16(dev))
 
 
 def autocast(dev: torch.device | str, precision: str) -> torch.autocast:
-    """The autocast context of a config's ``precision`` on ``dev`` (disabled for float32): wrap the network's
-    forward pass in it; losses stay in float32."""
+    """The autocast context of a config's ``precision`` on ``dev``: wrap the network's forward pass in it (the
+    losses stay in float32).
+
+    Args:
+        dev: the device the network runs on.
+        precision: one of :data:`PRECISIONS` (:func:`uses_bf16` decides).
+
+    Returns:
+        ``torch.autocast`` to bfloat16, disabled where the run computes in float32.
+    """
     dev = torch.device(dev)
     return torch.autocast(dev.type, dtype=torch.bfloat16, enabled=uses_bf16(precision, dev))
 

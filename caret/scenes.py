@@ -43,6 +43,11 @@ TINYRENDERER_ROW_OFFSET = 1.0
 by rendering spheres at known camera-frame points, and checked by ``tests/test_scenes.py``."""
 
 
+PHYSICS_HZ = (120, 240, 480, 960)
+"""The physics rates ``SceneConfig.physics_hz`` takes: each a whole number of steps between the at-rest checks
+(12 a simulated second) and of steps in ``settle_steps / 240`` seconds."""
+
+
 @dataclass(frozen=True)
 class SceneConfig:
     """Everything that defines how a frame is drawn. Stored with a dataset, checked when it is read.
@@ -62,9 +67,10 @@ class SceneConfig:
         texture_pool: number of procedural ground textures.
         settle_steps: how long to wait at most for the pile to come to rest, in steps of 1/240 s (480: 2 s).
         redrops: how often an object that fell off the ground is dropped again.
-        physics_hz: physics steps per simulated second (pybullet's default: 240). 120 halves the steps and cut the
-            settling time by about a third, objects alone resting within 0.7 mm of the ground (docs/dataset.md);
-            it changes every frame, so the default stays 240, under which every recorded result was measured.
+        physics_hz: physics steps per simulated second, one of :data:`PHYSICS_HZ` (pybullet's default: 240). At
+            120, piles were built 24% faster and whole generation ran 18% faster, objects alone resting within
+            0.7 mm of the ground (docs/dataset.md); it changes every frame, so the default stays 240, under which
+            every recorded result was measured.
     """
 
     width: int = 256
@@ -92,8 +98,8 @@ class SceneConfig:
             raise ValueError(f"image size {self.width}x{self.height} is too small (>= 16 x 16)")
         if not 0 < self.near < self.far:
             raise ValueError(f"need 0 < near < far, got near={self.near}, far={self.far}")
-        if self.physics_hz not in (120, 240, 480, 960):  # whole numbers of the at-rest checks (12 per second)
-            raise ValueError(f"SceneConfig.physics_hz must be 120, 240, 480 or 960 steps per second, not {self.physics_hz!r}")
+        if self.physics_hz not in PHYSICS_HZ:
+            raise ValueError(f"SceneConfig.physics_hz must be one of {PHYSICS_HZ} steps per second, not {self.physics_hz!r}")
 
     @property
     def intrinsics(self) -> np.ndarray:

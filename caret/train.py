@@ -51,7 +51,7 @@ from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
 from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.runtime import device as default_device
-from caret.runtime import PRECISIONS, autocast, epoch_generator, evaluating, seeded, uses_bf16
+from caret.runtime import autocast, check_precision, epoch_generator, evaluating, seeded, uses_bf16
 
 LOSS_TERMS = ("seg", "offset", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total")
 
@@ -134,8 +134,7 @@ class TrainConfig:
             raise ValueError("rotation_loss='diameter' trains the crop branch's hypotheses: set model.rotation_input='crop'")
         if self.model.translation_input == "crop" and self.rotation_loss != "diameter":
             raise ValueError("model.translation_input='crop' is trained with the crop branch's loss: set rotation_loss='diameter'")
-        if self.precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {', '.join(map(repr, PRECISIONS))}, not {self.precision!r}")
+        check_precision(self.precision)
         if self.channels_last and self.model.width == 8:
             # torch 2.13's CPU backward of the 1x1 stride-2 shortcut with 8 channels aborts on channels-last input
             raise ValueError("channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width")
@@ -549,6 +548,11 @@ def _normalised(record: dict) -> dict:
         return record
 
 
+_RESUMABLE_ACROSS = ("precision",)
+"""Config fields a run may change when it resumes: how fast it computes, not what it learns (a run of the
+``bf16`` presets of before ``"auto"`` resumes under ``"auto"``; each log row's ``bf16`` says how its epoch ran)."""
+
+
 def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
     """Read a checkpoint (``weights_only=True``), checking it against ``config`` when given.
 
@@ -571,10 +575,11 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
             state["model"] = {**state["model"], **_unpack_bf16(state.pop("packed_weights"))}
         except (KeyError, TypeError, ValueError, RuntimeError, zlib.error) as err:
             raise CheckpointError(f"{path}: its packed weights do not read ({type(err).__name__}); export it again") from None
-    if config is not None and _normalised(json.loads(state["config"])) != json.loads(json.dumps(config.to_json())):
+    if config is not None:
         found, asked = _normalised(json.loads(state["config"])), json.loads(json.dumps(config.to_json()))
-        keys = sorted(k for k in set(found) | set(asked) if found.get(k) != asked.get(k))
-        raise CheckpointError(f"{path} was written for another configuration (differs in {keys}): use the same settings to resume, or another --out")
+        keys = sorted(k for k in set(found) | set(asked) if found.get(k) != asked.get(k) and k not in _RESUMABLE_ACROSS)
+        if keys:
+            raise CheckpointError(f"{path} was written for another configuration (differs in {keys}): use the same settings to resume, or another --out")
     return state
 
 
@@ -603,7 +608,8 @@ def train(
             to split a run into sessions.
 
     Returns:
-        The log: one dict per epoch with every loss term, the learning rate, the throughput, and
+        The log: one dict per epoch with every loss term, the learning rate, the throughput, ``crop_masks``,
+        ``bf16`` (whether the epoch ran under bf16 autocast: ``precision="auto"`` decides per machine), and
         ``canonical_poses`` (:func:`canonical_poses` of the split's instances after the epoch).
 
     Under ``torchrun --nproc_per_node K`` (DistributedDataParallel) each process takes every K-th frame of an

@@ -68,6 +68,13 @@ def test_bench_rotations_prints_figures(capsys, monkeypatch):
     assert out.splitlines()[0].startswith("caret bench rotations: measuring")  # a line before the (long) measurement
 
 
+def test_generate_offers_the_physics_rates_the_scenes_take():
+    from caret.scenes import PHYSICS_HZ
+
+    generate = build_parser()._subparsers._group_actions[0].choices["generate"]
+    assert next(a for a in generate._actions if a.dest == "physics_hz").choices == PHYSICS_HZ
+
+
 def test_generate_profile_finds_where_a_frames_time_goes():
     from caret import bench
     from caret.shapes import build_catalog
@@ -75,9 +82,10 @@ def test_generate_profile_finds_where_a_frames_time_goes():
     report = bench.bench_generate_profile(frames=2, size=64, warmup=1, catalog=build_catalog(n_train=2, n_val=1, n_test=1))
     rows = {line[:66].strip(): float(line[66:75]) for line in report.splitlines()[2:]}
     per_frame = float(report.split(" ms a frame")[0].rsplit(" ", 1)[1])
-    assert rows["settling the pile (physics)"] > 0 and rows["rendering and annotating"] > 0 and rows["writing the files (fsync each)"] > 0
+    assert rows["settling the pile (physics)"] > 0 and rows["rendering and annotating"] > 0 and rows["writing the files, the JSON record too (fsync each)"] > 0
     assert rows["of which silhouettes (px_count_all, mask/)"] <= rows["rendering and annotating"]
-    assert rows["the rest (scene choice, poses, annotations, start-up)"] < 0.5 * per_frame  # the named phases are most of it
+    rest = rows["the rest (scene choice, poses, annotations, start-up)"]
+    assert -0.5 <= rest < 0.5 * per_frame  # the named phases are most of the frame, and none is counted twice
 
 
 def test_smoke_flag_is_set_for_the_test_session():

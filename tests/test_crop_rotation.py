@@ -210,7 +210,10 @@ def test_foreground_segmentation_finds_and_names_its_objects(tiny):
     assert first.terms["offset"] > 0 and first.terms["category"] > 0
     assert first.terms["category"] == pytest.approx(torch.log(torch.tensor(4.0)).item(), abs=0.5)  # chance at the start
     rows = fit(model, batch, config, 40)
-    mean = lambda key, part: sum(r[key] for r in part) / len(part)  # single steps are noisy at this rate (CPU-dependent)
+
+    def mean(key, rows):  # single steps are noisy at this rate (and their numbers depend on the CPU)
+        return sum(r[key] for r in rows) / len(rows)
+
     assert mean("category", rows[-20:]) < 0.7 * mean("category", rows[:5]), [round(r["category"], 2) for r in rows]
     assert mean("offset", rows[-20:]) < mean("offset", rows[:5])
     model.eval()

@@ -120,6 +120,18 @@ def test_a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint(data, tmp_path
     assert (tmp_path / "run" / "last.pt").read_bytes() == before
 
 
+def test_a_run_resumes_in_another_precision_and_logs_it(data, tmp_path, monkeypatch):
+    """precision says how fast a run computes, not what it learns: a run resumes under another one (the presets'
+    "bf16" became "auto"), and each epoch's log row says whether it ran under bf16 autocast."""
+    from caret import runtime
+
+    config = dataclasses.replace(SMOKE, epochs=2)
+    train(data, tmp_path / "run", config, progress=False, stop_after=1)
+    monkeypatch.setattr(runtime, "native_bf16", lambda dev: True)  # a machine with bf16 units
+    log = train(data, tmp_path / "run", dataclasses.replace(config, precision="auto"), progress=False, resume=True)
+    assert [r["bf16"] for r in log] == [False, True]
+
+
 def test_checkpoint_errors(data, tmp_path):
     config = dataclasses.replace(SMOKE, epochs=1)
     train(data, tmp_path / "run", config, progress=False)

@@ -19,6 +19,7 @@ from caret.crops import crop_to_camera
 from caret.dataset import PoseDataset
 from caret.ladder import load_objects
 from caret.models import CaRET
+from caret.runtime import autocast
 from caret.shapes import CATEGORIES
 from caret.train import PRESETS, _epoch_indices, training_step
 
@@ -60,7 +61,7 @@ def evaluate():
         index = torch.arange(s, min(s + 256, len(test)))
         crops, R_crop_cam, _ = test.crops(index, model.crop_branch.config)
         signature = model.pointnet(test.points[index][:, None])[:, 0]
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast("cpu", "auto"):
             out = model.crop_branch(crops.contiguous(memory_format=torch.channels_last), test.category[index], signature)
         errors.append(crop_to_camera(CropRotationNet.best(out), R_crop_cam))
     model.train()

@@ -19,6 +19,7 @@ from torch import nn
 
 from caret.crop_rotation import CropEncoder
 from caret.ladder import load_objects
+from caret.runtime import autocast
 from caret.shapes import CATEGORIES
 from caret.train import PRESETS
 
@@ -46,7 +47,7 @@ def accuracy() -> dict[str, float]:
     for s in range(0, len(test), 256):
         index = torch.arange(s, min(s + 256, len(test)))
         crops = test.crops(index, config)[0].contiguous(memory_format=torch.channels_last)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast("cpu", "auto"):
             hits.append(model(crops).argmax(-1) == test.category[index])
     model.train()
     hits = torch.cat(hits).float()
@@ -70,7 +71,7 @@ while True:
         g["lr"] = 1e-3 * min(1.0, (step + 1) / 200)
     index = torch.randint(len(train), (64,), generator=generator)
     crops = train.crops(index, config, generator)[0].contiguous(memory_format=torch.channels_last)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with autocast("cpu", "auto"):
         loss = F.cross_entropy(model(crops).float(), train.category[index])
     optimizer.zero_grad(set_to_none=True)
     loss.backward()

@@ -31,7 +31,7 @@ p.add_argument("--reject", action="store_true", help="add the classifier's 'no o
 args = p.parse_args()
 
 model, base, state = load_model(args.checkpoint, torch.device("cpu"))
-config = dataclasses.replace(base, crop_masks=args.crop_masks, workers=1)
+config = dataclasses.replace(base, crop_masks=args.crop_masks, workers=1, precision="auto")  # checkpoints of before "auto" say "bf16"
 if args.reject:  # the same weights, and a "no object" row of zeros in the classifier (no preference at first)
     crop = dataclasses.replace(base.model.crop, reject=True)
     config = dataclasses.replace(config, model=dataclasses.replace(base.model, crop=crop))

@@ -12,6 +12,7 @@ import numpy as np, torch, torch.nn as nn, torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from caret.dataset import FrameStore
 from caret.rotations import sixd_to_matrix, geodesic_angle
+from caret.runtime import autocast
 
 p = argparse.ArgumentParser()
 p.add_argument("--data", default="/tmp/d/caret")
@@ -211,7 +212,7 @@ def errors(data, model, gen):
         for k in range(0, len(idx_all), 256):
             b = stack(data, idx_all[k:k + 256].tolist())
             img, Rt, back, _ = crops(data, b, gen, False)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with autocast("cpu", "auto"):
                 R, _ = model(img.contiguous(memory_format=torch.channels_last), b["cls"])
             Rc = back @ R; Rg = b["T"][:, :3, :3]
             ang = torch.rad2deg(geodesic_angle(Rc.double(), Rg.double()))
@@ -251,7 +252,7 @@ while True:
     idx = torch.randint(0, n, (args.batch,), generator=gen).tolist()
     b = stack(train, idx)
     img, Rt, back, extra = crops(train, b, gen, True)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with autocast("cpu", "auto"):
         R, dense = model(img.contiguous(memory_format=torch.channels_last), b["cls"])
     loss = hyp_loss(model, R, Rt, b["pts"], b["d"], b["sym"])
     if dense is not None:

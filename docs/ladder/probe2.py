@@ -12,6 +12,7 @@ import numpy as np, torch, torch.nn as nn, torch.nn.functional as F
 sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 from caret.dataset import FrameStore
 from caret.rotations import sixd_to_matrix, geodesic_angle
+from caret.runtime import autocast
 
 p = argparse.ArgumentParser()
 p.add_argument("--data", default="/tmp/d/caret")
@@ -230,7 +231,7 @@ def errors(data, model, gen):
         for k in range(0, len(idx_all), 256):
             b = stack(data, idx_all[k:k + 256].tolist())
             img, Rt, back, ex = crops(data, b, gen, False)
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with autocast("cpu", "auto"):
                 R, dense = model(img.contiguous(memory_format=torch.channels_last), b["cls"])
             if args.rot == 0 or WHICH == "pnp":
                 R = pnp_rotations(dense, ex["Kd"], b["d"], R)
@@ -276,7 +277,7 @@ while True:
     idx = torch.randint(0, n, (args.batch,), generator=gen).tolist()
     b = stack(train, idx)
     img, Rt, back, extra = crops(train, b, gen, True)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with autocast("cpu", "auto"):
         R, dense = model(img.contiguous(memory_format=torch.channels_last), b["cls"])
     loss = args.rot * point_loss(R, Rt, b["pts"], b["d"], b["sym"])
     if dense is not None:

@@ -19,6 +19,7 @@ import torch.nn.functional as F
 from caret.dataset import PoseDataset
 from caret.decode import boxes_from_masks
 from caret.evaluate import load_model
+from caret.runtime import autocast
 from caret.shapes import CATEGORIES
 from caret.train import category_slots
 
@@ -48,7 +49,7 @@ mask_iou, boxes_iou, foreground_iou = [[] for _ in range(N)], [[] for _ in range
 where = np.zeros((N, N + 1))  # true category -> predicted class (0 = background), pixel counts
 for batch in loader:
     index, present = category_slots(batch["category"], N)
-    with torch.autocast("cpu", dtype=torch.bfloat16):
+    with autocast("cpu", "auto"):
         out = {k: v.float() for k, v in model.first_stage(batch["image"])[1].items()}
         predicted = model.object_masks(batch["image"], out, batch["K"], N)
     labels = out["seg_logits"].argmax(1)

@@ -20,6 +20,7 @@ from caret.augment import camera_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets
 from caret.decode import category_masks
 from caret.models import CaRET
+from caret.runtime import autocast
 from caret.shapes import CATEGORIES
 from caret.train import PRESETS, _epoch_indices, category_slots
 
@@ -76,7 +77,7 @@ def evaluate():
         loader = torch.utils.data.DataLoader(torch.utils.data.Subset(data, range(args.eval_frames)), batch_size=16)
         ious = [[] for _ in range(N)]
         for batch in loader:
-            with torch.autocast("cpu", dtype=torch.bfloat16):
+            with autocast("cpu", "auto"):
                 seg = segment(batch["image"]).float()
             predicted = category_masks(seg)
             true, present = true_masks(batch, predicted.shape[-2:])
@@ -116,7 +117,7 @@ while True:
         H = images.shape[-1]
         targets = dense_targets(batch["instance_mask"].long(), batch["category"], batch["T_cam_obj"][..., :3, 3], batch["K"],
                                 num_categories=N, sizes=TargetSizes(seg=H // 2, zmap=H // 4, heatmap=H // 8))
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+        with autocast("cpu", "auto"):
             seg = segment(images)
         labels = targets["seg"].clamp_max(1) if args.agnostic else targets["seg"]
         loss = F.cross_entropy(seg.float(), labels, weight=class_weight)
