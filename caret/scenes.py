@@ -18,9 +18,12 @@ Conventions (see ``docs/conventions.md``):
 
 from __future__ import annotations
 
+import hashlib
+import io
 import math
 import os
 import sys
+import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -33,6 +36,7 @@ import pybullet
 import pybullet_utils.bullet_client as bullet_client
 import trimesh
 
+from caret.io import write_bytes
 from caret.shapes import CATEGORIES, Instance, MeshError, class_id
 
 OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
@@ -394,8 +398,6 @@ def procedural_texture(index: int, size: int = 256) -> np.ndarray:
 @lru_cache(maxsize=None)
 def texture_file(cache_dir: str, index: int) -> str:
     """Path of pool texture ``index`` as a PNG under ``cache_dir`` (written once, atomically)."""
-    from caret.io import write_bytes
-
     path = Path(cache_dir) / f"ground_v{TEXTURE_VERSION}_{index:03d}.png"
     if not path.exists():
         ok, png = cv2.imencode(".png", cv2.cvtColor(procedural_texture(index), cv2.COLOR_RGB2BGR))
@@ -437,18 +439,50 @@ _MIN_PART_FRACTION = 0.03  # parts below this share of the volume get no link of
 
 _BODY_PARTS: dict[tuple[str, int], _BodyParts] = {}
 
+BODY_CACHE_VERSION = 1
+"""Part of the cached convex parts' file names: bump it whenever :func:`_split_into_convex_parts` changes."""
 
-def _body_parts(instance: Instance) -> _BodyParts:
+
+def _body_parts(instance: Instance, cache_dir: Path | None = None) -> _BodyParts:
     """Split a mesh into its connected parts and take each part's convex hull (a cheap convex decomposition).
 
     The category families are built from watertight parts, so connected components are exactly those parts.
-    Cached per instance (keyed by its id and its vertices, so a rebuilt instance is not confused with it).
+    Cached per instance in memory (keyed by its id and its vertices, so a rebuilt instance is not confused with
+    it) and, with ``cache_dir``, in a file per mesh there (:func:`_cached_parts`).
     """
     mesh = instance.mesh
     key = (instance.instance_id, hash(np.asarray(mesh.vertices).tobytes()))
     if key not in _BODY_PARTS:
-        _BODY_PARTS[key] = _split_into_convex_parts(mesh, instance.instance_id)
+        _BODY_PARTS[key] = _cached_parts(mesh, instance.instance_id, cache_dir) if cache_dir else _split_into_convex_parts(mesh, instance.instance_id)
     return _BODY_PARTS[key]
+
+
+def _cached_parts(mesh, name: str, cache_dir: Path) -> _BodyParts:
+    """:func:`_split_into_convex_parts` through a file per mesh (named by the SHA-1 of its vertices and faces) in
+    ``cache_dir``, so that the workers of a run, later runs and the other splits of a dataset split each mesh once
+    (about 48 ms a mesh). The file holds the exact float64 values, so frames do not depend on whether it was there;
+    one that does not read (truncated, foreign) is computed and written again."""
+    digest = hashlib.sha1(np.ascontiguousarray(mesh.vertices, np.float64).tobytes() + np.ascontiguousarray(mesh.faces, np.int64).tobytes())
+    path = Path(cache_dir) / f"bodies_v{BODY_CACHE_VERSION}_{digest.hexdigest()[:20]}.npz"
+    try:
+        with np.load(path, allow_pickle=False) as stored:
+            return _BodyParts(
+                hull_vertices=tuple(stored[f"hull_{i}"].tolist() for i in range(int(stored["parts"]))),
+                part_centres=tuple(stored["centres"]),
+                part_masses=tuple(float(m) for m in stored["masses"]),
+                vertices=stored["vertices"].tolist(),
+                indices=stored["indices"].tolist(),
+                normals=stored["normals"].tolist(),
+            )
+    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile):  # absent or unreadable: compute it
+        pass
+    parts = _split_into_convex_parts(mesh, name)
+    arrays = {f"hull_{i}": np.asarray(v, np.float64) for i, v in enumerate(parts.hull_vertices)}
+    buffer = io.BytesIO()
+    np.savez(buffer, parts=len(parts.hull_vertices), centres=np.stack(parts.part_centres), masses=np.asarray(parts.part_masses, np.float64),
+             vertices=np.asarray(parts.vertices, np.float64), indices=np.asarray(parts.indices, np.int64), normals=np.asarray(parts.normals, np.float64), **arrays)  # fmt: skip
+    write_bytes(path, buffer.getvalue())
+    return parts
 
 
 def _split_into_convex_parts(mesh, name: str) -> _BodyParts:
@@ -573,7 +607,7 @@ class SceneRenderer:
         centre-of-mass frame's pose in the object frame.
         """
         p = self.client
-        parts = _body_parts(instance)
+        parts = _body_parts(instance, self.cache_dir)
         shapes = [p.createCollisionShape(pybullet.GEOM_MESH, vertices=v) for v in parts.hull_vertices]
         visual = p.createVisualShape(
             pybullet.GEOM_MESH,

@@ -222,6 +222,27 @@ def test_settled_objects_rest_on_the_ground(renderer):
     assert min(height_above_ground(i, T) for i, T in zip(pile.instances, pile.T_world_objs)) >= -1e-3
 
 
+def test_convex_parts_come_from_the_cache_with_the_same_physics(tmp_path):
+    """The convex parts are written once per mesh under the renderer's cache folder and read back exactly: a pile
+    settles to the same poses whether they were computed, read, or recomputed after the file was truncated."""
+    import caret.scenes as scenes
+    from caret.shapes import build_catalog
+
+    instance = build_catalog(n_train=1, n_val=1, n_test=1).instances("train", "drill")[0]
+    poses = []
+    with SceneRenderer(SceneConfig(), tmp_path) as renderer:
+        for step in ("computed", "read", "truncated"):
+            scenes._BODY_PARTS.clear()  # as in a fresh worker
+            (cached,) = tmp_path.glob("bodies_*.npz") if step != "computed" else (None,)
+            if step == "truncated":
+                cached.write_bytes(cached.read_bytes()[:100])
+            poses.append(renderer.build_pile([instance], [], np.random.default_rng(3)).T_world_objs[0])
+    assert len(list(tmp_path.glob("bodies_*.npz"))) == 1
+    assert np.array_equal(poses[0], poses[1]) and np.array_equal(poses[0], poses[2])
+    with np.load(next(tmp_path.glob("bodies_*.npz"))) as stored:  # rewritten whole after the truncation
+        assert int(stored["parts"]) == len(scenes._body_parts(instance).hull_vertices) > 1
+
+
 def test_objects_rest_on_the_ground_at_120_hz_too(tmp_path):
     """physics_hz=120 (half the steps): objects dropped alone still rest within 1 mm of the ground."""
     from caret.scenes import height_above_ground
