@@ -9,7 +9,7 @@ from __future__ import annotations
 import tempfile
 import time
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import numpy as np
 import torch
@@ -18,6 +18,9 @@ from caret.geometry import make_transform
 from caret.metrics import add, adds
 from caret.rotations import REPRESENTATIONS, random_rotations
 from caret.runtime import native_bf16
+
+if TYPE_CHECKING:  # caret.shapes imports trimesh: not at the CLI's start
+    from caret.shapes import Catalog
 
 
 def _rate(fn: Callable[[], object], items: int, min_seconds: float = 0.5) -> float:
@@ -93,16 +96,17 @@ _GENERATE_PHASES = (
     ("settling the pile (physics)", "_settle"),
     ("resetting the world (ground, texture)", "_reset_world"),
     ("building the bodies", "_add_instance"),
-    ("  of which convex parts (first use of an instance in a process)", "_split_into_convex_parts"),
+    ("  of which convex parts (once per mesh and process: made or read)", "_cached_parts"),
     ("rendering and annotating", "_render"),
     ("  of which silhouettes (px_count_all, mask/)", "silhouette_pixels"),
     ("encoding JPEG / PNG", "_encode"),
     ("writing the files, the JSON record too (fsync each)", "write_bytes"),
 )
+_COUNTED_ELSEWHERE = {"write_bytes": ("_cached_parts", "texture_file")}  # callers whose writes belong to their phase
 
 
 def bench_generate_profile(
-    frames: int = 64, workers: int = 1, size: int = 256, data: str | None = None, warmup: int = 8, catalog=None
+    frames: int = 64, workers: int = 1, size: int = 256, data: str | None = None, warmup: int = 8, catalog: Catalog | None = None
 ) -> str:
     """Where the time of one frame goes: ``frames`` frames generated in this process under cProfile (after the
     ground textures and ``warmup`` frames), with the share of each phase in :data:`_GENERATE_PHASES`.
@@ -128,9 +132,10 @@ def bench_generate_profile(
         total = time.perf_counter() - start
     cumulative: dict[str, float] = {}
     wanted = {name for _, name in _GENERATE_PHASES}
-    for (_, _, name), (_, _, _, seconds, _) in pstats.Stats(profiler).stats.items():  # type: ignore[attr-defined]
+    for (_, _, name), (_, _, _, seconds, callers) in pstats.Stats(profiler).stats.items():  # type: ignore[attr-defined]
         if name in wanted:  # none of them is recursive, so cumulative times add up
-            cumulative[name] = cumulative.get(name, 0.0) + seconds
+            elsewhere = sum(c[3] for (_, _, caller), c in callers.items() if caller in _COUNTED_ELSEWHERE.get(name, ()))
+            cumulative[name] = cumulative.get(name, 0.0) + seconds - elsewhere
     per_frame = 1000 * total / frames
     lines = [f"generate, profiled: {frames} frames in one process after {warmup} warm-up, {size}x{size}: {per_frame:.0f} ms a frame "
              f"(profiler included)", f"{'phase':<66}{'ms/frame':>9}{'share':>8}"]  # fmt: skip

@@ -84,6 +84,7 @@ def test_generate_profile_finds_where_a_frames_time_goes():
     per_frame = float(report.split(" ms a frame")[0].rsplit(" ", 1)[1])
     assert rows["settling the pile (physics)"] > 0 and rows["rendering and annotating"] > 0 and rows["writing the files, the JSON record too (fsync each)"] > 0
     assert rows["of which silhouettes (px_count_all, mask/)"] <= rows["rendering and annotating"]
+    assert 0 < rows["of which convex parts (once per mesh and process: made or read)"] <= rows["building the bodies"]
     rest = rows["the rest (scene choice, poses, annotations, start-up)"]
     assert -0.5 <= rest < 0.5 * per_frame  # the named phases are most of the frame, and none is counted twice
 
