@@ -23,7 +23,6 @@ import io
 import math
 import os
 import sys
-import zipfile
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -451,37 +450,59 @@ def _body_parts(instance: Instance, cache_dir: Path | None = None) -> _BodyParts
     it) and, with ``cache_dir``, in a file per mesh there (:func:`_cached_parts`).
     """
     mesh = instance.mesh
-    key = (instance.instance_id, hash(np.asarray(mesh.vertices).tobytes()))
+    key = (instance.instance_id, _mesh_digest(mesh))
     if key not in _BODY_PARTS:
-        _BODY_PARTS[key] = _cached_parts(mesh, instance.instance_id, cache_dir) if cache_dir else _split_into_convex_parts(mesh, instance.instance_id)
+        _BODY_PARTS[key] = _cached_parts(mesh, instance.instance_id, key[1], cache_dir) if cache_dir else _split_into_convex_parts(mesh, instance.instance_id)
     return _BODY_PARTS[key]
 
 
-def _cached_parts(mesh, name: str, cache_dir: Path) -> _BodyParts:
-    """:func:`_split_into_convex_parts` through a file per mesh (named by the SHA-1 of its vertices and faces) in
-    ``cache_dir``, so that the workers of a run, later runs and the other splits of a dataset split each mesh once
-    (about 48 ms a mesh). The file holds the exact float64 values, so frames do not depend on whether it was there;
-    one that does not read (truncated, foreign) is computed and written again."""
-    digest = hashlib.sha1(np.ascontiguousarray(mesh.vertices, np.float64).tobytes() + np.ascontiguousarray(mesh.faces, np.int64).tobytes())
-    path = Path(cache_dir) / f"bodies_v{BODY_CACHE_VERSION}_{digest.hexdigest()[:20]}.npz"
+def _mesh_digest(mesh) -> str:
+    """What the convex parts depend on: the mesh's vertices and faces, the splitting's settings and trimesh's version
+    (its hulls and normals), as 20 hex digits of a SHA-1."""
+    settings = f"{BODY_CACHE_VERSION} {_DENSITY} {_MIN_PART_FRACTION} {trimesh.__version__}".encode()
+    data = np.ascontiguousarray(mesh.vertices, np.float64).tobytes() + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
+    return hashlib.sha1(settings + data).hexdigest()[:20]
+
+
+def _read_parts(path: Path) -> _BodyParts | None:
+    """The parts stored by :func:`_cached_parts`, or ``None`` for a missing, damaged or foreign file."""
     try:
         with np.load(path, allow_pickle=False) as stored:
+            n, centres, masses = int(stored["parts"]), stored["centres"], stored["masses"]
+            hulls = [stored[f"hull_{i}"] for i in range(n)]
+            if centres.shape != (n, 3) or masses.shape != (n,) or any(h.ndim != 2 or h.shape[1] != 3 for h in hulls):
+                return None
             return _BodyParts(
-                hull_vertices=tuple(stored[f"hull_{i}"].tolist() for i in range(int(stored["parts"]))),
-                part_centres=tuple(stored["centres"]),
-                part_masses=tuple(float(m) for m in stored["masses"]),
+                hull_vertices=tuple(h.tolist() for h in hulls),
+                part_centres=tuple(np.array(c) for c in centres),
+                part_masses=tuple(float(m) for m in masses),
                 vertices=stored["vertices"].tolist(),
                 indices=stored["indices"].tolist(),
                 normals=stored["normals"].tolist(),
             )
-    except (OSError, EOFError, KeyError, ValueError, zipfile.BadZipFile):  # absent or unreadable: compute it
-        pass
+    except Exception:  # any unreadable file (zip, header or shape errors of several types): computing it is safe
+        return None
+
+
+def _cached_parts(mesh, name: str, digest: str, cache_dir: Path) -> _BodyParts:
+    """:func:`_split_into_convex_parts` through a file per mesh (named by :func:`_mesh_digest`) in ``cache_dir``, so
+    that later runs, the other splits of a dataset and, usually, the second worker of a run take a mesh's parts
+    from there (about 48 ms a mesh to compute). The file holds the exact float64 values, so frames do not depend on
+    whether it was there; one that does not read is computed again, and a folder that cannot be written to is
+    only not cached."""
+    path = Path(cache_dir) / f"bodies_v{BODY_CACHE_VERSION}_{digest}.npz"
+    parts = _read_parts(path)
+    if parts is not None:
+        return parts
     parts = _split_into_convex_parts(mesh, name)
     arrays = {f"hull_{i}": np.asarray(v, np.float64) for i, v in enumerate(parts.hull_vertices)}
     buffer = io.BytesIO()
     np.savez(buffer, parts=len(parts.hull_vertices), centres=np.stack(parts.part_centres), masses=np.asarray(parts.part_masses, np.float64),
              vertices=np.asarray(parts.vertices, np.float64), indices=np.asarray(parts.indices, np.int64), normals=np.asarray(parts.normals, np.float64), **arrays)  # fmt: skip
-    write_bytes(path, buffer.getvalue())
+    try:
+        write_bytes(path, buffer.getvalue())
+    except OSError:  # a read-only or full disk: render without the cache
+        pass
     return parts
 
 

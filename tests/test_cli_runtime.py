@@ -75,9 +75,11 @@ def test_generate_offers_the_physics_rates_the_scenes_take():
     assert next(a for a in generate._actions if a.dest == "physics_hz").choices == PHYSICS_HZ
 
 
-def test_generate_profile_finds_where_a_frames_time_goes():
-    from caret import bench
+def test_generate_profile_finds_where_a_frames_time_goes(monkeypatch):
+    from caret import bench, scenes
     from caret.shapes import build_catalog
+
+    monkeypatch.setattr(scenes, "_BODY_PARTS", {})  # as in a fresh process: earlier tests split these meshes already
 
     report = bench.bench_generate_profile(frames=2, size=64, warmup=1, catalog=build_catalog(n_train=2, n_val=1, n_test=1))
     rows = {line[:66].strip(): float(line[66:75]) for line in report.splitlines()[2:]}

@@ -237,10 +237,16 @@ def test_convex_parts_come_from_the_cache_with_the_same_physics(tmp_path):
             if step == "truncated":
                 cached.write_bytes(cached.read_bytes()[:100])
             poses.append(renderer.build_pile([instance], [], np.random.default_rng(3)).T_world_objs[0])
-    assert len(list(tmp_path.glob("bodies_*.npz"))) == 1
+    (cached,) = tmp_path.glob("bodies_*.npz")
     assert np.array_equal(poses[0], poses[1]) and np.array_equal(poses[0], poses[2])
-    with np.load(next(tmp_path.glob("bodies_*.npz"))) as stored:  # rewritten whole after the truncation
-        assert int(stored["parts"]) == len(scenes._body_parts(instance).hull_vertices) > 1
+    computed, read = scenes._split_into_convex_parts(instance.mesh, instance.instance_id), scenes._read_parts(cached)
+    assert read is not None and len(read.hull_vertices) > 1  # rewritten whole after the truncation
+    for field in ("hull_vertices", "part_masses", "vertices", "indices", "normals"):  # what pybullet is given, exactly
+        assert getattr(read, field) == getattr(computed, field), field
+    assert type(read.indices[0]) is int and type(read.vertices[0][0]) is float and type(read.part_masses[0]) is float
+    assert all(np.array_equal(a, b) for a, b in zip(read.part_centres, computed.part_centres))
+    cached.write_bytes(b"not a zip file")
+    assert scenes._read_parts(cached) is None
 
 
 def test_objects_rest_on_the_ground_at_120_hz_too(tmp_path):
