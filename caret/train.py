@@ -261,7 +261,7 @@ PRESETS: dict[str, TrainConfig] = {
     # units of the diameter from ground-truth masks, with a warm-up and AdamW; objects found by a class-agnostic
     # foreground and centre votes, named by the crop branch (rows S); 46 epochs on crops at the true masks, then
     # 20 on the objects it finds itself (row F4); 66 epochs take about 53 minutes on 2 cores with AMX (bf16), an estimated
-    # 3.3 hours on 2 AVX2 cores (fp32: precision="auto")
+    # 2.8 hours on 2 AVX2 cores (fp32: precision="auto"; docs/training.md)
     "cpu": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
                           rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512), segmentation="foreground"),
