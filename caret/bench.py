@@ -102,20 +102,17 @@ _GENERATE_PHASES = (
     ("encoding JPEG / PNG", "_encode"),
     ("writing the files, the JSON record too (fsync each)", "write_bytes"),
 )
-_COUNTED_ELSEWHERE = {"write_bytes": ("_cached_parts", "texture_file")}  # callers whose writes belong to their phase
+_COUNTED_ELSEWHERE = {"write_bytes": ("_cached_parts",)}  # callers whose writes belong to their own phase
 
 
-def bench_generate_profile(
-    frames: int = 64, workers: int = 1, size: int = 256, data: str | None = None, warmup: int = 8, catalog: Catalog | None = None
-) -> str:
+def bench_generate_profile(frames: int = 64, size: int = 256, warmup: int = 8, catalog: Catalog | None = None, **_) -> str:
     """Where the time of one frame goes: ``frames`` frames generated in this process under cProfile (after the
-    ground textures and ``warmup`` frames), with the share of each phase in :data:`_GENERATE_PHASES`.
-    ``workers`` is ignored (the profile is of one process) and ``data`` too (it writes a temporary dataset);
-    ``catalog``: the shapes (default: :func:`caret.shapes.build_catalog`'s)."""
+    ground textures and ``warmup`` frames) into a temporary dataset, with the share of each phase in
+    :data:`_GENERATE_PHASES`; ``catalog``: the shapes (default: :func:`caret.shapes.build_catalog`'s)."""
     import cProfile
     import pstats
 
-    from caret.dataset import SplitSpec, generate, write_models
+    from caret.dataset import SplitSpec, cache_dir, generate, write_models
     from caret.scenes import SceneConfig, texture_file
     from caret.shapes import build_catalog
 
@@ -125,7 +122,7 @@ def bench_generate_profile(
     with tempfile.TemporaryDirectory() as tmp:
         write_models(Path(tmp), catalog)
         for index in range(spec.scene.texture_pool):  # made once per dataset: kept out of the frames' figures
-            texture_file(str(Path(tmp) / ".cache"), index)
+            texture_file(str(cache_dir(tmp)), index)
         generate(tmp, spec, warmup, catalog=catalog, workers=1, progress=False)
         start = time.perf_counter()
         profiler.runcall(generate, tmp, spec, warmup + frames, catalog=catalog, workers=1, progress=False)

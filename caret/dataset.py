@@ -255,6 +255,11 @@ def write_models(root: Path, catalog: Catalog) -> list[Path]:
     return rewritten if existed else []
 
 
+def cache_dir(root: str | Path) -> Path:
+    """A dataset's ``.cache`` folder: ground textures and each mesh's convex parts, made once and safe to delete."""
+    return Path(root) / ".cache"
+
+
 def camera_record(spec: SplitSpec) -> dict[str, float | int]:
     """BOP's dataset-level ``camera.json`` of a split: one pinhole camera for all its frames."""
     K = spec.scene.intrinsics
@@ -462,7 +467,7 @@ def _init_worker(root: str, spec_record: dict, catalog_record: dict) -> None:
         pool,
         distractor_paths(),
         obj_ids_by_instance(catalog),
-        SceneRenderer(spec.scene, cache_dir=Path(root) / ".cache"),
+        SceneRenderer(spec.scene, cache_dir=cache_dir(root)),
     )
 
 
@@ -1073,7 +1078,7 @@ class MixedDataset(torch.utils.data.Dataset):
                 {c: catalog.instances(spec.instances, c) for c in CATEGORIES},
                 distractor_paths(),
                 obj_ids_by_instance(catalog),
-                SceneRenderer(spec.scene, cache_dir=store.root / ".cache"),
+                SceneRenderer(spec.scene, cache_dir=cache_dir(store.root)),
             )
         return self._state
 

@@ -138,8 +138,9 @@ def run_ladder(root: str | Path, config: LadderConfig, train_split: str = "train
     """Train a crop rotation branch for ``config.seconds`` of wall time and log errors as it goes.
 
     AdamW, linear warm-up then a cosine over the wall-clock budget, channels-last, autocast as ``config.precision``
-    says (``"auto"``: bf16 where the CPU has it natively). Returns (and writes to ``out`` as JSON) ``{"config", "log"}``; each log row has the elapsed seconds,
-    the samples seen and :func:`error_summary` on the fixed training objects and on the test split.
+    says (``"auto"``: bf16 where the CPU has it natively). Returns (and writes to ``out`` as JSON)
+    ``{"config", "log"}``; each log row has the elapsed seconds, the samples seen and :func:`error_summary` on the
+    fixed training objects and on the test split.
     """
     torch.manual_seed(config.seed)
     train = load_objects(root, train_split, config.train_frames)

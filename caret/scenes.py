@@ -436,7 +436,7 @@ _DENSITY = 400.0  # kg / m^3, plastic-ish objects with hollow bodies
 _MIN_PART_FRACTION = 0.03  # parts below this share of the volume get no link of their own
 
 
-_BODY_PARTS: dict[tuple[str, int], _BodyParts] = {}
+_BODY_PARTS: dict[tuple[str, str], _BodyParts] = {}  # (instance id, _mesh_digest) -> parts
 
 BODY_CACHE_VERSION = 1
 """Part of the cached convex parts' file names: bump it whenever :func:`_split_into_convex_parts` changes."""
@@ -446,8 +446,8 @@ def _body_parts(instance: Instance, cache_dir: Path | None = None) -> _BodyParts
     """Split a mesh into its connected parts and take each part's convex hull (a cheap convex decomposition).
 
     The category families are built from watertight parts, so connected components are exactly those parts.
-    Cached per instance in memory (keyed by its id and its vertices, so a rebuilt instance is not confused with
-    it) and, with ``cache_dir``, in a file per mesh there (:func:`_cached_parts`).
+    Cached per instance in memory (keyed by its id and :func:`_mesh_digest`, so a rebuilt instance is not confused
+    with it) and, with ``cache_dir``, in a file per mesh there (:func:`_cached_parts`).
     """
     mesh = instance.mesh
     key = (instance.instance_id, _mesh_digest(mesh))
