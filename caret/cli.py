@@ -326,7 +326,8 @@ def _evaluate(args: argparse.Namespace) -> int:
         raise CaretError(f"--figures {args.figures} must be a folder outside the dataset's frames and models")
     if any(c in args.figure_prefix for c in "/\\") or args.figure_prefix.startswith("."):
         raise CaretError(f"--figure-prefix {args.figure_prefix!r} must be a plain file-name prefix (no folders)")
-    report = evaluate(args.checkpoint, data, args.splits, batch_size=args.batch_size, limit=args.limit, progress=not args.quiet, true_masks=args.true_masks)
+    report = evaluate(args.checkpoint, data, args.splits, batch_size=args.batch_size, limit=args.limit, progress=not args.quiet,
+                      true_masks=args.true_masks, settings=args.set)  # fmt: skip
     print(f"{args.checkpoint} (epoch {report['epoch']}) on {data}")
     print(format_report(report))
     print(f"report: {write_report(report, out)}")
@@ -351,8 +352,18 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--figures", default=None, metavar="DIR", help="also write pixel accuracy, rotation-error and training-log figures here")
     p.add_argument("--figure-prefix", default="", help="prefix of the figures' file names")
     p.add_argument("--true-masks", action="store_true", help="crop models: cut the crops at the true masks (the pose branches without the segmentation's errors)")
+    _add_inference_settings(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_evaluate)
+
+
+_INFERENCE_FIELDS = ("model.heat_naming",)  # caret.train.INFERENCE_FIELDS, without importing torch here (a test keeps them equal)
+
+
+def _add_inference_settings(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
+                   help=f"change how the trained network's outputs are read (repeatable; only {', '.join(_INFERENCE_FIELDS)}), "
+                        "e.g. --set model.heat_naming=2")  # fmt: skip
 
 
 def _code_version() -> str:
@@ -374,7 +385,7 @@ def _export(args: argparse.Namespace) -> int:
     import datetime
 
     from caret.io import write_json
-    from caret.train import export_weights, load_checkpoint
+    from caret.train import TrainConfig, export_weights, inference_override, load_checkpoint
 
     metadata = {
         "source": str(args.checkpoint),
@@ -389,8 +400,9 @@ def _export(args: argparse.Namespace) -> int:
     out = _output_file(args.out, inputs=(args.checkpoint,), kind="exported checkpoint", is_kind=_is_exported)
     _output_file(out.with_suffix(".json"), inputs=(args.checkpoint,), kind="checkpoint metadata (JSON)", is_kind=_is_metadata)
     state = load_checkpoint(Path(args.checkpoint))
-    metadata.update(epoch=state["epoch"], config=json.loads(state["config"]))
-    path = export_weights(args.checkpoint, args.out, metadata)
+    config = inference_override(TrainConfig.from_json(json.loads(state["config"])), *args.set) if args.set else None
+    metadata.update(epoch=state["epoch"], config=config.to_json() if config else json.loads(state["config"]))
+    path = export_weights(args.checkpoint, args.out, metadata, config)
     if not args.no_check:
         import tempfile
 
@@ -400,7 +412,7 @@ def _export(args: argparse.Namespace) -> int:
         with tempfile.TemporaryDirectory() as workdir:
             metadata["check"] = {**check_figures(path, workdir), "tolerance": CHECK_TOLERANCE}
         print(f"check figures (tests/test_shipped_checkpoint.py): {metadata['check']}")
-        path = export_weights(args.checkpoint, args.out, metadata)
+        path = export_weights(args.checkpoint, args.out, metadata, config)
     sidecar = write_json(path.with_suffix(".json"), metadata)
     print(f"wrote {path} ({path.stat().st_size / 2**20:.1f} MiB: bf16 weights, config, log) and its metadata {sidecar}")
     return 0
@@ -414,6 +426,7 @@ def _add_export(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--notes", default=None, help="free text for the metadata (data, seed, wall time)")
     p.add_argument("--code-version", default=None, help="the commit that trained it (default: this checkout's)")
     p.add_argument("--no-check", action="store_true", help="do not record the figures that the staleness test checks")
+    _add_inference_settings(p)
     p.set_defaults(run=_export)
 
 

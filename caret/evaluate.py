@@ -37,7 +37,7 @@ from caret.models import CaRET, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import repo_root
 from caret.shapes import CATEGORIES
-from caret.train import TrainConfig, category_slots, gather_slots, load_checkpoint, slot_masks
+from caret.train import CheckpointError, TrainConfig, category_slots, gather_slots, inference_override, load_checkpoint, slot_masks
 
 PIXEL_THRESHOLDS = tuple(range(0, 31))
 """Distance thresholds (px) of the heatmap pixel accuracy curve (Fig. 5.12)."""
@@ -52,8 +52,13 @@ SHIPPED_CHECKPOINT = repo_root() / "data" / "checkpoints" / "caret_cpu.pt"
 evaluation lie beside it (``caret_cpu.json``, ``caret_cpu.evaluation.json``)."""
 
 
-def load_model(checkpoint: str | Path, device: torch.device | None = None) -> tuple[CaRET, TrainConfig, dict]:
+def load_model(checkpoint: str | Path, device: torch.device | None = None, settings: Sequence[str] = ()) -> tuple[CaRET, TrainConfig, dict]:
     """The network of a training checkpoint, in eval mode.
+
+    Args:
+        checkpoint: a training checkpoint or an exported file.
+        device: default: :func:`caret.runtime.default_device`.
+        settings: ``"field=JSON"`` changes of :data:`caret.train.INFERENCE_FIELDS` (e.g. ``"model.heat_naming=2"``).
 
     Returns:
         ``(model, config, state)``: ``state`` holds the epoch and the training log.
@@ -64,13 +69,22 @@ def load_model(checkpoint: str | Path, device: torch.device | None = None) -> tu
     state = load_checkpoint(Path(checkpoint))
     try:
         config = TrainConfig.from_json(json.loads(state["config"]))
+    except (TypeError, ValueError, KeyError) as err:
+        raise _foreign(checkpoint, err) from None
+    config = inference_override(config, *settings)
+    try:
         model = CaRET(config.model)
         model.load_state_dict(state["model"])
-    except (TypeError, ValueError, KeyError, RuntimeError) as err:  # fields or weights of another caret version
-        raise CheckpointError(f"{checkpoint} was written by another version of caret ({type(err).__name__}: "
-                              f"{' '.join(str(err).split())[:200]}); train it again with this one") from None  # fmt: skip
+    except (TypeError, ValueError, KeyError, RuntimeError) as err:
+        raise _foreign(checkpoint, err) from None
     model.to(device or default_device()).eval()
     return model, config, state
+
+
+def _foreign(checkpoint: str | Path, err: Exception) -> CheckpointError:
+    """The error for a checkpoint whose config fields or weights are another caret version's."""
+    detail = " ".join(str(err).split())[:200]
+    return CheckpointError(f"{checkpoint} was written by another version of caret ({type(err).__name__}: {detail}); train it again with this one")
 
 
 def rows_from_outputs(outputs: dict[str, Tensor], batch: dict[str, Tensor], num_categories: int, first: int = 0) -> dict[str, Tensor]:
@@ -275,11 +289,13 @@ def evaluate(
     device: torch.device | None = None,
     progress: bool = False,
     true_masks: bool = False,
+    settings: Sequence[str] = (),
 ) -> dict[str, Any]:
     """Evaluate a checkpoint on stored splits (by default known, then unknown instances).
 
     ``true_masks`` cuts a crop model's crops at the ground-truth masks (:func:`predict`): the report then says
-    ``"true_masks": true``, and its errors are those of the pose branches alone.
+    ``"true_masks": true``, and its errors are those of the pose branches alone. ``settings`` change inference
+    fields of the config (:func:`load_model`); the report's config has them.
 
     Returns:
         ``{"checkpoint", "epoch", "config", "splits": {split: summarise(...) + {"frames"}}}``.
@@ -288,7 +304,7 @@ def evaluate(
         caret.train.CheckpointError: the checkpoint cannot be read.
         caret.dataset.DatasetError: a split is missing or damaged.
     """
-    model, config, state = load_model(checkpoint, device)
+    model, config, state = load_model(checkpoint, device, settings)
     summaries, _ = evaluate_splits(model, config, data, splits, batch_size=batch_size, limit=limit, device=device, progress=progress, true_masks=true_masks)
     report = {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": config.to_json(), "splits": summaries}
     return {**report, "true_masks": True} if true_masks else report

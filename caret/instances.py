@@ -125,30 +125,57 @@ def group_instances(
     return masks, valid & masks.flatten(2).any(-1)
 
 
-def assign_slots(category_logits: Tensor, valid: Tensor, slots: int) -> tuple[Tensor, Tensor]:
+def heatmap_scores(heatmap_logits: Tensor, candidates: Tensor) -> Tensor:
+    """How strongly each category's origin heatmap marks each candidate: the largest log-probability
+    (``logsigmoid``) of category ``n``'s heatmap over the cells that candidate ``m`` touches.
+
+    The first stage's heatmap is per category (it marks where each category's canonical origin projects), so it
+    names the objects independently of the crop classifier: :func:`assign_slots` adds it to the classifier's
+    log-probabilities with the weight ``CaretConfig.heat_naming``.
+
+    Args:
+        heatmap_logits: (B, N, h', w') the per-category heatmap logits (CaRET: H/8).
+        candidates: (B, M, h, w) bool candidate masks (CaRET: H/2); a heatmap cell counts for a candidate that
+            covers any pixel of it.
+
+    Returns:
+        (B, M, N) log-probabilities (at most 0); ``-1e4`` for an empty candidate.
+    """
+    B, M = candidates.shape[:2]
+    cells = F.adaptive_max_pool2d(candidates.flatten(0, 1)[:, None].float(), heatmap_logits.shape[-2:]) > 0  # (B * M, 1, h', w')
+    cells = cells.view(B, M, 1, *heatmap_logits.shape[-2:])
+    log_p = F.logsigmoid(heatmap_logits.float())[:, None]  # (B, 1, N, h', w')
+    return torch.where(cells, log_p, torch.tensor(-1e4, device=log_p.device)).flatten(3).amax(-1)
+
+
+def assign_slots(category_logits: Tensor, valid: Tensor, slots: int, extra: Tensor | None = None) -> tuple[Tensor, Tensor]:
     """Give each category slot the candidate its classifier prefers, one candidate per slot.
 
-    The assignment maximises the summed log-probability of the chosen (candidate, category) pairs
-    (scipy's ``linear_sum_assignment``, per image).
+    The assignment maximises the summed log-probability of the chosen (candidate, category) pairs, plus
+    ``extra`` where given (scipy's ``linear_sum_assignment``, per image).
 
     Args:
         category_logits: (B, M, N) the crop classifier's logits of each candidate, or (B, M, N + 1) with a "no
             object" class last (its probability lowers every category's).
         valid: (B, M) bool, the candidates that exist.
         slots: N, the category slots to fill.
+        extra: (B, M, N) scores of other cues to add (e.g. ``weight * heatmap_scores(...)``).
 
     Returns:
         ``index`` (B, N) the candidate of each slot (0 where none) and ``found`` (B, N) bool.
     """
     B = category_logits.shape[0]
-    log_p = np.nan_to_num(category_logits.float().log_softmax(-1).detach().cpu().numpy(), nan=-1e9, neginf=-1e9)  # a diverged model
+    log_p = category_logits.float().log_softmax(-1)[..., :slots]
+    if extra is not None:
+        log_p = log_p + extra.float()
+    log_p = np.nan_to_num(log_p.detach().cpu().numpy(), nan=-1e9, neginf=-1e9)  # a diverged model
     keep = valid.cpu().numpy()
     index, found = np.zeros((B, slots), dtype=np.int64), np.zeros((B, slots), dtype=bool)
     for b in range(B):
         candidates = np.flatnonzero(keep[b])
         if len(candidates) == 0:
             continue
-        rows, cols = linear_sum_assignment(-log_p[b, candidates][:, :slots])
+        rows, cols = linear_sum_assignment(-log_p[b, candidates])
         index[b, cols], found[b, cols] = candidates[rows], True
     return torch.from_numpy(index).to(category_logits.device), torch.from_numpy(found).to(category_logits.device)
 

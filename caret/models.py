@@ -27,7 +27,7 @@ from caret.crop_rotation import CropRotationConfig, CropRotationNet, CropTransla
 from caret.crops import crop_to_camera, decode_translation, object_extent
 from caret.decode import boxes_from_masks, category_masks, scale_boxes
 from caret.geometry import make_transform
-from caret.instances import assign_slots, foreground_mask, group_instances
+from caret.instances import assign_slots, foreground_mask, group_instances, heatmap_scores
 from caret.losses import FOCAL_PRIOR_BIAS
 from caret.rotations import get_representation
 from caret.runtime import evaluating
@@ -64,6 +64,10 @@ class CaretConfig:
             ``"foreground"``: a two-class foreground and per-pixel offsets to the object's centre, split into
             objects by their votes, each named by the crop branch's classifier (:mod:`caret.instances`; needs
             ``rotation_input == "crop"``; docs/training.md, rows S).
+        heat_naming: ``segmentation == "foreground"`` only: the weight of the first stage's per-category origin
+            heatmap beside the crop classifier when the candidates are named, ``log p(n | crop of m) + heat_naming *
+            heatmap_scores[m, n]`` (:func:`caret.instances.heatmap_scores`); 0: the classifier alone
+            (docs/training.md, row F5).
     """
 
     num_categories: int = 4
@@ -82,6 +86,7 @@ class CaretConfig:
     translation_width: int = 16
     crop_signature: bool = True
     segmentation: str = "category"
+    heat_naming: float = 0.0
 
     def __post_init__(self):
         get_representation(self.rotation)  # raises with the valid names
@@ -95,6 +100,10 @@ class CaretConfig:
             raise ValueError(f"segmentation must be 'category' or 'foreground', not {self.segmentation!r}")
         if self.segmentation == "foreground" and self.rotation_input != "crop":
             raise ValueError("segmentation='foreground' names its objects with the crop branch: set rotation_input='crop' too")
+        if not self.heat_naming >= 0:
+            raise ValueError(f"heat_naming is a weight, at least 0; got {self.heat_naming}")
+        if self.heat_naming and self.segmentation != "foreground":
+            raise ValueError("heat_naming weighs the heatmap when the foreground's candidates are named: set segmentation='foreground' too")
         if self.crop.reject and self.segmentation != "foreground":
             raise ValueError("crop.reject adds a 'no object' class to the foreground's classifier: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
@@ -366,7 +375,7 @@ class CaRET(nn.Module):
         ``"category"``: the category's pixels (:func:`caret.decode.category_masks`). ``"foreground"``: the
         foreground split into objects by their centre votes (:func:`caret.instances.group_instances`, up to
         ``N + 2`` candidates), each candidate's crop classified, and each slot given its most likely candidate
-        (:func:`caret.instances.assign_slots`).
+        (:func:`caret.instances.assign_slots`; with ``heat_naming``, the heatmap's vote added).
         """
         if self.config.segmentation == "category":
             return category_masks(out["seg_logits"].detach())
@@ -374,7 +383,8 @@ class CaRET(nn.Module):
         patches = crop_inputs(images, candidates, K, self.config.crop)[0]  # (B, M, C, S, S)
         with evaluating(self.crop_branch):  # as at test time, also inside a training step (crop_masks="predicted")
             logits = self.crop_branch.classify(patches.flatten(0, 1)).unflatten(0, patches.shape[:2])  # (B, M, N [+ 1])
-        index, found = assign_slots(logits, valid, slots)
+        extra = self.config.heat_naming * heatmap_scores(out["heatmap_logits"].detach(), candidates) if self.config.heat_naming else None
+        index, found = assign_slots(logits, valid, slots, extra)
         masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
         return masks & found[..., None, None]
 

@@ -206,6 +206,25 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
         raise CaretError(f"--set {' '.join(settings)}: {error}") from None
 
 
+INFERENCE_FIELDS = ("model.heat_naming",)
+"""Config fields that change how a trained network's outputs are read, not what its weights are: ``evaluate`` and
+``export`` take them in ``--set`` (:func:`inference_override`)."""
+
+
+def inference_override(config: TrainConfig, *settings: str) -> TrainConfig:
+    """:func:`override` for a trained network: only the fields of :data:`INFERENCE_FIELDS` may change.
+
+    Raises:
+        CaretError: for any other field (its value is fixed by the weights: retrain instead), or a bad value.
+    """
+    for setting in settings:
+        name = setting.partition("=")[0]
+        if name not in INFERENCE_FIELDS:
+            raise CaretError(f"--set {name}: a trained network's {name} is fixed by its weights; after training only "
+                             f"{', '.join(INFERENCE_FIELDS)} can change (train again for the others)")  # fmt: skip
+    return override(config, *settings)
+
+
 def _parse_setting(setting: str) -> tuple[str, Any]:
     """``"field=JSON"`` -> ``(field, value)``; NaN and infinities are refused."""
     dotted, sep, text = setting.partition("=")
@@ -260,11 +279,13 @@ PRESETS: dict[str, TrainConfig] = {
     # on masked, allocentric zoom-in crops (512 anchors + residuals, scale-invariant translation), trained in
     # units of the diameter from ground-truth masks, with a warm-up and AdamW; objects found by a class-agnostic
     # foreground and centre votes, named by the crop branch (rows S); 46 epochs on crops at the true masks, then
-    # 20 on the objects it finds itself (row F4); 66 epochs take about 53 minutes on 2 cores with AMX (bf16), an estimated
-    # 2.8 hours on 2 AVX2 cores (fp32: precision="auto"; docs/training.md)
+    # 20 on the objects it finds itself (row F4), named by the crop classifier and the origin heatmap together (row F5);
+    # 66 epochs take about 53 minutes on 2 cores with AMX (bf16), an estimated 2.8 hours on 2 AVX2 cores (fp32:
+    # precision="auto"; docs/training.md)
     "cpu": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
-                          rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512), segmentation="foreground"),
+                          rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512), segmentation="foreground",
+                          heat_naming=4.0),
         epochs=66, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
         canonical_points=96, precision="auto", channels_last=True, rotation_loss="diameter", crop_repeats=2,
         crop_masks="matched", true_crop_epochs=46, warmup_steps=200, weight_decay=1e-4,
@@ -507,14 +528,17 @@ def save_checkpoint(path: Path, model, optimizer, scheduler, epoch: int, config:
     write_bytes(path, buffer.getvalue())
 
 
-def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | None = None) -> Path:
+def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | None = None, config: TrainConfig | None = None) -> Path:
     """A small file to ship from a training checkpoint: the weights in bfloat16 (half the bytes; the
     network trains under bf16 autocast anyway), the config, the log and ``metadata`` (command, code
     version, evaluation), without the optimizer. :func:`load_checkpoint` reads it; ``--resume`` refuses it.
+    ``config``: the config to store instead of the checkpoint's (one of :func:`inference_override`).
 
     Evaluate the exported file, not the checkpoint: its weights are rounded.
     """
     state = load_checkpoint(Path(checkpoint))
+    if config is not None:
+        state["config"] = json.dumps(config.to_json(), sort_keys=True)
     weights = {k: v.to(torch.bfloat16) for k, v in state["model"].items() if v.is_floating_point()}
     others = {k: v for k, v in state["model"].items() if not v.is_floating_point()}
     exported = {"format": 1, "kind": "weights", "epoch": state["epoch"], "config": state["config"], "model": others,
@@ -549,9 +573,18 @@ def _normalised(record: dict) -> dict:
         return record
 
 
-_RESUMABLE_ACROSS = ("precision",)
-"""Config fields a run may change when it resumes: how fast it computes, not what it learns (a run of the
-``bf16`` presets of before ``"auto"`` resumes under ``"auto"``; each log row's ``bf16`` says how its epoch ran)."""
+_RESUMABLE_ACROSS = ("precision", *INFERENCE_FIELDS)
+"""Config fields (dotted) a run may change when it resumes: how fast it computes or how its outputs are read,
+not what it learns (a run of the ``bf16`` presets of before ``"auto"`` resumes under ``"auto"``; each log row's
+``bf16`` says how its epoch ran)."""
+
+
+def _dotted(record: dict, prefix: str = "") -> dict[str, Any]:
+    """A nested config record as ``{"model.crop.bins": 512, ...}``."""
+    flat = {}
+    for key, value in record.items():
+        flat.update(_dotted(value, f"{prefix}{key}.") if isinstance(value, dict) else {f"{prefix}{key}": value})
+    return flat
 
 
 def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
@@ -577,7 +610,7 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
         except (KeyError, TypeError, ValueError, RuntimeError, zlib.error) as err:
             raise CheckpointError(f"{path}: its packed weights do not read ({type(err).__name__}); export it again") from None
     if config is not None:
-        found, asked = _normalised(json.loads(state["config"])), json.loads(json.dumps(config.to_json()))
+        found, asked = _dotted(_normalised(json.loads(state["config"]))), _dotted(json.loads(json.dumps(config.to_json())))
         keys = sorted(k for k in set(found) | set(asked) if found.get(k) != asked.get(k) and k not in _RESUMABLE_ACROSS)
         if keys:
             raise CheckpointError(f"{path} was written for another configuration (differs in {keys}): use the same settings to resume, or another --out")

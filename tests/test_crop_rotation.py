@@ -275,6 +275,36 @@ def test_a_no_object_class_learns_the_candidates_that_are_no_object(tiny, monkey
     assert out["masks"].shape == (B, N, h, w) and out["R_cam_canon"].shape == (B, N, 3, 3)
 
 
+def test_heat_naming_lets_the_heatmap_name_the_candidates(tiny, monkeypatch):
+    """heat_naming: the per-category heatmap inside each candidate is added to the classifier's log-probabilities,
+    so where the classifier swaps two objects and the heatmap marks them right, the slots follow the heatmap."""
+    with pytest.raises(ValueError, match="segmentation='foreground'"):
+        replace(CONFIG, heat_naming=1.0)
+    with pytest.raises(ValueError, match="at least 0"):
+        replace(CONFIG, segmentation="foreground", heat_naming=-1.0)
+    batch = first_batch(tiny)
+    B, N = batch["image"].shape[0], CONFIG.num_categories
+    h = w = batch["image"].shape[-1] // 2
+    candidates = torch.zeros(B, N + 2, h, w, dtype=torch.bool)  # two squares far apart: candidates 0 and 1
+    candidates[:, 0, 2:10, 2:10] = True
+    candidates[:, 1, h - 10 : h - 2, w - 10 : w - 2] = True
+    valid = candidates.flatten(2).any(-1)
+    logits = torch.zeros(B, N + 2, N)
+    logits[:, 0, 1], logits[:, 1, 0] = 3.0, 3.0  # the classifier: candidate 0 is category 1, candidate 1 category 0
+    heat = torch.full((B, N, h // 4, w // 4), -8.0)
+    heat[:, 0, 1, 1], heat[:, 1, -2, -2] = 4.0, 4.0  # the heatmap: category 0 lies in candidate 0, category 1 in candidate 1
+    slots = {}
+    for weight in (0.0, 2.0):
+        model = CaRET(replace(CONFIG, segmentation="foreground", heat_naming=weight)).eval()
+        monkeypatch.setattr(model, "candidates", lambda out, slots: (candidates, valid))
+        monkeypatch.setattr(model.crop_branch, "classify", lambda crops: logits.flatten(0, 1))
+        with torch.no_grad():
+            masks = model.object_masks(batch["image"], {"heatmap_logits": heat}, batch["K"], N)
+        slots[weight] = [int(masks[0, n].flatten().float().argmax()) for n in (0, 1)]  # the first pixel of each slot's mask
+    corner, far = 2 * w + 2, (h - 10) * w + w - 10
+    assert slots[0.0] == [far, corner] and slots[2.0] == [corner, far]
+
+
 def test_object_masks_classify_as_at_test_time_inside_a_training_step(tiny):
     """crop_masks='predicted' finds the objects inside a training step: the classifier runs with BatchNorm's running
     statistics (eval mode), leaves them untouched, and the model stays in training mode."""

@@ -191,3 +191,42 @@ def test_comparison_table_places_ours_beside_the_thesis():
     assert drill.split()[1:4] == ["-", "/", f"{THESIS_AUC['test']['adds']['drill'][0]:.1f}"]  # no beta 0.5 report
     assert drill.split()[-3:] == ["10.0", "/", f"{THESIS_AUC['test']['adds']['drill'][2]:.1f}"]
     assert table[-1].split()[-3] == "11.5"
+
+
+def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path, capsys):
+    """``evaluate --set`` and ``export --set`` take the fields that do not change the weights (heat_naming), and
+    refuse the others; a checkpoint of another caret version is a clear error."""
+    from caret.cli import _INFERENCE_FIELDS
+    from caret.crop_rotation import CropRotationConfig
+    from caret.evaluate import load_model
+    from caret.train import INFERENCE_FIELDS, inference_override, load_checkpoint
+
+    assert _INFERENCE_FIELDS == INFERENCE_FIELDS
+    model = dataclasses.replace(PRESETS["smoke"].model, rotation_input="crop", translation_input="crop", segmentation="foreground",
+                                crop=CropRotationConfig(crop_size=32, width=8, hidden=32))  # fmt: skip
+    config = dataclasses.replace(PRESETS["smoke"], model=model, rotation_loss="diameter", epochs=1, frames_per_epoch=4, camera_noise=False)
+    train(data, tmp_path / "run", config, split="test_known", progress=False)
+    checkpoint = tmp_path / "run" / "last.pt"
+    assert load_model(checkpoint, torch.device("cpu"))[0].config.heat_naming == 0.0
+    assert load_model(checkpoint, torch.device("cpu"), ["model.heat_naming=2"])[0].config.heat_naming == 2.0
+    load_checkpoint(checkpoint, inference_override(config, "model.heat_naming=2"))  # a run resumes with another readout
+    report = tmp_path / "report.json"
+    args = ["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "test_known", "--quiet", "--out", str(report)]
+    assert main([*args, "--set", "model.heat_naming=2"]) == 0
+    assert json.loads(report.read_text())["config"]["model"]["heat_naming"] == 2.0
+    capsys.readouterr()
+    assert main([*args, "--set", "model.width=8"]) == 1
+    assert "fixed by its weights" in capsys.readouterr().err
+    shipped = tmp_path / "shipped" / "model.pt"
+    assert main(["export", "--checkpoint", str(checkpoint), "--out", str(shipped), "--no-check", "--set", "model.heat_naming=1.5"]) == 0
+    assert json.loads(shipped.with_suffix(".json").read_text())["config"]["model"]["heat_naming"] == 1.5
+    exported, _, _ = load_model(shipped, torch.device("cpu"))
+    assert exported.config.heat_naming == 1.5
+    # a config field this version does not know
+    state = torch.load(checkpoint, weights_only=True)
+    record = json.loads(state["config"])
+    record["model"]["from_the_future"] = 1
+    state["config"] = json.dumps(record)
+    torch.save(state, tmp_path / "future.pt")
+    with pytest.raises(CheckpointError, match="another version of caret"):
+        load_model(tmp_path / "future.pt", torch.device("cpu"))

@@ -2,7 +2,7 @@
 
 import torch
 
-from caret.instances import OFFSET_UNIT, assign_slots, centroid_offsets, foreground_mask, group_instances, match_to_truth
+from caret.instances import OFFSET_UNIT, assign_slots, centroid_offsets, foreground_mask, group_instances, heatmap_scores, match_to_truth
 
 
 def touching_blocks():
@@ -82,6 +82,31 @@ def test_assign_slots_is_one_to_one_and_prefers_the_classifier():
     index, found = assign_slots(with_none, torch.ones(1, 3, dtype=torch.bool), slots=2)
     assert index.shape == (1, 2) and index.tolist() == [[1, 2]] and found.all()
     assert assign_slots(with_none[..., :2], torch.ones(1, 3, dtype=torch.bool), slots=2)[0].tolist() == [[0, 2]]  # without it: taken
+
+
+def test_heatmap_scores_read_each_categorys_heatmap_inside_each_candidate():
+    candidates = torch.zeros(1, 3, 16, 16, dtype=torch.bool)
+    candidates[0, 0, 0:4, 0:4] = True  # cells (0, 0) and (0, 1) of a 2x coarser heatmap
+    candidates[0, 0, 0:2, 4:6] = True
+    candidates[0, 1, 10:12, 10:12] = True  # cell (5, 5)
+    logits = torch.full((1, 2, 8, 8), -6.0)
+    logits[0, 0, 0, 2] = 4.0  # category 0's peak, in candidate 0 (cell (0, 2) holds candidate 0's pixels (0-1, 4-5))
+    logits[0, 1, 5, 5] = 1.0  # category 1's, in candidate 1
+    logits[0, 1, 7, 7] = 9.0  # a higher peak of category 1 in no candidate
+    scores = heatmap_scores(logits, candidates)
+    assert scores.shape == (1, 3, 2)
+    assert torch.allclose(scores[0, 0], torch.nn.functional.logsigmoid(torch.tensor([4.0, -6.0])))
+    assert torch.allclose(scores[0, 1], torch.nn.functional.logsigmoid(torch.tensor([-6.0, 1.0])))
+    assert (scores[0, 2] == -1e4).all()  # an empty candidate
+
+
+def test_assign_slots_adds_other_cues_to_the_classifier():
+    logits = torch.tensor([[[2.0, 1.0], [2.0, 1.5]]])  # both candidates look like category 0, the second a bit like 1
+    index, _ = assign_slots(logits, torch.ones(1, 2, dtype=torch.bool), slots=2)
+    assert index.tolist() == [[0, 1]]
+    heat = torch.tensor([[[-5.0, 0.0], [0.0, -5.0]]])  # the heatmap says: candidate 0 is category 1, candidate 1 category 0
+    index, _ = assign_slots(logits, torch.ones(1, 2, dtype=torch.bool), slots=2, extra=heat)
+    assert index.tolist() == [[1, 0]]
 
 
 def test_match_to_truth_takes_the_best_overlap_or_keeps_the_truth():

@@ -139,6 +139,8 @@ def test_checkpoint_errors(data, tmp_path):
         train(data, tmp_path / "run", config, progress=False)
     with pytest.raises(CheckpointError, match="another configuration.*beta"):
         train(data, tmp_path / "run", dataclasses.replace(config, beta=0.0), progress=False, resume=True)
+    with pytest.raises(CheckpointError, match=r"another configuration \(differs in \['model.hidden'\]"):  # nested fields by name
+        train(data, tmp_path / "run", dataclasses.replace(config, model=dataclasses.replace(config.model, hidden=16)), progress=False, resume=True)
     path = tmp_path / "run" / "last.pt"
     path.write_bytes(path.read_bytes()[:1000])
     with pytest.raises(CheckpointError, match="not a readable checkpoint"):
