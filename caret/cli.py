@@ -385,7 +385,7 @@ def _export(args: argparse.Namespace) -> int:
     import datetime
 
     from caret.io import write_json
-    from caret.train import TrainConfig, export_weights, inference_override, load_checkpoint
+    from caret.train import config_of, export_weights, inference_override, load_checkpoint
 
     metadata = {
         "source": str(args.checkpoint),
@@ -400,7 +400,7 @@ def _export(args: argparse.Namespace) -> int:
     out = _output_file(args.out, inputs=(args.checkpoint,), kind="exported checkpoint", is_kind=_is_exported)
     _output_file(out.with_suffix(".json"), inputs=(args.checkpoint,), kind="checkpoint metadata (JSON)", is_kind=_is_metadata)
     state = load_checkpoint(Path(args.checkpoint))
-    config = inference_override(TrainConfig.from_json(json.loads(state["config"])), *args.set) if args.set else None
+    config = inference_override(config_of(state, args.checkpoint), *args.set) if args.set else None
     metadata.update(epoch=state["epoch"], config=config.to_json() if config else json.loads(state["config"]))
     path = export_weights(args.checkpoint, args.out, metadata, config)
     if not args.no_check:

@@ -18,7 +18,6 @@ Conventions:
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Any, Sequence
@@ -37,7 +36,7 @@ from caret.models import CaRET, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import repo_root
 from caret.shapes import CATEGORIES
-from caret.train import CheckpointError, TrainConfig, category_slots, gather_slots, inference_override, load_checkpoint, slot_masks
+from caret.train import TrainConfig, category_slots, config_of, foreign_checkpoint, gather_slots, inference_override, load_checkpoint, slot_masks
 
 PIXEL_THRESHOLDS = tuple(range(0, 31))
 """Distance thresholds (px) of the heatmap pixel accuracy curve (Fig. 5.12)."""
@@ -65,26 +64,17 @@ def load_model(checkpoint: str | Path, device: torch.device | None = None, setti
 
     Raises:
         caret.train.CheckpointError: for a missing, corrupt or foreign file.
+        caret.errors.CaretError: for ``settings`` that are not inference fields, or bad values.
     """
     state = load_checkpoint(Path(checkpoint))
-    try:
-        config = TrainConfig.from_json(json.loads(state["config"]))
-    except (TypeError, ValueError, KeyError) as err:
-        raise _foreign(checkpoint, err) from None
-    config = inference_override(config, *settings)
+    config = inference_override(config_of(state, checkpoint), *settings)
     try:
         model = CaRET(config.model)
         model.load_state_dict(state["model"])
     except (TypeError, ValueError, KeyError, RuntimeError) as err:
-        raise _foreign(checkpoint, err) from None
+        raise foreign_checkpoint(checkpoint, err) from None
     model.to(device or default_device()).eval()
     return model, config, state
-
-
-def _foreign(checkpoint: str | Path, err: Exception) -> CheckpointError:
-    """The error for a checkpoint whose config fields or weights are another caret version's."""
-    detail = " ".join(str(err).split())[:200]
-    return CheckpointError(f"{checkpoint} was written by another version of caret ({type(err).__name__}: {detail}); train it again with this one")
 
 
 def rows_from_outputs(outputs: dict[str, Tensor], batch: dict[str, Tensor], num_categories: int, first: int = 0) -> dict[str, Tensor]:

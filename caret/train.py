@@ -208,21 +208,45 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
 
 INFERENCE_FIELDS = ("model.heat_naming",)
 """Config fields that change how a trained network's outputs are read, not what its weights are: ``evaluate`` and
-``export`` take them in ``--set`` (:func:`inference_override`)."""
+``export`` take them in ``--set`` (:func:`inference_override`). (With ``crop_masks="predicted"`` training reads
+its own outputs too: such a run does not resume across them.)"""
 
 
 def inference_override(config: TrainConfig, *settings: str) -> TrainConfig:
     """:func:`override` for a trained network: only the fields of :data:`INFERENCE_FIELDS` may change.
 
     Raises:
-        CaretError: for any other field (its value is fixed by the weights: retrain instead), or a bad value.
+        CaretError: for an unknown field or a bad value (as :func:`override`), any other field (its value is fixed
+            by the weights: retrain instead), or ``model.heat_naming`` on a model without a foreground.
     """
     for setting in settings:
         name = setting.partition("=")[0]
         if name not in INFERENCE_FIELDS:
+            override(config, setting)  # an unknown field or a bad value: its own message
             raise CaretError(f"--set {name}: a trained network's {name} is fixed by its weights; after training only "
                              f"{', '.join(INFERENCE_FIELDS)} can change (train again for the others)")  # fmt: skip
+        if name == "model.heat_naming" and config.model.segmentation != "foreground":
+            raise CaretError(f"--set {name}: this network names its objects by its category segmentation "
+                             f"(model.segmentation={config.model.segmentation!r}); heat_naming applies to foreground models only")  # fmt: skip
     return override(config, *settings)
+
+
+def config_of(state: dict, path: str | Path) -> TrainConfig:
+    """The :class:`TrainConfig` stored in a checkpoint ``state`` read from ``path``.
+
+    Raises:
+        CheckpointError: for a config of another caret version (fields this one does not know).
+    """
+    try:
+        return TrainConfig.from_json(json.loads(state["config"]))
+    except (TypeError, ValueError, KeyError) as err:
+        raise foreign_checkpoint(path, err) from None
+
+
+def foreign_checkpoint(path: str | Path, err: Exception) -> CheckpointError:
+    """The error for a checkpoint whose config fields or weights are another caret version's."""
+    detail = " ".join(str(err).split())[:200]
+    return CheckpointError(f"{path} was written by another version of caret ({type(err).__name__}: {detail}); train it again with this one")
 
 
 def _parse_setting(setting: str) -> tuple[str, Any]:
@@ -576,7 +600,12 @@ def _normalised(record: dict) -> dict:
 _RESUMABLE_ACROSS = ("precision", *INFERENCE_FIELDS)
 """Config fields (dotted) a run may change when it resumes: how fast it computes or how its outputs are read,
 not what it learns (a run of the ``bf16`` presets of before ``"auto"`` resumes under ``"auto"``; each log row's
-``bf16`` says how its epoch ran)."""
+``bf16`` says how its epoch ran). The inference fields only where training does not read the model's own
+outputs (``crop_masks != "predicted"``)."""
+
+
+def _resumable_across(config: TrainConfig) -> tuple[str, ...]:
+    return _RESUMABLE_ACROSS if config.crop_masks != "predicted" else tuple(k for k in _RESUMABLE_ACROSS if k not in INFERENCE_FIELDS)
 
 
 def _dotted(record: dict, prefix: str = "") -> dict[str, Any]:
@@ -611,7 +640,7 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
             raise CheckpointError(f"{path}: its packed weights do not read ({type(err).__name__}); export it again") from None
     if config is not None:
         found, asked = _dotted(_normalised(json.loads(state["config"]))), _dotted(json.loads(json.dumps(config.to_json())))
-        keys = sorted(k for k in set(found) | set(asked) if found.get(k) != asked.get(k) and k not in _RESUMABLE_ACROSS)
+        keys = sorted(k for k in set(found) | set(asked) if found.get(k) != asked.get(k) and k not in _resumable_across(config))
         if keys:
             raise CheckpointError(f"{path} was written for another configuration (differs in {keys}): use the same settings to resume, or another --out")
     return state

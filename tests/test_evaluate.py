@@ -15,6 +15,7 @@ from caret.geometry import invert_transform, make_transform, translation_of
 from caret.rotations import random_rotations
 from caret.scenes import SceneConfig
 from caret.shapes import CATEGORIES, build_catalog
+from caret.errors import CaretError
 from caret.train import PRESETS, CheckpointError, gather_slots, category_slots, train
 
 N = len(CATEGORIES)
@@ -210,6 +211,15 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     assert load_model(checkpoint, torch.device("cpu"))[0].config.heat_naming == 0.0
     assert load_model(checkpoint, torch.device("cpu"), ["model.heat_naming=2"])[0].config.heat_naming == 2.0
     load_checkpoint(checkpoint, inference_override(config, "model.heat_naming=2"))  # a run resumes with another readout
+    predicted = dataclasses.replace(config, crop_masks="predicted")  # unless training reads its own outputs
+    state = torch.load(checkpoint, weights_only=True)
+    state["config"] = json.dumps(predicted.to_json())
+    torch.save(state, tmp_path / "predicted.pt")
+    load_checkpoint(tmp_path / "predicted.pt", predicted)
+    with pytest.raises(CheckpointError, match=r"differs in \['model.heat_naming'\]"):
+        load_checkpoint(tmp_path / "predicted.pt", inference_override(predicted, "model.heat_naming=2"))
+    with pytest.raises(CaretError, match="foreground models only"):
+        inference_override(PRESETS["smoke"], "model.heat_naming=2")
     report = tmp_path / "report.json"
     args = ["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "test_known", "--quiet", "--out", str(report)]
     assert main([*args, "--set", "model.heat_naming=2"]) == 0
@@ -217,8 +227,13 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     capsys.readouterr()
     assert main([*args, "--set", "model.width=8"]) == 1
     assert "fixed by its weights" in capsys.readouterr().err
+    assert main([*args, "--set", "heat_naming=2"]) == 1  # not a field at all (it is model.heat_naming)
+    assert "has no field 'heat_naming'" in capsys.readouterr().err
     shipped = tmp_path / "shipped" / "model.pt"
-    assert main(["export", "--checkpoint", str(checkpoint), "--out", str(shipped), "--no-check", "--set", "model.heat_naming=1.5"]) == 0
+    export = ["export", "--checkpoint", str(checkpoint), "--out", str(shipped), "--no-check"]
+    assert main([*export, "--set", "model.width=8"]) == 1 and not shipped.exists()
+    assert "fixed by its weights" in capsys.readouterr().err
+    assert main([*export, "--set", "model.heat_naming=1.5"]) == 0
     assert json.loads(shipped.with_suffix(".json").read_text())["config"]["model"]["heat_naming"] == 1.5
     exported, _, _ = load_model(shipped, torch.device("cpu"))
     assert exported.config.heat_naming == 1.5
@@ -230,3 +245,6 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     torch.save(state, tmp_path / "future.pt")
     with pytest.raises(CheckpointError, match="another version of caret"):
         load_model(tmp_path / "future.pt", torch.device("cpu"))
+    capsys.readouterr()
+    assert main(["export", "--checkpoint", str(tmp_path / "future.pt"), "--out", str(tmp_path / "f" / "m.pt"), "--no-check", "--set", "model.heat_naming=1"]) == 1
+    assert "another version of caret" in capsys.readouterr().err

@@ -86,13 +86,14 @@ def test_assign_slots_is_one_to_one_and_prefers_the_classifier():
 
 def test_heatmap_scores_read_each_categorys_heatmap_inside_each_candidate():
     candidates = torch.zeros(1, 3, 16, 16, dtype=torch.bool)
-    candidates[0, 0, 0:4, 0:4] = True  # cells (0, 0) and (0, 1) of a 2x coarser heatmap
-    candidates[0, 0, 0:2, 4:6] = True
+    candidates[0, 0, 0:4, 0:4] = True  # cells (0-1, 0-1) of a 2x coarser heatmap
+    candidates[0, 0, 0, 4] = True  # one pixel of cell (0, 2): a cell counts where the candidate covers any pixel of it
     candidates[0, 1, 10:12, 10:12] = True  # cell (5, 5)
     logits = torch.full((1, 2, 8, 8), -6.0)
-    logits[0, 0, 0, 2] = 4.0  # category 0's peak, in candidate 0 (cell (0, 2) holds candidate 0's pixels (0-1, 4-5))
+    logits[0, 0, 0, 2] = 4.0  # category 0's peak, in candidate 0's partly covered cell
     logits[0, 1, 5, 5] = 1.0  # category 1's, in candidate 1
     logits[0, 1, 7, 7] = 9.0  # a higher peak of category 1 in no candidate
+    logits[0, 1, 0, 3] = 9.0  # and one beside candidate 0's cells, not in them
     scores = heatmap_scores(logits, candidates)
     assert scores.shape == (1, 3, 2)
     assert torch.allclose(scores[0, 0], torch.nn.functional.logsigmoid(torch.tensor([4.0, -6.0])))
@@ -106,6 +107,11 @@ def test_assign_slots_adds_other_cues_to_the_classifier():
     assert index.tolist() == [[0, 1]]
     heat = torch.tensor([[[-5.0, 0.0], [0.0, -5.0]]])  # the heatmap says: candidate 0 is category 1, candidate 1 category 0
     index, _ = assign_slots(logits, torch.ones(1, 2, dtype=torch.bool), slots=2, extra=heat)
+    assert index.tolist() == [[1, 0]]
+    # with a "no object" class: the cue adds to the N categories' log-probabilities (softmax over N + 1)
+    with_none = torch.tensor([[[2.0, 1.0, 0.0], [2.0, 1.5, 0.0], [0.0, 0.0, 0.0]]])
+    assert assign_slots(with_none, torch.ones(1, 3, dtype=torch.bool), slots=2)[0].tolist() == [[0, 1]]
+    index, _ = assign_slots(with_none, torch.ones(1, 3, dtype=torch.bool), slots=2, extra=torch.cat((heat, torch.full((1, 1, 2), -9.0)), 1))
     assert index.tolist() == [[1, 0]]
 
 

@@ -14,16 +14,15 @@ Prints the mean ADD / ADD-S AUC per split for each weight. Research script; see 
 import argparse
 import json
 
-import numpy as np
 import torch
 import torch.nn.functional as F
-from scipy.optimize import linear_sum_assignment
 
 from caret.crop_rotation import CropRotationNet
 from caret.crops import crop_to_camera, decode_translation, object_extent
 from caret.decode import compose_pose
 from caret.evaluate import evaluate_splits, load_model
 from caret.geometry import project
+from caret.instances import assign_slots, heatmap_scores
 from caret.models import crop_inputs
 from caret.runtime import evaluating
 
@@ -64,16 +63,15 @@ def verified_masks(model, images, out, K, points, weight):
     patches, R_crop_cam, K_crop = crop_inputs(images, candidates, K, model.config.crop)  # (B, M, ...)
     flat = patches.flatten(0, 1)
     with evaluating(model.crop_branch):
-        log_p = model.crop_branch.classify(flat).unflatten(0, (B, M)).log_softmax(-1)[..., :N]  # (B, M, N)
+        logits = model.crop_branch.classify(flat).unflatten(0, (B, M))  # (B, M, N)
     cue = torch.zeros(B, M, N)
-    if weight and args.heat:
-        logits = out["heatmap_logits"].float()  # (B, N, H/8, W/8)
-        small = F.adaptive_max_pool2d(candidates.float().flatten(0, 1)[:, None], logits.shape[-2:]).view(B, M, *logits.shape[-2:]) > 0
-        if args.heat_mode == "max":
-            cue = torch.where(small[:, :, None], F.logsigmoid(logits)[:, None], torch.tensor(-1e4)).flatten(3).amax(-1)  # (B, M, N)
-        else:
-            share = logits.flatten(2).softmax(-1).view_as(logits)  # where category n's origin is
-            cue = torch.einsum("bmhw,bnhw->bmn", small.float(), share).clamp_min(1e-6).log()
+    if weight and args.heat and args.heat_mode == "max":
+        cue = heatmap_scores(out["heatmap_logits"], candidates)  # what CaretConfig.heat_naming uses
+    elif weight and args.heat:
+        heat = out["heatmap_logits"].float()  # (B, N, H/8, W/8)
+        small = F.adaptive_max_pool2d(candidates.float().flatten(0, 1)[:, None], heat.shape[-2:]).view(B, M, *heat.shape[-2:]) > 0
+        share = heat.flatten(2).softmax(-1).view_as(heat)  # where category n's origin is
+        cue = torch.einsum("bmhw,bnhw->bmn", small.float(), share).clamp_min(1e-6).log()
     elif weight:
         signature = model.pointnet(points)  # (B, N, F)
         T_canon_obj = model.canonical(signature) if model.canonical is not None else torch.eye(4).expand(B, N, 4, 4)
@@ -88,15 +86,7 @@ def verified_masks(model, images, out, K, points, weight):
             sil = silhouettes(points[:, n, None].float().expand(B, M, -1, 3), T, K.float()[:, None].expand(B, M, 3, 3), (h, w), args.dilate)
             inter = (sil & candidates).flatten(2).sum(-1).float()
             cue[..., n] = inter / (sil | candidates).flatten(2).sum(-1).clamp_min(1)
-    score = (log_p.float() + weight * cue).numpy()
-    index, found = np.zeros((B, N), dtype=np.int64), np.zeros((B, N), dtype=bool)
-    keep = valid.numpy()
-    for b in range(B):
-        rows = np.flatnonzero(keep[b])
-        if len(rows):
-            r, c = linear_sum_assignment(-score[b, rows])
-            index[b, c], found[b, c] = rows[r], True
-    index, found = torch.from_numpy(index), torch.from_numpy(found)
+    index, found = assign_slots(logits, valid, N, weight * cue)
     return candidates.gather(1, index[..., None, None].expand(-1, -1, h, w)) & found[..., None, None]
 
 
