@@ -11,8 +11,9 @@ fast (docs/training.md, rows S). With ``CaretConfig.segmentation = "foreground"`
 Each foreground pixel then votes for the centre ``pixel + offset``; the votes are counted on a coarse grid and the
 grid's local maxima are the objects (:func:`group_instances`), so objects that touch in the image (60% of the
 objects of a ``test_known`` frame share a connected component with another) still come apart. The crop branch
-names each candidate's category from its crop, and :func:`assign_slots` gives every category slot the candidate
-its classifier prefers (a linear assignment: one object per slot, one slot per object).
+names each candidate's category from its crop, the per-category origin heatmap can vote beside it
+(:func:`heatmap_scores`, ``CaretConfig.heat_naming``), and :func:`assign_slots` gives every category slot the
+candidate it scores highest (a linear assignment: one object per slot, one slot per object).
 
 Pixel coordinates follow the project's convention (pixel centres at integers) at the mask's own resolution.
 """
