@@ -64,7 +64,7 @@ class DatasetError(CaretError, RuntimeError):
 # ---------------------------------------------------------------------------------------------
 
 
-_IMPLIED_SCENE_SETTINGS = {"physics_hz": 240}
+_IMPLIED_SCENE_SETTINGS = {"physics_hz": 240, "distractor_rolling_friction": 0.005}
 """``SceneConfig`` fields added after datasets were written without them, with the value those datasets used."""
 
 

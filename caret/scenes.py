@@ -74,6 +74,10 @@ class SceneConfig:
             120, piles were built 24% faster and whole generation ran 18% faster, objects alone resting within
             0.7 mm of the ground (docs/dataset.md); it changes every frame, so the default stays 240, under which
             every recorded result was measured.
+        distractor_rolling_friction: rolling and spinning friction of the distractors (the category objects have
+            ``_ROLLING_FRICTION``). At 0.005 the last distractor was still rolling across the ground long after the
+            pile had settled, and 17% of piles waited the whole ``settle_steps``; at 0.02 piles settle in a fifth
+            fewer steps and 2% reach the cap (docs/dataset.md). Splits written before the field existed used 0.005.
     """
 
     width: int = 256
@@ -93,6 +97,7 @@ class SceneConfig:
     settle_steps: int = 480
     redrops: int = 2
     physics_hz: int = 240
+    distractor_rolling_friction: float = 0.02
 
     def __post_init__(self):
         if self.container not in ("plane", "bin"):
@@ -103,6 +108,8 @@ class SceneConfig:
             raise ValueError(f"need 0 < near < far, got near={self.near}, far={self.far}")
         if self.physics_hz not in PHYSICS_HZ:
             raise ValueError(f"SceneConfig.physics_hz must be one of {PHYSICS_HZ} steps per second, not {self.physics_hz!r}")
+        if not 0 <= self.distractor_rolling_friction < 1:
+            raise ValueError(f"SceneConfig.distractor_rolling_friction must be in [0, 1), not {self.distractor_rolling_friction!r}")
 
     @property
     def intrinsics(self) -> np.ndarray:
@@ -763,7 +770,8 @@ class SceneRenderer:
         for path in distractors:
             position, quat = self._drop_pose(rng, 0.0)
             body = p.loadURDF(str(path), position, quat)
-            p.changeDynamics(body, -1, rollingFriction=_ROLLING_FRICTION, spinningFriction=_ROLLING_FRICTION)
+            friction = self.config.distractor_rolling_friction  # pybullet_data's distractors are one link each
+            p.changeDynamics(body, -1, rollingFriction=friction, spinningFriction=friction)
             top = self._lift_above(body, top)
             distractor_bodies.append(body)
         all_bodies = bodies + distractor_bodies

@@ -163,21 +163,25 @@ def test_other_settings_are_refused(reference, tmp_path):
     assert len(FrameStore(tmp_path / "d", "train", expect={"scene": {"width": 96}, "seed": 3})) == N  # partial is fine
 
 
-def test_a_split_written_before_physics_hz_existed_still_resumes(reference, tmp_path):
-    """Datasets written before ``SceneConfig.physics_hz`` (all at 240 Hz) have no such key: they resume at 240 and
-    refuse 120, whose frames would differ."""
+def test_a_split_written_before_later_scene_fields_still_resumes(reference, tmp_path):
+    """Datasets written before ``SceneConfig.physics_hz`` and ``distractor_rolling_friction`` have no such keys: they
+    resume with the values they were made with (240 Hz, 0.005) and refuse others, whose frames would differ."""
     import shutil
 
     shutil.copytree(reference, tmp_path / "d")
     path = tmp_path / "d" / "train" / "split.json"
     record = read_json(path)
     assert record["scene"].pop("physics_hz") == 240
+    assert record["scene"].pop("distractor_rolling_friction") == SCENE.distractor_rolling_friction
     write_json(path, record)
-    assert generate(tmp_path / "d", SPEC, N, catalog=CATALOG, workers=1, progress=False).skipped == N
-    assert SplitSpec.from_json(record).scene.physics_hz == 240
-    faster = SplitSpec("train", "train", seed=3, frames_per_scene=4, scene=dataclasses.replace(SCENE, physics_hz=120))
+    old = SplitSpec.from_json(record)
+    assert old.scene.physics_hz == 240 and old.scene.distractor_rolling_friction == 0.005
+    assert generate(tmp_path / "d", old, N, catalog=CATALOG, workers=1, progress=False).skipped == N
+    faster = SplitSpec("train", "train", seed=3, frames_per_scene=4, scene=dataclasses.replace(old.scene, physics_hz=120))
     with pytest.raises(DatasetError, match="scene.physics_hz: 240 on disk, 120 asked for"):
         generate(tmp_path / "d", faster, N, catalog=CATALOG, workers=1, progress=False)
+    with pytest.raises(DatasetError, match="scene.distractor_rolling_friction: 0.005 on disk, 0.02 asked for"):
+        generate(tmp_path / "d", SPEC, N, catalog=CATALOG, workers=1, progress=False)
 
 
 def test_split_spec_validation():

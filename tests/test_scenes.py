@@ -262,3 +262,30 @@ def test_objects_rest_on_the_ground_at_120_hz_too(tmp_path):
             for i, instance in enumerate(catalog.instances("train", category)):
                 pile = renderer.build_pile([instance], [], np.random.default_rng([5, c, i]))
                 assert abs(height_above_ground(instance, pile.T_world_objs[0])) <= 1e-3, instance.instance_id
+
+
+def test_distractors_that_roll_less_let_piles_settle_sooner(tmp_path):
+    """The distractors' rolling friction reaches pybullet, and with the default (0.02) the same piles come to rest
+    in fewer physics steps than at the 0.005 of earlier datasets, whose last distractor kept rolling."""
+    import pybullet
+
+    from caret.scenes import choose_scene
+    from caret.shapes import CATEGORIES, build_catalog, distractor_paths
+
+    catalog, distractors = build_catalog(n_train=2, n_val=1, n_test=1), distractor_paths()
+    pool = {c: catalog.instances("train", c) for c in CATEGORIES}
+    steps = {}
+    for friction in (0.005, SceneConfig().distractor_rolling_friction):
+        config = SceneConfig(distractor_rolling_friction=friction)
+        with SceneRenderer(config, tmp_path) as renderer:
+            real, count = renderer.client.stepSimulation, [0]
+            renderer.client.stepSimulation = lambda: count.__setitem__(0, count[0] + 1) or real()
+            for k in range(16):
+                rng = np.random.default_rng([11, k])
+                pile = renderer.build_pile(*choose_scene(rng, pool, distractors, config), rng)
+                info = renderer.client.getDynamicsInfo(pile.all_bodies[-1], -1)
+                assert info[6] == pytest.approx(friction) and info[7] == pytest.approx(friction)  # rolling, spinning
+            steps[friction] = count[0]
+    assert steps[0.02] < 0.95 * steps[0.005], steps  # 5540 against 6320 steps when written
+    with pytest.raises(ValueError, match="distractor_rolling_friction"):
+        SceneConfig(distractor_rolling_friction=-0.1)
