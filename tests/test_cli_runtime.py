@@ -68,11 +68,16 @@ def test_bench_rotations_prints_figures(capsys, monkeypatch):
     assert out.splitlines()[0].startswith("caret bench rotations: measuring")  # a line before the (long) measurement
 
 
-def test_generate_offers_the_physics_rates_the_scenes_take():
+def test_generate_offers_the_physics_settings_the_scenes_take():
     from caret.scenes import PHYSICS_HZ
 
     generate = build_parser()._subparsers._group_actions[0].choices["generate"]
     assert next(a for a in generate._actions if a.dest == "physics_hz").choices == PHYSICS_HZ
+    from caret.scenes import SceneConfig
+
+    defaults = {a.dest: a.default for a in generate._actions}
+    assert defaults["physics_hz"] == SceneConfig().physics_hz
+    assert defaults["distractor_rolling_friction"] == SceneConfig().distractor_rolling_friction
 
 
 def test_generate_profile_finds_where_a_frames_time_goes(monkeypatch):

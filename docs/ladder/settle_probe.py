@@ -1,6 +1,6 @@
 """How many physics steps the piles of a split take to settle (docs/dataset.md, the generation profile).
 
-    python docs/ladder/settle_probe.py --piles 60 --warmup 40
+    python docs/ladder/settle_probe.py --piles 60 --warmup 40 [--distractor-rolling-friction 0.005]
 
 Builds piles of the default train scene (4 categories + 2 distractors) in one process, as the generator does,
 and counts the steps of each settling (the generator steps until every body is at rest, at most
@@ -37,8 +37,10 @@ def main() -> None:
     parser.add_argument("--piles", type=int, default=60)
     parser.add_argument("--warmup", type=int, default=40, help="piles first built to fill the convex-part cache")
     parser.add_argument("--physics-hz", type=int, default=240)
+    parser.add_argument("--distractor-rolling-friction", type=float, default=SceneConfig.distractor_rolling_friction)
     args = parser.parse_args()
-    catalog, config = build_catalog(), SceneConfig(physics_hz=args.physics_hz)
+    catalog = build_catalog()
+    config = SceneConfig(physics_hz=args.physics_hz, distractor_rolling_friction=args.distractor_rolling_friction)
     pool = {c: catalog.instances("train", c) for c in CATEGORIES}
     distractors = distractor_paths()
     piled = {c: [] for c in CATEGORIES}
@@ -53,9 +55,9 @@ def main() -> None:
             for instance, T in zip(pile.instances, pile.T_world_objs):
                 piled[instance.category].append(1000 * height_above_ground(instance, T))
         seconds = time.perf_counter() - start
+        steps = np.array(renderer.steps)  # the piles' settlings only, not those of the objects dropped alone below
         alone = {c: [1000 * height_above_ground(o, renderer.build_pile([o], [], np.random.default_rng([0, i])).T_world_objs[0])
                      for i, o in enumerate(pool[c])] for c in CATEGORIES}  # fmt: skip
-    steps = np.array(renderer.steps)
     print(f"{args.physics_hz} Hz, {args.piles} piles ({len(steps)} settlings, re-drops included): steps of 1/240 s mean {steps.mean():.0f}, "
           f"10/50/90% {np.percentile(steps, 10):.0f} / {np.percentile(steps, 50):.0f} / {np.percentile(steps, 90):.0f}, "
           f"at the cap of {config.settle_steps}: {np.mean(steps >= config.settle_steps):.0%}; build_pile {1000 * seconds / args.piles:.0f} ms a pile")
