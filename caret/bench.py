@@ -61,8 +61,8 @@ def bench_rotations(batch: int = 65536, points: int = 500, poses: int = 256, **_
     return "\n".join(lines)
 
 
-def _bench_dataset(root, frames: int, workers: int, size: int):
-    """Write ``frames`` frames at ``size`` x ``size`` into ``root``: (report, seconds for the models)."""
+def _bench_dataset(root, frames: int, workers: int, size: int, split: str = "train"):
+    """Write ``frames`` frames at ``size`` x ``size`` into split ``split`` of ``root``: (report, seconds for the models)."""
     from caret.dataset import SplitSpec, generate, write_models
     from caret.scenes import SceneConfig
     from caret.shapes import build_catalog
@@ -71,20 +71,24 @@ def _bench_dataset(root, frames: int, workers: int, size: int):
     start = time.perf_counter()
     write_models(Path(root), catalog)  # once per dataset: not part of the frame rate
     models_seconds = time.perf_counter() - start
-    spec = SplitSpec("train", "train", seed=0, scene=SceneConfig(width=size, height=size, focal=280.0 * size / 256))
+    spec = SplitSpec(split, "train", seed=0 if split == "train" else 1, scene=SceneConfig(width=size, height=size, focal=280.0 * size / 256))
     return generate(root, spec, frames, catalog=catalog, workers=workers, progress=False), models_seconds
 
 
 def bench_generate(frames: int = 64, workers: int = 2, size: int = 256, data: str | None = None) -> str:
-    """Frames per second of dataset generation (default scene: 4 categories + 2 distractors, shadows)."""
+    """Frames per second of dataset generation (default scene: 4 categories + 2 distractors, shadows): in a new
+    dataset, where each worker makes the convex parts of every shape it meets for the first time, and then in a
+    second split of the same dataset, which reads them from its cache, as a long run mostly does."""
     with tempfile.TemporaryDirectory() as tmp:
-        report, models_seconds = _bench_dataset(tmp, frames, workers, size)
+        cold, models_seconds = _bench_dataset(tmp, frames, workers, size)
+        warm, _ = _bench_dataset(tmp, frames, workers, size, split="train_again")
     return "\n".join(
         [
             f"generate: {frames} frames, {size}x{size}, 6 objects (4 categories + 2 distractors), shadows, {workers} worker(s)",
             f"  models written once per dataset: {models_seconds:.1f} s",
-            f"  frames: {report.seconds:.1f} s incl. worker start-up -> {report.frames_per_second:.2f} frames/s",
-            f"  1000 frames would take about {1000 / report.frames_per_second / 60:.1f} min",
+            f"  frames, new dataset: {cold.seconds:.1f} s incl. worker start-up -> {cold.frames_per_second:.2f} frames/s",
+            f"  frames, a second split (convex parts cached): {warm.seconds:.1f} s -> {warm.frames_per_second:.2f} frames/s",
+            f"  1000 frames would take about {1000 / warm.frames_per_second / 60:.1f} min",
         ]
     )
 
