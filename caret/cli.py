@@ -199,7 +199,7 @@ def _add_quickstart(sub: argparse._SubParsersAction) -> None:
 
 
 def _generate(args: argparse.Namespace) -> int:
-    from caret.dataset import SplitSpec, check_existing, generate, repair, stale_scene_files
+    from caret.dataset import SplitSpec, check_existing, generate, repair, resumed_scene, stale_scene_files
     from caret.scenes import SceneConfig
     from caret.shapes import build_catalog
 
@@ -212,8 +212,10 @@ def _generate(args: argparse.Namespace) -> int:
     scene = SceneConfig(
         width=args.size, height=args.size, focal=args.focal * args.size / 256, per_category=args.per_category,
         distractors=args.distractors, container=args.container, shadows=not args.no_shadows, physics_hz=args.physics_hz,
-        distractor_rolling_friction=args.distractor_rolling_friction,
+        **({} if args.distractor_rolling_friction is None else {"distractor_rolling_friction": args.distractor_rolling_friction}),
     )  # fmt: skip
+    chosen = () if args.distractor_rolling_friction is None else ("distractor_rolling_friction",)
+    scene = resumed_scene(out, args.split, scene, chosen)  # a split made under an earlier default resumes with it
     spec = SplitSpec(args.split, instances, args.seed, args.frames_per_scene, scene)
     n_train, n_val, n_test = args.catalog
     catalog = build_catalog(seed=args.catalog_seed, frames=args.frames, n_train=n_train, n_val=n_val, n_test=n_test, meshes=args.meshes)
@@ -257,8 +259,9 @@ def _add_generate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--no-shadows", action="store_true")
     p.add_argument("--physics-hz", type=int, choices=(120, 240, 480, 960), default=240,  # caret.scenes.PHYSICS_HZ, not imported: +3 s to start
                    help="physics steps per second: 120 generated 18%% faster, objects alone within 0.7 mm of the ground (docs/dataset.md); every recorded result used 240")
-    p.add_argument("--distractor-rolling-friction", type=_number(float, 0, 1), default=0.02,  # SceneConfig's default
-                   help="the distractors' rolling friction: 0.02 settles piles in a fifth fewer steps; datasets before 2026-12-17 used 0.005")
+    p.add_argument("--distractor-rolling-friction", type=_number(float, 0, 1), default=None,
+                   help="the distractors' rolling friction (default: an existing split's own, else 0.02, which settles piles in a fifth "
+                        "fewer steps; splits whose split.json lacks the field used 0.005)")
     p.add_argument("--frames", choices=("prealigned", "permuted", "scattered"), default="prealigned", help="authoring frames of the shapes")
     p.add_argument("--catalog-seed", type=SEED, default=0, help="seed of the shapes")
     p.add_argument("--meshes", default=None, help="your own meshes: a folder with a manifest.json (category, symmetry, scale, split per file) instead of the parametric shapes")

@@ -67,6 +67,10 @@ class DatasetError(CaretError, RuntimeError):
 _IMPLIED_SCENE_SETTINGS = {"physics_hz": 240, "distractor_rolling_friction": 0.005}
 """``SceneConfig`` fields added after datasets were written without them, with the value those datasets used."""
 
+_CHANGED_SCENE_DEFAULTS = ("distractor_rolling_friction",)
+"""``SceneConfig`` fields whose default is not the value earlier datasets used: :func:`resumed_scene` takes them
+from a split already on disk, so that rerunning a command resumes it instead of being refused."""
+
 
 @dataclass(frozen=True)
 class SplitSpec:
@@ -203,6 +207,21 @@ def check_existing(root: str | Path, spec: SplitSpec, catalog: Catalog) -> None:
         _check_catalog(root, catalog)
     if (root / spec.split / "split.json").exists():
         _check_record(root / spec.split / "split.json", spec.to_json(), "split settings")
+
+
+def resumed_scene(root: str | Path, split: str, scene: SceneConfig, chosen: Iterable[str] = ()) -> SceneConfig:
+    """``scene`` with the fields of :data:`_CHANGED_SCENE_DEFAULTS` that the caller did not set (``chosen``: the
+    names it did) taken from split ``split`` of ``root`` where that split exists: a split written before a default
+    changed resumes with the value it was made with. Without such a split, or when its ``split.json`` cannot be
+    read (:func:`check_existing` then says why), ``scene`` as given."""
+    path = Path(root) / split / "split.json"
+    try:
+        stored = SplitSpec.from_json(read_json(path)).scene if path.is_file() else None
+    except CaretError:
+        stored = None
+    if stored is None:
+        return scene
+    return dataclasses.replace(scene, **{name: getattr(stored, name) for name in _CHANGED_SCENE_DEFAULTS if name not in set(chosen)})
 
 
 def _check_catalog(root: Path, catalog: Catalog) -> None:

@@ -18,7 +18,7 @@ from pathlib import Path
 import torch
 
 from caret import viz
-from caret.dataset import PoseDataset, SplitSpec, generate
+from caret.dataset import PoseDataset, SplitSpec, generate, resumed_scene
 from caret.evaluate import SHIPPED_CHECKPOINT, evaluate_splits, format_report, frame_overlay, load_model, write_report
 from caret.io import write_bytes
 from caret.scenes import SceneConfig
@@ -68,14 +68,15 @@ def run_quickstart(out: str | Path, config: QuickstartConfig = QuickstartConfig(
     data = out / "data"
     n_test = 4 if config.smoke else config.test_frames
     for split, instances, seed in (("test_known", "train", config.seed), ("test", "test", config.seed + 1)):
-        spec = SplitSpec(split, instances, seed=seed, frames_per_scene=1000, scene=SceneConfig())
+        spec = SplitSpec(split, instances, seed=seed, frames_per_scene=1000, scene=resumed_scene(data, split, SceneConfig()))
         log(f"[{time.perf_counter() - began:5.0f} s] rendering {n_test} frames of {split} ({'known' if instances == 'train' else 'unknown'} instances)")
         generate(data, spec, n_test, catalog=catalog, workers=1 if config.smoke else config.workers, progress=progress)
     if config.train:
         train_config = _train_config(config)
         n_train = 8 if config.smoke else config.train_frames
         log(f"[{time.perf_counter() - began:5.0f} s] rendering {n_train} training frames, then {train_config.epochs} epochs of {train_config.frames_per_epoch}")
-        generate(data, SplitSpec("train", "train", seed=config.seed + 2, frames_per_scene=1000, scene=SceneConfig()), n_train, catalog=catalog, workers=1 if config.smoke else config.workers, progress=progress)
+        spec = SplitSpec("train", "train", seed=config.seed + 2, frames_per_scene=1000, scene=resumed_scene(data, "train", SceneConfig()))
+        generate(data, spec, n_train, catalog=catalog, workers=1 if config.smoke else config.workers, progress=progress)
         run = out / "run"
         train(data, run, train_config, resume=(run / "last.pt").exists(), progress=progress)
         checkpoint = run / "last.pt"

@@ -76,8 +76,9 @@ class SceneConfig:
             every recorded result was measured.
         distractor_rolling_friction: rolling and spinning friction of the distractors (the category objects have
             ``_ROLLING_FRICTION``). At 0.005 the last distractor was still rolling across the ground long after the
-            pile had settled, and 17% of piles waited the whole ``settle_steps``; at 0.02 piles settle in a fifth
-            fewer steps and 2% reach the cap (docs/dataset.md). Splits written before the field existed used 0.005.
+            pile had settled, and 17% of the settlings waited the whole ``settle_steps``; at 0.02 piles settle in a
+            fifth fewer steps and 2% reach the cap (docs/dataset.md). Splits written before the field existed used
+            0.005 (``caret.dataset.resumed_scene`` resumes them with it).
     """
 
     width: int = 256

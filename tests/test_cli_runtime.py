@@ -77,7 +77,8 @@ def test_generate_offers_the_physics_settings_the_scenes_take():
 
     defaults = {a.dest: a.default for a in generate._actions}
     assert defaults["physics_hz"] == SceneConfig().physics_hz
-    assert defaults["distractor_rolling_friction"] == SceneConfig().distractor_rolling_friction
+    friction = next(a for a in generate._actions if a.dest == "distractor_rolling_friction")
+    assert friction.default is None and f"else {SceneConfig().distractor_rolling_friction}," in friction.help  # a split's own, else
 
 
 def test_generate_profile_finds_where_a_frames_time_goes(monkeypatch):

@@ -17,6 +17,7 @@ import trimesh
 import torch
 
 from caret.dataset import (
+    resumed_scene,
     DatasetError,
     FrameStore,
     MixedDataset,
@@ -182,6 +183,31 @@ def test_a_split_written_before_later_scene_fields_still_resumes(reference, tmp_
         generate(tmp_path / "d", faster, N, catalog=CATALOG, workers=1, progress=False)
     with pytest.raises(DatasetError, match="scene.distractor_rolling_friction: 0.005 on disk, 0.02 asked for"):
         generate(tmp_path / "d", SPEC, N, catalog=CATALOG, workers=1, progress=False)
+
+
+def test_a_rerun_resumes_a_split_made_under_an_earlier_default(reference, tmp_path, capsys):
+    """A split written when the distractors' friction was 0.005 (no such key in split.json): ``resumed_scene`` takes
+    that value unless the caller chose one, so the same ``generate`` command resumes it; a chosen other value is
+    refused, as any other setting that differs."""
+    import shutil
+
+    from caret.cli import main
+
+    shutil.copytree(reference, tmp_path / "d")
+    path = tmp_path / "d" / "train" / "split.json"
+    record = read_json(path)
+    del record["scene"]["distractor_rolling_friction"]
+    write_json(path, record)
+    assert resumed_scene(tmp_path / "d", "train", SCENE).distractor_rolling_friction == 0.005
+    assert resumed_scene(tmp_path / "d", "train", SCENE, chosen=["distractor_rolling_friction"]) == SCENE
+    assert resumed_scene(tmp_path / "d", "test", SCENE) == SCENE  # no such split: as given
+    command = ["generate", "--out", str(tmp_path / "d"), "--split", "train", "--scenes", str(N), "--seed", "3", "--frames-per-scene", "4",
+               "--size", "96", "--distractors", "1", "--catalog", "2", "1", "1", "--workers", "1", "--quiet"]  # fmt: skip
+    assert main(command) == 0
+    assert f"wrote 0 frame(s), {N} already there" in capsys.readouterr().out
+    assert read_json(path) == record
+    assert main([*command, "--distractor-rolling-friction", "0.02"]) != 0
+    assert "scene.distractor_rolling_friction: 0.005 on disk, 0.02 asked for" in capsys.readouterr().err
 
 
 def test_split_spec_validation():

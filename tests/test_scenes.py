@@ -267,8 +267,6 @@ def test_objects_rest_on_the_ground_at_120_hz_too(tmp_path):
 def test_distractors_that_roll_less_let_piles_settle_sooner(tmp_path):
     """The distractors' rolling friction reaches pybullet, and with the default (0.02) the same piles come to rest
     in fewer physics steps than at the 0.005 of earlier datasets, whose last distractor kept rolling."""
-    import pybullet
-
     from caret.scenes import choose_scene
     from caret.shapes import CATEGORIES, build_catalog, distractor_paths
 
@@ -283,8 +281,9 @@ def test_distractors_that_roll_less_let_piles_settle_sooner(tmp_path):
             for k in range(16):
                 rng = np.random.default_rng([11, k])
                 pile = renderer.build_pile(*choose_scene(rng, pool, distractors, config), rng)
-                info = renderer.client.getDynamicsInfo(pile.all_bodies[-1], -1)
-                assert info[6] == pytest.approx(friction) and info[7] == pytest.approx(friction)  # rolling, spinning
+                for body in pile.all_bodies[len(pile.bodies) :]:  # the distractors
+                    info = renderer.client.getDynamicsInfo(body, -1)
+                    assert info[6] == pytest.approx(friction) and info[7] == pytest.approx(friction)  # rolling, spinning
             steps[friction] = count[0]
     assert steps[0.02] < 0.95 * steps[0.005], steps  # 5540 against 6320 steps when written
     with pytest.raises(ValueError, match="distractor_rolling_friction"):

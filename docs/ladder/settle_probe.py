@@ -53,14 +53,15 @@ def main() -> None:
             instances, extra = choose_scene(rng, pool, distractors, config)
             pile = renderer.build_pile(instances, extra, rng)
             for instance, T in zip(pile.instances, pile.T_world_objs):
-                piled[instance.category].append(1000 * height_above_ground(instance, T))
+                if k >= args.warmup:
+                    piled[instance.category].append(1000 * height_above_ground(instance, T))
         seconds = time.perf_counter() - start
         steps = np.array(renderer.steps)  # the piles' settlings only, not those of the objects dropped alone below
         alone = {c: [1000 * height_above_ground(o, renderer.build_pile([o], [], np.random.default_rng([0, i])).T_world_objs[0])
                      for i, o in enumerate(pool[c])] for c in CATEGORIES}  # fmt: skip
     print(f"{args.physics_hz} Hz, {args.piles} piles ({len(steps)} settlings, re-drops included): steps of 1/240 s mean {steps.mean():.0f}, "
           f"10/50/90% {np.percentile(steps, 10):.0f} / {np.percentile(steps, 50):.0f} / {np.percentile(steps, 90):.0f}, "
-          f"at the cap of {config.settle_steps}: {np.mean(steps >= config.settle_steps):.0%}; build_pile {1000 * seconds / args.piles:.0f} ms a pile")
+          f"settlings at the cap of {config.settle_steps}: {np.mean(steps >= config.settle_steps):.0%}; build_pile {1000 * seconds / args.piles:.0f} ms a pile")
     for c in CATEGORIES:
         a, b = np.array(alone[c]), np.array(piled[c])
         print(f"  {c:<8} lowest vertex alone (mm): median {np.median(a):.2f}, range [{a.min():.2f}, {a.max():.2f}]; "
