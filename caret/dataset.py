@@ -106,7 +106,7 @@ class SplitSpec:
         try:
             scene = SceneConfig(**{**_IMPLIED_SCENE_SETTINGS, **{k: tuple(v) if isinstance(v, list) else v for k, v in record["scene"].items()}})
             return cls(record["split"], record["instances"], record["seed"], record["frames_per_scene"], scene)
-        except (KeyError, TypeError) as err:
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise DatasetError(
                 f"split.json does not describe a split of this caret version ({err!r}): regenerate the split"
             ) from None
@@ -134,9 +134,12 @@ def _describe_mismatch(found: dict, expected: dict, prefix: str = "", partial: b
 def _check_record(path: Path, expected: dict, what: str) -> None:
     """Raise a :class:`DatasetError` listing the differences if ``path`` holds other settings than ``expected``."""
     found = read_json(path)
-    if isinstance(found, dict) and isinstance(found.get("scene"), dict):  # a split.json of an earlier caret
+    if not isinstance(found, dict):
+        raise DatasetError(f"{path} does not hold {what} (a JSON object, as generate writes it; found {type(found).__name__}): "
+                           "restore it, or generate into a new --out folder")  # fmt: skip
+    if isinstance(found.get("scene"), dict):  # a split.json of an earlier caret
         found["scene"] = {**_IMPLIED_SCENE_SETTINGS, **found["scene"]}
-    if isinstance(found, dict) and "format_version" in expected and found.get("format_version") != expected["format_version"]:
+    if "format_version" in expected and found.get("format_version") != expected["format_version"]:
         raise DatasetError(f"{path.parent} was written by another caret (dataset format version {found.get('format_version')}; "
                            f"this one writes {expected['format_version']}, see caret.dataset.FORMAT_VERSION): it still reads, "
                            "but new frames would not match it; generate into a new --out folder")  # fmt: skip
@@ -145,8 +148,8 @@ def _check_record(path: Path, expected: dict, what: str) -> None:
     differences = _describe_mismatch(found, expected)
     if differences:
         raise DatasetError(
-            f"{path} was written with other {what} than asked for:\n  " + "\n  ".join(differences)
-            + "\nUse the same settings to add to or complete it, or write to another --out folder."
+            f"{path} was written with other {what} than asked for: " + "; ".join(differences)
+            + ". Use the same settings to add to or complete it, or write to another --out folder."
         )
 
 
@@ -205,8 +208,12 @@ def check_existing(root: str | Path, spec: SplitSpec, catalog: Catalog) -> None:
     _refuse_foreign_folder(root)
     if (root / "dataset.json").exists():
         _check_catalog(root, catalog)
-    if (root / spec.split / "split.json").exists():
-        _check_record(root / spec.split / "split.json", spec.to_json(), "split settings")
+    split_dir = root / spec.split
+    if (split_dir / "split.json").exists():
+        _check_record(split_dir / "split.json", spec.to_json(), "split settings")
+    elif next(split_dir.glob("*/frame_gt/*.json"), None) is not None:  # new frames would join others of unknown settings
+        raise DatasetError(f"{split_dir} holds frames but no split.json, so the settings they were made with are unknown: "
+                           f"restore its split.json, or delete the folder {split_dir} and generate the split again")  # fmt: skip
 
 
 def resumed_scene(root: str | Path, split: str, scene: SceneConfig, chosen: Iterable[str] = ()) -> SceneConfig:
@@ -710,6 +717,8 @@ class FrameStore:
         self.root = Path(root)
         self.split_dir = self.root / split
         if not (self.root / "dataset.json").exists():
+            if (self.root / "split.json").exists():
+                raise DatasetError(f"{self.root} is a split folder of a dataset, not the dataset: give its parent, {self.root.parent}")
             raise DatasetError(
                 f"{self.root} is not a caret dataset (no dataset.json): check the path, or create it with "
                 f"`python -m caret generate --out {self.root} --split {split}`"
@@ -759,8 +768,9 @@ class FrameStore:
 
     def _index_scene(self, scene_dir: Path):
         names = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json")
-        if not all((scene_dir / n).exists() for n in names):
-            raise DatasetError(f"{scene_dir} is unfinished (no {names[0]}): rerun the generate command to complete it")
+        missing = [n for n in names if not (scene_dir / n).exists()]
+        if missing:
+            raise DatasetError(f"{scene_dir} is unfinished (no {', '.join(missing)}): rerun the generate command to complete it")
         try:
             gt, camera, info = (read_json(scene_dir / n) for n in names)
         except ValueError as err:

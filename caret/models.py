@@ -16,6 +16,7 @@ canonical module (``T_canon_obj = I``). There are no ImageNet weights here: ever
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import torch
@@ -100,8 +101,8 @@ class CaretConfig:
             raise ValueError(f"segmentation must be 'category' or 'foreground', not {self.segmentation!r}")
         if self.segmentation == "foreground" and self.rotation_input != "crop":
             raise ValueError("segmentation='foreground' names its objects with the crop branch: set rotation_input='crop' too")
-        if not self.heat_naming >= 0:
-            raise ValueError(f"heat_naming is a weight, at least 0; got {self.heat_naming}")
+        if not 0 <= self.heat_naming < math.inf:
+            raise ValueError(f"heat_naming is a weight, a finite number at least 0; got {self.heat_naming}")
         if self.heat_naming and self.segmentation != "foreground":
             raise ValueError("heat_naming weighs the heatmap when the foreground's candidates are named: set segmentation='foreground' too")
         if self.crop.reject and self.segmentation != "foreground":

@@ -109,7 +109,8 @@ class SceneConfig:
             raise ValueError(f"need 0 < near < far, got near={self.near}, far={self.far}")
         if self.physics_hz not in PHYSICS_HZ:
             raise ValueError(f"SceneConfig.physics_hz must be one of {PHYSICS_HZ} steps per second, not {self.physics_hz!r}")
-        if not 0 <= self.distractor_rolling_friction <= 1:
+        friction = self.distractor_rolling_friction
+        if isinstance(friction, bool) or not isinstance(friction, (int, float)) or not 0 <= friction <= 1:
             raise ValueError(f"SceneConfig.distractor_rolling_friction must be in [0, 1], not {self.distractor_rolling_friction!r}")
 
     @property

@@ -625,10 +625,12 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
     Raises:
         CheckpointError: for a missing, corrupt or mismatched checkpoint, with what to do.
     """
+    if Path(path).is_dir():
+        raise CheckpointError(f"{path} is a folder: give the checkpoint file in it (a run's is {Path(path) / 'last.pt'})")
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise CheckpointError(f"{path} does not exist: train first, or drop --resume") from None
+        raise CheckpointError(f"{path} does not exist: give a checkpoint file (a run's last.pt, or data/checkpoints/caret_cpu.pt), or train first") from None
     except Exception as err:  # torch raises several types for a damaged file
         raise CheckpointError(f"{path} is not a readable checkpoint ({type(err).__name__}: {err}); delete it, or restore a copy") from None
     if not isinstance(state, dict) or state.get("format") != 1:

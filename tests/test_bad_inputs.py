@@ -86,6 +86,9 @@ CORRUPTIONS = {
     "no_models_info": lambda root: (root / "models" / "models_info.json").unlink(),
     "broken_points": lambda root: next((root / "models_points").glob("*.npy")).write_bytes(b"not numpy"),
     "no_split_json": lambda root: (root / "train" / "split.json").unlink(),
+    "split_json_a_list": lambda root: (root / "train" / "split.json").write_text("[]"),
+    "friction_true": lambda root: _edit_json(root / "train" / "split.json", lambda r: r["scene"].__setitem__("distractor_rolling_friction", True)),
+    "no_scene_camera": lambda root: _scene_json(root, "scene_camera.json").unlink(),
 }
 
 G = ["generate", "--quiet", "--workers", "1", "--catalog", "2", "1", "1"]
@@ -113,6 +116,10 @@ CASES = [
     ("generate into the user's folder", lambda w: [*G, "--out", f"{w}/user", "--scenes", "1"]),
     ("generate into a dataset with another catalog", lambda w: [*G[:-4], "--catalog", "3", "1", "1", "--out", f"{w}/data", "--scenes", "1"]),
     ("generate a split with other settings", lambda w: [*G, "--out", f"{w}/data", "--scenes", "4", "--seed", "6"]),
+    ("generate a split whose split.json is gone", lambda w: [*G, "--out", f"{w}/bad_no_split_json", "--scenes", "5"]),
+    ("generate a split whose split.json is a list", lambda w: [*G, "--out", f"{w}/bad_split_json_a_list", "--scenes", "5"]),
+    ("generate a split whose friction is true", lambda w: [*G, "--out", f"{w}/bad_friction_true", "--scenes", "5"]),
+    ("generate friction above 1", lambda w: [*G, "--out", f"{w}/new", "--distractor-rolling-friction", "2"]),
     # train
     ("train epochs zero", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--epochs", "0"]),
     ("train beta negative", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--beta", "-1"]),
@@ -122,6 +129,7 @@ CASES = [
     ("train unknown preset", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--preset", "huge"]),
     ("train crop preset with quaternions", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--preset", "cpu", "--rotation", "quat"]),
     ("train missing dataset", lambda w: ["train", "--quiet", "--data", f"{w}/nothing", "--out", f"{w}/r"]),
+    ("train on a split folder", lambda w: ["train", "--quiet", "--data", f"{w}/data/train", "--out", f"{w}/r"]),
     ("train missing split", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--split", "val", "--out", f"{w}/r"]),
     ("train out is a file", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/notes.txt"]),
     ("train out inside the dataset", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/data/train/run"]),
@@ -138,6 +146,7 @@ CASES = [
     ("evaluate batch size zero", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--batch-size", "0"]),
     ("evaluate limit zero", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--limit", "0"]),
     ("evaluate missing checkpoint", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/none.pt", "--data", f"{w}/data", "--splits", "train"]),
+    ("evaluate a run folder as checkpoint", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run", "--data", f"{w}/data", "--splits", "train", "--out", f"{w}/e.json"]),
     ("evaluate truncated checkpoint", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/truncated.pt", "--data", f"{w}/data", "--splits", "train", "--out", f"{w}/e.json"]),
     ("evaluate a JSON file as checkpoint", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/report.json", "--data", f"{w}/data", "--splits", "train", "--out", f"{w}/e.json"]),
     ("evaluate out is the checkpoint", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--splits", "train", "--out", f"{w}/run/last.pt"]),

@@ -280,8 +280,9 @@ def test_heat_naming_lets_the_heatmap_name_the_candidates(tiny, monkeypatch):
     so where the classifier swaps two objects and the heatmap marks them right, the slots follow the heatmap."""
     with pytest.raises(ValueError, match="segmentation='foreground'"):
         replace(CONFIG, heat_naming=1.0)
-    with pytest.raises(ValueError, match="at least 0"):
-        replace(CONFIG, segmentation="foreground", heat_naming=-1.0)
+    for weight in (-1.0, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="a finite number at least 0"):
+            replace(CONFIG, segmentation="foreground", heat_naming=weight)
     batch = first_batch(tiny)
     B, N = batch["image"].shape[0], CONFIG.num_categories
     h = w = batch["image"].shape[-1] // 2
