@@ -155,11 +155,13 @@ class TrainConfig:
         if not 0 <= self.point_noise_deg <= 180:
             raise ValueError(f"point_noise_deg must be 0 to 180 degrees, not {self.point_noise_deg}")
         if not 0 <= self.seed < 2**32 or min(self.workers, self.first_stage_epochs, self.true_crop_epochs, self.freeze_canonical_after or 0) < 0:
-            raise ValueError(f"seed (0 to 2^32 - 1), workers, first_stage_epochs, true_crop_epochs and freeze_canonical_after must be >= 0: {self}")
+            values = (self.seed, self.workers, self.first_stage_epochs, self.true_crop_epochs, self.freeze_canonical_after)
+            raise ValueError(f"seed (0 to 2^32 - 1), workers, first_stage_epochs, true_crop_epochs and freeze_canonical_after must be >= 0: {values}")
         if self.warmup_steps < 0 or not self.weight_decay >= 0:
             raise ValueError(f"warmup_steps and weight_decay must be >= 0: {self.warmup_steps}, {self.weight_decay}")
         if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
-            raise ValueError(f"epochs, frames_per_epoch, batch_size and the point counts must be >= 1: {self}")
+            counts = (self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats)
+            raise ValueError(f"epochs, frames_per_epoch, batch_size, num_points, canonical_points and crop_repeats must be >= 1: {counts}")
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
