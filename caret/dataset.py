@@ -222,13 +222,14 @@ def resumed_scene(root: str | Path, split: str, scene: SceneConfig, chosen: Iter
     changed resumes with the value it was made with. Without such a split, or when its ``split.json`` cannot be
     read (:func:`check_existing` then says why), ``scene`` as given."""
     path = Path(root) / split / "split.json"
-    try:
-        stored = SplitSpec.from_json(read_json(path)).scene if path.is_file() else None
-    except CaretError:
-        stored = None
-    if stored is None:
+    if not path.is_file():
         return scene
-    return dataclasses.replace(scene, **{name: getattr(stored, name) for name in _CHANGED_SCENE_DEFAULTS if name not in set(chosen)})
+    try:
+        stored = SplitSpec.from_json(read_json(path)).scene
+    except CaretError:
+        return scene
+    chosen = set(chosen)
+    return dataclasses.replace(scene, **{name: getattr(stored, name) for name in _CHANGED_SCENE_DEFAULTS if name not in chosen})
 
 
 def _check_catalog(root: Path, catalog: Catalog) -> None:

@@ -111,7 +111,7 @@ class SceneConfig:
             raise ValueError(f"SceneConfig.physics_hz must be one of {PHYSICS_HZ} steps per second, not {self.physics_hz!r}")
         friction = self.distractor_rolling_friction
         if isinstance(friction, bool) or not isinstance(friction, (int, float)) or not 0 <= friction <= 1:
-            raise ValueError(f"SceneConfig.distractor_rolling_friction must be in [0, 1], not {self.distractor_rolling_friction!r}")
+            raise ValueError(f"SceneConfig.distractor_rolling_friction must be a number in [0, 1], not {friction!r}")
 
     @property
     def intrinsics(self) -> np.ndarray:

@@ -697,6 +697,8 @@ def train(
     start_epoch = 0
     checkpoint = out / "last.pt"
     if resume:
+        if not checkpoint.exists():
+            raise CheckpointError(f"{checkpoint} does not exist, so there is nothing to resume: drop --resume to start the run")
         state = load_checkpoint(checkpoint, config)
         if state.get("kind") == "weights":
             raise CheckpointError(f"{checkpoint} holds exported weights without the optimizer: it cannot be resumed")
