@@ -6,6 +6,7 @@ training) add theirs here.
 
 from __future__ import annotations
 
+import gc
 import tempfile
 import time
 from pathlib import Path
@@ -112,7 +113,8 @@ _COUNTED_ELSEWHERE = {"write_bytes": ("_cached_parts",)}  # callers whose writes
 def bench_generate_profile(frames: int = 64, size: int = 256, warmup: int = 8, catalog: Catalog | None = None, **_) -> str:
     """Where the time of one frame goes: ``frames`` frames generated in this process under cProfile (after the
     ground textures and ``warmup`` frames) into a temporary dataset, with the share of each phase in
-    :data:`_GENERATE_PHASES`; ``catalog``: the shapes (default: :func:`caret.shapes.build_catalog`'s)."""
+    :data:`_GENERATE_PHASES`, with Python's garbage collector off while they run (as ``timeit``); ``catalog``: the
+    shapes (default: :func:`caret.shapes.build_catalog`'s)."""
     import cProfile
     import pstats
 
@@ -128,9 +130,14 @@ def bench_generate_profile(frames: int = 64, size: int = 256, warmup: int = 8, c
         for index in range(spec.scene.texture_pool):  # made once per dataset: kept out of the frames' figures
             texture_file(str(cache_dir(tmp)), index)
         generate(tmp, spec, warmup, catalog=catalog, workers=1, progress=False)
-        start = time.perf_counter()
-        profiler.runcall(generate, tmp, spec, warmup + frames, catalog=catalog, workers=1, progress=False)
-        total = time.perf_counter() - start
+        gc.collect()  # as timeit does, no collection of the caller's garbage inside the measured frames
+        gc.disable()
+        try:
+            start = time.perf_counter()
+            profiler.runcall(generate, tmp, spec, warmup + frames, catalog=catalog, workers=1, progress=False)
+            total = time.perf_counter() - start
+        finally:
+            gc.enable()
     cumulative: dict[str, float] = {}
     wanted = {name for _, name in _GENERATE_PHASES}
     for (_, _, name), (_, _, _, seconds, callers) in pstats.Stats(profiler).stats.items():  # type: ignore[attr-defined]

@@ -79,9 +79,11 @@ def _inside(path: Path, folder: Path) -> bool:
 
 def _in_dataset_files(path: Path, data: Path) -> bool:
     """Whether ``path`` lies among a dataset's own files: its splits' frames or its models."""
+    from caret.dataset import MODEL_FOLDERS
+
     if not data.is_dir():
         return False
-    parts = [p for p in data.iterdir() if p.is_dir() and ((p / "split.json").exists() or p.name in ("models", "models_points"))]
+    parts = [p for p in data.iterdir() if p.is_dir() and ((p / "split.json").exists() or p.name in MODEL_FOLDERS)]
     return any(_inside(path, part) for part in parts)
 
 
@@ -288,9 +290,9 @@ def _train(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else runs_dir() / f"train_{preset}"
     if out.exists() and not out.is_dir():
         raise CaretError(f"--out {out} is a file: give a run folder (it will hold last.pt, log.jsonl and config.json)")
-    if _in_dataset_files(out, data):
-        raise CaretError(f"--out {out} lies among the dataset's frames or models ({data}): put runs outside them (e.g. runs/)")
-    log = train(data, out, config, split=args.split, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after)
+    if _in_dataset_files(out, data) or (out.exists() and data.exists() and out.resolve() == data.resolve()):
+        raise CaretError(f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)")
+    log = train(data, out, config, split=args.split, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after, init=args.init)
     for row in log:
         terms = "  ".join(f"{k[5:]} {row[k]:.4f}" for k in sorted(row) if k.startswith("loss_"))
         print(f"epoch {row['epoch']:4d} ({row['stage']}): {terms}  lr {row['lr']:.2e}  {row['frames_per_second']:.1f} frames/s")
@@ -315,6 +317,9 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
                    help="any TrainConfig field, nested ones dotted, after the flags above (repeatable): --set lr=3e-4 "
                         "--set crop_masks='\"matched\"' --set model.crop.reject=true")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--init", default=None, metavar="CHECKPOINT",
+                   help="start a new run from this model's weights (fresh optimizer and schedule), e.g. naming epochs on a "
+                        "trained model: --init data/checkpoints/caret_cpu.pt --set epochs=12 --set naming_epochs=12 --set model.crop.namer=true")
     p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many epochs (resume later)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_train)
@@ -326,7 +331,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out) if args.out else Path(args.checkpoint).with_name("evaluation.json")
     out = _output_file(out, inputs=(args.checkpoint,), kind="evaluation report (JSON)", is_kind=_is_report)
-    if _in_dataset_files(out, data):
+    if _in_dataset_files(out, data) or (out.exists() and data.exists() and out.resolve() == data.resolve()):
         raise CaretError(f"--out {out} lies among the dataset's frames or models ({data}): write reports outside them")
     if args.figures and (Path(args.figures).is_file() or _in_dataset_files(Path(args.figures), data)):
         raise CaretError(f"--figures {args.figures} must be a folder outside the dataset's frames and models")

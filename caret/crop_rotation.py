@@ -55,6 +55,11 @@ class CropRotationConfig:
             that stand in for no object (distractors, fragments, duplicates; :func:`caret.instances.match_to_truth`
             with ``TrainConfig.crop_masks == "matched"``), so that a slot prefers a real object (with ``classify``; CaRET
             sets ``classify`` with ``segmentation == "foreground"``).
+        namer: a second encoder and classifier, with a "no object" class, that name the candidates once it is
+            started (:meth:`CropRotationNet.start_namer`: a copy of the crop branch's encoder and classifier),
+            trained alone on the model's own candidates (``TrainConfig.naming_epochs``) while the rotation's
+            encoder stays as it is (with ``classify``; docs/training.md, row F6). Until it is started the crop
+            branch's own classifier names them.
     """
 
     crop_size: int = 64
@@ -73,6 +78,7 @@ class CropRotationConfig:
     bin_sigma_deg: float = 0.0
     classify: bool = False
     reject: bool = False
+    namer: bool = False
 
     def __post_init__(self):
         if self.crop_size < 16 or self.crop_size % 16:
@@ -120,6 +126,12 @@ class CropRotationNet(nn.Module):
         self.encoder = CropEncoder(config)
         self.head = nn.Linear(config.hidden + config.signature_features, N * H * 7)
         self.classifier = nn.Linear(config.hidden, N + int(config.reject)) if config.classify else None
+        self.namer = None
+        if config.namer:
+            if not config.classify:
+                raise ValueError("CropRotationConfig.namer names candidates: it needs classify=True (CaRET: segmentation='foreground')")
+            self.namer = nn.Sequential(CropEncoder(config), nn.Linear(config.hidden, N + 1))  # the last class: "no object"
+            self.register_buffer("namer_ready", torch.tensor(False))  # saved: whether start_namer has run
         if config.bins:
             self.register_buffer("anchors", anchor_rotations(config.bins), persistent=False)  # (H, 3, 3), deterministic
             self.bin_sigma_deg = config.bin_sigma_deg or float(anchor_spacing_deg(self.anchors))  # once, not per step
@@ -148,11 +160,29 @@ class CropRotationNet(nn.Module):
         return result
 
     def classify(self, crops: Tensor) -> Tensor:
-        """``crops (B, C, S, S)`` -> ``category_logits`` (B, N), or (B, N + 1) with ``config.reject`` (needs
-        ``config.classify``)."""
+        """``crops (B, C, S, S)`` -> ``category_logits`` (B, N), or (B, N + 1) with ``config.reject`` or a started
+        namer (the last: "no object"; needs ``config.classify``)."""
         if self.classifier is None:
             raise ValueError("this crop branch has no classifier (CropRotationConfig.classify=False)")
+        if self.namer is not None and bool(self.namer_ready):
+            return self.namer(crops).float()
         return self.classifier(self.encoder(crops)).float()
+
+    @torch.no_grad()
+    def start_namer(self) -> None:
+        """Make the namer a copy of the crop branch's encoder and classifier, from which it names the candidates
+        (``config.namer``). Its "no object" row starts at zero weights and a bias of -3 (about 1 in 20 against
+        four equally likely categories) unless the classifier has one (``config.reject``)."""
+        if self.namer is None:
+            raise ValueError("this crop branch has no namer (CropRotationConfig.namer=False)")
+        encoder, head = self.namer
+        encoder.load_state_dict(self.encoder.state_dict())
+        rows = self.classifier.out_features
+        head.weight.zero_(), head.bias.zero_()
+        head.weight[:rows], head.bias[:rows] = self.classifier.weight, self.classifier.bias
+        if rows == self.config.num_categories:
+            head.bias[rows] = -3.0
+        self.namer_ready.fill_(True)
 
     @staticmethod
     def best(out: dict[str, Tensor]) -> Tensor:

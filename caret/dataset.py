@@ -72,6 +72,9 @@ _CHANGED_SCENE_DEFAULTS = ("distractor_rolling_friction",)
 from a split already on disk, so that rerunning a command resumes it instead of being refused."""
 
 
+MODEL_FOLDERS = ("models", "models_points")  # beside the splits, written by write_models
+
+
 @dataclass(frozen=True)
 class SplitSpec:
     """What one split of a dataset is: stored as ``<split>/split.json`` and checked on every later write.
@@ -93,6 +96,8 @@ class SplitSpec:
     def __post_init__(self):
         if not self.split or not self.split.replace("_", "").replace("-", "").isalnum():
             raise ValueError(f"split name {self.split!r} must be a plain folder name (letters, digits, _ or -)")
+        if self.split in MODEL_FOLDERS:
+            raise ValueError(f"split name {self.split!r} is the dataset's folder of object models: choose another name (e.g. train2)")
         if self.instances not in SPLITS_OF_INSTANCES:
             raise ValueError(f"instances must be one of {SPLITS_OF_INSTANCES}, not {self.instances!r}")
         if self.frames_per_scene < 1:

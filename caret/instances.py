@@ -181,6 +181,22 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int, extra: Tens
     return torch.from_numpy(index).to(category_logits.device), torch.from_numpy(found).to(category_logits.device)
 
 
+def _match_by_iou(candidates: Tensor, truth: Tensor, min_iou: float) -> tuple[Tensor, Tensor, Tensor]:
+    """One candidate per true object by a linear assignment maximising the summed IoU: ``index`` (B, N) the
+    candidate of each object, ``matched`` (B, N) bool (IoU >= ``min_iou``) and ``claimed`` (B, M) bool."""
+    inter = torch.einsum("bmhw,bnhw->bnm", candidates.float(), truth.float())  # (B, N, M)
+    union = candidates.flatten(2).sum(-1)[:, None, :] + truth.flatten(2).sum(-1)[..., None] - inter
+    iou = (inter / union.clamp_min(1)).detach().cpu().numpy()
+    index, matched = np.zeros(iou.shape[:2], dtype=np.int64), np.zeros(iou.shape[:2], dtype=bool)
+    claimed = np.zeros((iou.shape[0], iou.shape[2]), dtype=bool)
+    for b in range(iou.shape[0]):
+        objects, picked = linear_sum_assignment(-iou[b])
+        good = iou[b, objects, picked] >= min_iou
+        index[b, objects[good]], matched[b, objects[good]], claimed[b, picked[good]] = picked[good], True, True
+    device = truth.device
+    return torch.from_numpy(index).to(device), torch.from_numpy(matched).to(device), torch.from_numpy(claimed).to(device)
+
+
 def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> tuple[Tensor, Tensor, Tensor]:
     """For each true object, a candidate of its own that overlaps it (intersection over union) by at least
     ``min_iou``, one candidate per object (a linear assignment maximising the summed IoU, so a candidate that
@@ -197,15 +213,28 @@ def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> 
         (B, M) bool, the candidates that stand in for an object (the others are distractors, fragments or
         duplicates: a classifier with a "no object" class learns them as such).
     """
-    inter = torch.einsum("bmhw,bnhw->bnm", candidates.float(), truth.float())  # (B, N, M)
-    union = candidates.flatten(2).sum(-1)[:, None, :] + truth.flatten(2).sum(-1)[..., None] - inter
-    iou = (inter / union.clamp_min(1)).detach().cpu().numpy()
-    index, matched = np.zeros(iou.shape[:2], dtype=np.int64), np.zeros(iou.shape[:2], dtype=bool)
-    claimed = np.zeros((iou.shape[0], iou.shape[2]), dtype=bool)
-    for b in range(iou.shape[0]):
-        objects, picked = linear_sum_assignment(-iou[b])
-        good = iou[b, objects, picked] >= min_iou
-        index[b, objects[good]], matched[b, objects[good]], claimed[b, picked[good]] = picked[good], True, True
-    index, matched = torch.from_numpy(index).to(truth.device), torch.from_numpy(matched).to(truth.device)
+    index, matched, claimed = _match_by_iou(candidates, truth, min_iou)
     chosen = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
-    return torch.where(matched[..., None, None], chosen, truth), matched, torch.from_numpy(claimed).to(truth.device)
+    return torch.where(matched[..., None, None], chosen, truth), matched, claimed
+
+
+def candidate_labels(candidates: Tensor, valid: Tensor, objects: Tensor, category: Tensor, num_categories: int, min_iou: float = 0.25) -> Tensor:
+    """What each candidate stands for, as a label for the classifier that names them: the category of the
+    annotated object it is matched to (one candidate per object, :func:`match_to_truth`'s assignment over all
+    the objects of the frame), or "no object" (a distractor, a fragment, a duplicate).
+
+    Args:
+        candidates: (B, M, h, w) bool and ``valid`` (B, M) bool, from :func:`group_instances`.
+        objects: (B, A, h, w) bool, the visible mask of each annotated object (empty for padding).
+        category: (B, A) class ids 1..N of the objects (0: padding).
+        num_categories: N.
+        min_iou: least overlap for a candidate to stand in for its object.
+
+    Returns:
+        (B, M) int64: ``0..N-1`` the category (class id - 1), ``N`` "no object", ``-1`` no candidate.
+    """
+    index, matched, _ = _match_by_iou(candidates, objects & (category > 0)[..., None, None], min_iou)
+    labels = torch.where(valid, num_categories, -1)
+    b, a = matched.nonzero(as_tuple=True)
+    labels[b, index[b, a]] = category[b, a].long() - 1
+    return labels

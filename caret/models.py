@@ -107,6 +107,8 @@ class CaretConfig:
             raise ValueError("heat_naming weighs the heatmap when the foreground's candidates are named: set segmentation='foreground' too")
         if self.crop.reject and self.segmentation != "foreground":
             raise ValueError("crop.reject adds a 'no object' class to the foreground's classifier: set segmentation='foreground' too")
+        if self.crop.namer and self.segmentation != "foreground":
+            raise ValueError("crop.namer names the foreground's candidates: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if self.rotation_input == "crop" and self.rotation != "6d":

@@ -112,6 +112,7 @@ class SceneConfig:
         friction = self.distractor_rolling_friction
         if isinstance(friction, bool) or not isinstance(friction, (int, float)) or not 0 <= friction <= 1:
             raise ValueError(f"SceneConfig.distractor_rolling_friction must be a number in [0, 1], not {friction!r}")
+        object.__setattr__(self, "distractor_rolling_friction", float(friction) + 0.0)  # -0 is 0 (split.json compares it)
 
     @property
     def intrinsics(self) -> np.ndarray:

@@ -42,7 +42,7 @@ from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets, resize_labels
-from caret.instances import centroid_offsets, match_to_truth
+from caret.instances import candidate_labels, centroid_offsets, match_to_truth
 from caret.crop_rotation import CropRotationConfig, branch_loss
 from caret.crops import encode_translation, object_extent
 from caret.errors import CaretError
@@ -98,6 +98,12 @@ class TrainConfig:
             ``crop_masks`` from the first epoch).
         warmup_steps: the learning rate rises linearly over this many steps (0: none, the thesis).
         weight_decay: AdamW's decoupled weight decay (0: plain Adam, the thesis).
+        naming_epochs: the last epochs of the run train only the namer (``model.crop.namer``, started from a copy
+            of the crop branch's encoder and classifier) on the candidates the rest of the network, frozen and in
+            eval mode, finds in the frames (:func:`naming_step`; docs/training.md, row F6; 0: none, the thesis).
+            The other epochs' cosine then spans ``epochs - naming_epochs``.
+        naming_lr: the naming epochs' learning rate, after a warm-up of 50 steps annealed by a cosine over
+            those epochs.
     """
 
     model: CaretConfig = CaretConfig()
@@ -126,6 +132,8 @@ class TrainConfig:
     true_crop_epochs: int = 0
     warmup_steps: int = 0
     weight_decay: float = 0.0
+    naming_epochs: int = 0
+    naming_lr: float = 3e-4
 
     def __post_init__(self):
         if self.rotation_loss not in ("scene", "diameter"):
@@ -157,6 +165,10 @@ class TrainConfig:
         if not 0 <= self.seed < 2**32 or min(self.workers, self.first_stage_epochs, self.true_crop_epochs, self.freeze_canonical_after or 0) < 0:
             values = (self.seed, self.workers, self.first_stage_epochs, self.true_crop_epochs, self.freeze_canonical_after)
             raise ValueError(f"seed (0 to 2^32 - 1), workers, first_stage_epochs, true_crop_epochs and freeze_canonical_after must be >= 0: {values}")
+        if not 0 <= self.naming_epochs <= self.epochs or not (math.isfinite(self.naming_lr) and self.naming_lr > 0):
+            raise ValueError(f"naming_epochs must be 0 to epochs ({self.epochs}) and naming_lr finite and > 0: {self.naming_epochs}, {self.naming_lr}")
+        if self.naming_epochs and not self.model.crop.namer:
+            raise ValueError("naming_epochs train the namer of the foreground's candidates: set model.crop.namer=true too")
         if self.warmup_steps < 0 or not self.weight_decay >= 0:
             raise ValueError(f"warmup_steps and weight_decay must be >= 0: {self.warmup_steps}, {self.weight_decay}")
         if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
@@ -228,6 +240,7 @@ def inference_override(config: TrainConfig, *settings: str) -> TrainConfig:
             raise CaretError(f"--set {name}: a trained network's {name} is fixed by its weights; after training only "
                              f"{', '.join(INFERENCE_FIELDS)} can change (train again for the others)")  # fmt: skip
         if name == "model.heat_naming" and config.model.segmentation != "foreground":
+            _of_type(_parse_setting(setting)[1], float, name)  # a value that is no number: its own message first
             raise CaretError(f"--set {name}: this network names its objects by its category segmentation "
                              f"(model.segmentation={config.model.segmentation!r}); heat_naming applies to foreground models only")  # fmt: skip
     return override(config, *settings)
@@ -403,11 +416,7 @@ def training_step(
     net = model.module if isinstance(model, DistributedDataParallel) else model
     N = net.config.num_categories
     device = batch["image"].device
-    images = batch["image"]
-    if config.camera_noise:
-        images = camera_noise(images.cpu(), generator=generator).to(device)
-    if config.channels_last:
-        images = images.contiguous(memory_format=torch.channels_last)
+    images = _step_images(batch, config, generator)
     index, present = category_slots(batch["category"], N)
     points = _subsample(gather_slots(batch["points"], index), config.num_points, generator)  # (B, N, P, 3), object frames
     T_cam_obj = gather_slots(batch["T_cam_obj"], index)  # (B, N, 4, 4)
@@ -507,6 +516,62 @@ def training_step(
         metric, rotation = metric + rotation, 0.0  # SceneLoss is in m^2 too
     loss = terms["seg"] + terms["offset"] + terms["category"] + terms["heat"] + rotation + config.metric_loss_scale * metric
     return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
+
+
+def _step_images(batch: dict[str, Tensor], config: TrainConfig, generator: torch.Generator) -> Tensor:
+    """The batch's images as a step feeds them to the network: (B, 3, H, W), with the camera noise and memory
+    layout of ``config``."""
+    images = batch["image"]
+    if config.camera_noise:
+        images = camera_noise(images.cpu(), generator=generator).to(images.device)
+    return images.contiguous(memory_format=torch.channels_last) if config.channels_last else images
+
+
+def naming_step(model: CaRET, batch: dict[str, Tensor], config: TrainConfig, generator: torch.Generator) -> StepResult:
+    """The loss of one batch in the naming epochs (``config.naming_epochs``): the namer's cross-entropy on the
+    candidates that the (frozen) first stage finds in the frames, each labelled with the category of the
+    annotated object it stands for or "no object" (:func:`caret.instances.candidate_labels`), cut as
+    ``config.crop_repeats`` crops each with the training augmentation (jittered boxes, rolls). Only the namer
+    gets gradients; the terms other than ``category`` are 0.
+
+    Args:
+        model: a :class:`caret.models.CaRET` (or its DistributedDataParallel wrapper) whose crop branch has a
+            started namer. batch, config, generator: as for :func:`training_step`.
+    """
+    net = model.module if isinstance(model, DistributedDataParallel) else model
+    N, device = net.config.num_categories, batch["image"].device
+    images = _step_images(batch, config, generator)
+    with torch.no_grad(), autocast(device, config.precision):
+        first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
+    candidates, valid = net.candidates(first, N)  # (B, N + 2, H/2, W/2)
+    instances = resize_labels(batch["instance_mask"].long(), candidates.shape[-1])  # (B, H/2, W/2)
+    objects = instances[:, None] == torch.arange(batch["category"].shape[1], device=device)[None, :, None, None]  # (B, A, ...)
+    labels = candidate_labels(candidates, valid, objects, batch["category"], N)  # (B, N + 2)
+    namer = net.crop_branch.namer
+    if not bool(valid.any()):  # nothing found in these frames: a step that changes nothing
+        loss = sum(p.sum() for p in namer.parameters()) * 0.0
+    else:
+        k = config.crop_repeats
+        chosen = valid.repeat_interleave(k, 1)  # (B, (N + 2) * k), candidate-major as the crops
+        crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator, repeats=k)[0][chosen]  # (C, 4, S, S)
+        if config.channels_last:
+            crops = crops.contiguous(memory_format=torch.channels_last)
+        with autocast(device, config.precision):
+            logits = namer(crops).float()  # (C, N + 1)
+        loss = F.cross_entropy(logits, labels.repeat_interleave(k, 1)[chosen])
+    terms = {k: 0.0 for k in LOSS_TERMS}
+    terms["category"] = terms["total"] = float(loss.detach())
+    return StepResult(loss, terms)
+
+
+_NAMING_WARMUP_STEPS = 50  # the probe's (docs/training.md, row F6); the naming epochs have a few hundred steps
+
+
+def _naming_lr(config: TrainConfig, epoch: int, step: int, steps_per_epoch: int) -> float:
+    """The naming epochs' learning rate at ``step`` of ``epoch``: a linear warm-up, then a cosine to 0."""
+    done = (epoch - (config.epochs - config.naming_epochs)) * steps_per_epoch + step
+    progress = done / max(config.naming_epochs * steps_per_epoch, 1)
+    return config.naming_lr * min(1.0, (done + 1) / _NAMING_WARMUP_STEPS) * 0.5 * (1 + math.cos(math.pi * progress))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -660,6 +725,7 @@ def train(
     device: torch.device | None = None,
     progress: bool = True,
     stop_after: int | None = None,
+    init: str | Path | None = None,
 ) -> list[dict]:
     """Train CaRET on a stored split; a checkpoint (``out/last.pt``) and a log line (``out/log.jsonl``) per epoch.
 
@@ -673,6 +739,10 @@ def train(
         progress: show a progress bar.
         stop_after: stop once this many epochs are done (the schedule still spans ``config.epochs``), e.g.
             to split a run into sessions.
+        init: a new run starts from this checkpoint's weights (a run's ``last.pt`` or an exported file) with a
+            fresh optimizer and schedule, e.g. naming epochs on a trained model (``--set epochs=K --set
+            naming_epochs=K --set model.crop.namer=true``). Its architecture must be the config's, except that
+            a namer it lacks starts as the config says. Recorded in each log row's ``init``.
 
     Returns:
         The log: one dict per epoch with every loss term, the learning rate, the throughput, ``crop_masks``,
@@ -692,7 +762,7 @@ def train(
     if config.channels_last:
         model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)  # wd 0: Adam
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.epochs)
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(config.epochs - config.naming_epochs, 1))
     log: list[dict] = []
     start_epoch = 0
     checkpoint = out / "last.pt"
@@ -708,6 +778,13 @@ def train(
         start_epoch, log = state["epoch"], json.loads(state["log"])
     elif checkpoint.exists():
         raise CheckpointError(f"{checkpoint} exists: pass --resume to continue it, or choose another --out")
+    elif (out / "log.jsonl").exists():  # a run whose checkpoint was deleted (e.g. a damaged one): keep its log
+        raise CheckpointError(f"{out / 'log.jsonl'} holds the log of an earlier run whose last.pt is gone: move the log away to "
+                              "start again in this folder, or choose another --out")  # fmt: skip
+    if init is not None:
+        if resume:
+            raise CheckpointError("init starts a new run from a model's weights and resume continues a run: give one of them")
+        _load_initial_weights(model, init)
     known = _training_models(dataset)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)
@@ -718,7 +795,10 @@ def train(
         runner = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
     for epoch in range(start_epoch, min(config.epochs, stop_after or config.epochs)):
         row = _train_epoch(runner, model, optimizer, dataset, config, epoch, device, progress and rank == 0, rank, world)
-        row["lr"] = optimizer.param_groups[0]["lr"]
+        row.setdefault("lr", optimizer.param_groups[0]["lr"])
+        origin = str(init) if init is not None else log[0].get("init") if log else None
+        if origin:
+            row["init"] = origin
         row["bf16"] = uses_bf16(config.precision, device)  # what precision="auto" chose on this machine
         if not all(bool(torch.isfinite(v).all()) for v in model.state_dict().values() if v.is_floating_point()):
             raise TrainingError(f"the weights became non-finite in epoch {epoch + 1}; {checkpoint} is kept as it was: lower the learning rate")
@@ -731,6 +811,20 @@ def train(
         if world > 1:
             dist.barrier()
     return log
+
+
+def _load_initial_weights(model: CaRET, path: str | Path) -> None:
+    """``model`` takes the weights of the checkpoint at ``path``; only a namer (``model.crop.namer``) may be
+    missing from it (it starts as a copy in the naming epochs)."""
+    weights = load_checkpoint(Path(path))["model"]
+    ours = model.state_dict()
+    differ = [k for k in ours if k not in weights and not k.startswith("crop_branch.namer")]
+    differ += [k for k, v in weights.items() if k not in ours or ours[k].shape != v.shape]
+    if differ:
+        names = ", ".join(differ[:4]) + (", ..." if len(differ) > 4 else "")
+        raise CheckpointError(f"{path} holds another architecture than this run's config (weights {names} differ): start from "
+                              "a checkpoint of the same preset and model settings")  # fmt: skip
+    model.load_state_dict(weights, strict=False)
 
 
 def _training_models(dataset: PoseDataset) -> dict[int, Tensor]:
@@ -757,10 +851,17 @@ def canonical_poses(model: CaRET, points: dict[int, Tensor], num_points: int) ->
 
 def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: int, device, progress: bool, rank: int = 0, world: int = 1) -> dict:
     """One epoch; ``runner`` is ``model`` or its DistributedDataParallel wrapper."""
-    model.train()
-    if model.canonical is not None:
-        frozen = config.freeze_canonical_after is not None and epoch >= config.freeze_canonical_after
-        model.canonical.requires_grad_(not frozen)
+    naming = epoch >= config.epochs - config.naming_epochs if config.naming_epochs else False
+    if naming:  # the namer alone; the rest as at test time
+        if not bool(model.crop_branch.namer_ready):
+            model.crop_branch.start_namer()
+        model.eval().requires_grad_(False)
+        model.crop_branch.namer.train().requires_grad_(True)
+    else:
+        model.train().requires_grad_(True)
+        if model.canonical is not None:
+            frozen = config.freeze_canonical_after is not None and epoch >= config.freeze_canonical_after
+            model.canonical.requires_grad_(not frozen)
     first_stage_only = epoch < config.first_stage_epochs
     crop_masks = "true" if epoch < config.true_crop_epochs else config.crop_masks
     subset = torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch)[rank::world])
@@ -771,11 +872,16 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
     epoch_lr = [group["lr"] for group in optimizer.param_groups]  # the cosine's value, set by the scheduler
     for batch in tqdm(loader, desc=f"epoch {epoch + 1}/{config.epochs}", disable=not progress, leave=False):
         batch = {k: v.to(device) for k, v in batch.items()}
-        if config.warmup_steps:
+        if naming:
+            lr = _naming_lr(config, epoch, steps, len(loader))
+            first_lr = lr if steps == 0 else first_lr
+            for group in optimizer.param_groups:
+                group["lr"] = lr
+        elif config.warmup_steps:
             warm = min(1.0, (epoch * len(loader) + steps + 1) / config.warmup_steps)
             for group, lr in zip(optimizer.param_groups, epoch_lr):
                 group["lr"] = lr * warm
-        result = training_step(runner, batch, config, generator, first_stage_only, crop_masks)
+        result = naming_step(runner, batch, config, generator) if naming else training_step(runner, batch, config, generator, first_stage_only, crop_masks)
         finite = math.isfinite(result.terms["total"])
         if world > 1:  # every process stops at the same step (alone, one would leave the others waiting)
             flag = torch.tensor([0.0 if finite else 1.0], device=device)
@@ -789,6 +895,10 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
                                 "kept as it was. Check the data for NaN or inf values (python -m caret stats), or lower the learning rate")  # fmt: skip
         optimizer.zero_grad(set_to_none=True)
         result.loss.backward()
+        if naming and world > 1:  # the namer runs outside the DistributedDataParallel wrapper: average by hand
+            for p in model.crop_branch.namer.parameters():
+                dist.all_reduce(p.grad)
+                p.grad /= world
         optimizer.step()
         for k in LOSS_TERMS:
             sums[k] += result.terms[k]
@@ -803,12 +913,15 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
         dist.all_reduce(means_device)
         means = means_device.cpu()
         means[:-1] /= world
-    return {
+    row = {
         "epoch": epoch + 1,
-        "stage": "first" if first_stage_only else "full",
-        "crop_masks": crop_masks,
+        "stage": "naming" if naming else "first" if first_stage_only else "full",
+        "crop_masks": "matched" if naming else crop_masks,
         **{f"loss_{k}": float(v) for k, v in zip(LOSS_TERMS, means[:-1])},
         "frames_per_second": float(means[-1]) / seconds if seconds > 0 else math.nan,
         "seconds": seconds,
         "world_size": world,
     }
+    if naming and steps:
+        row["lr"] = first_lr  # the epoch's first step's (the naming epochs set their own)
+    return row

@@ -47,6 +47,8 @@ def world(tmp_path_factory):
     import torch
 
     torch.save({"format": 1, "kind": "weights", "model": {}, "config": "{}", "payload": _Payload(str(root / "PWNED"))}, root / "malicious.pt")
+    (root / "orphan_log").mkdir()  # a run whose damaged last.pt was deleted as advised
+    shutil.copy(run / "log.jsonl", root / "orphan_log" / "log.jsonl")
     (root / "evil_run").mkdir()
     shutil.copy(root / "malicious.pt", root / "evil_run" / "last.pt")
     for name, damage in CORRUPTIONS.items():
@@ -120,6 +122,7 @@ CASES = [
     ("generate a split whose split.json is a list", lambda w: [*G, "--out", f"{w}/bad_split_json_a_list", "--scenes", "5"]),
     ("generate a split whose friction is true", lambda w: [*G, "--out", f"{w}/bad_friction_true", "--scenes", "5"]),
     ("generate friction above 1", lambda w: [*G, "--out", f"{w}/new", "--distractor-rolling-friction", "2"]),
+    ("generate a split named like the models folder", lambda w: [*G, "--out", f"{w}/data", "--split", "models", "--instances", "train", "--scenes", "1"]),
     # train
     ("train epochs zero", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--epochs", "0"]),
     ("train beta negative", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--beta", "-1"]),
@@ -142,6 +145,12 @@ CASES = [
     ("train set a value the config refuses", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--set", "batch_size=0"]),
     ("train set without a value", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--set", "lr"]),
     ("train resume with other settings", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/run", "--resume", "--beta", "0.3"]),
+    ("train out is the dataset", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/data"]),
+    ("train over a log whose checkpoint is gone", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/orphan_log"]),
+    ("train init from another architecture", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--preset", "cpu_roi", "--init", f"{w}/run/last.pt"]),
+    ("train init a missing checkpoint", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--init", f"{w}/none.pt"]),
+    ("train init and resume", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/run", "--resume", "--init", f"{w}/exported.pt"]),
+    ("train naming epochs without a namer", lambda w: ["train", "--quiet", "--data", f"{w}/data", "--out", f"{w}/r", "--set", "naming_epochs=1"]),
     # evaluate
     ("evaluate batch size zero", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--batch-size", "0"]),
     ("evaluate limit zero", lambda w: ["evaluate", "--quiet", "--checkpoint", f"{w}/run/last.pt", "--data", f"{w}/data", "--limit", "0"]),

@@ -1,6 +1,7 @@
 """The command line, the run-time settings and atomic writes."""
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -79,6 +80,8 @@ def test_generate_offers_the_physics_settings_the_scenes_take():
     assert defaults["physics_hz"] == SceneConfig().physics_hz
     friction = next(a for a in generate._actions if a.dest == "distractor_rolling_friction")
     assert friction.default is None and f"else {SceneConfig().distractor_rolling_friction}," in friction.help  # a split's own, else
+    stored = SceneConfig(distractor_rolling_friction=-0.0).distractor_rolling_friction  # "-0" on the command line
+    assert stored == 0 and math.copysign(1.0, stored) == 1.0 and isinstance(SceneConfig(distractor_rolling_friction=0).distractor_rolling_friction, float)
 
 
 def test_generate_profile_finds_where_a_frames_time_goes(monkeypatch):

@@ -220,6 +220,8 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
         load_checkpoint(tmp_path / "predicted.pt", inference_override(predicted, "model.heat_naming=2"))
     with pytest.raises(CaretError, match="foreground models only"):
         inference_override(PRESETS["smoke"], "model.heat_naming=2")
+    with pytest.raises(CaretError, match="expected float"):  # a bad value is named first, whatever the model
+        inference_override(PRESETS["smoke"], 'model.heat_naming="abc"')
     report = tmp_path / "report.json"
     args = ["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "test_known", "--quiet", "--out", str(report)]
     assert main([*args, "--set", "model.heat_naming=2"]) == 0
