@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import io
 import json
+import lzma
 import math
 import os
 import time
@@ -639,17 +640,26 @@ def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | Non
     return write_bytes(Path(out), buffer.getvalue())
 
 
-def _pack_bf16(weights: dict[str, Tensor]) -> dict[str, Any]:
+_CODECS = {  # name -> (compress, decompress); files written before "codec" was stored are zlib's
+    "zlib": (lambda data: zlib.compress(data, 9), zlib.decompress),
+    "lzma": (lambda data: lzma.compress(data, preset=9 | lzma.PRESET_EXTREME), lzma.decompress),
+}
+
+
+def _pack_bf16(weights: dict[str, Tensor], codec: str = "lzma") -> dict[str, Any]:
     """bfloat16 tensors, losslessly smaller: their high bytes (sign, exponent) and low bytes (mantissa) apart,
-    each zlib-compressed (the high bytes shrink to about 40%; the shipped checkpoint goes from 25 to 18 MB)."""
+    each compressed (lzma: the high bytes shrink to about 32%, the low ones to 95%; zlib: 41% and 100%; the shipped
+    checkpoint's 33 MB of bf16 weights pack to 21 and 23.5 MB)."""
+    compress = _CODECS[codec][0]
     flat = torch.cat([v.detach().cpu().contiguous().view(torch.int16).flatten() for v in weights.values()]).numpy().view(np.uint8)
-    planes = {name: torch.frombuffer(bytearray(zlib.compress(flat[i::2].tobytes(), 9)), dtype=torch.uint8) for i, name in enumerate(("low", "high"))}
-    return {"names": list(weights), "shapes": [list(v.shape) for v in weights.values()], **planes}
+    planes = {name: torch.frombuffer(bytearray(compress(flat[i::2].tobytes())), dtype=torch.uint8) for i, name in enumerate(("low", "high"))}
+    return {"names": list(weights), "shapes": [list(v.shape) for v in weights.values()], "codec": codec, **planes}
 
 
 def _unpack_bf16(packed: dict[str, Any]) -> dict[str, Tensor]:
     """The inverse of :func:`_pack_bf16`."""
-    low, high = (np.frombuffer(zlib.decompress(packed[name].numpy().tobytes()), np.uint8) for name in ("low", "high"))
+    decompress = _CODECS[packed.get("codec", "zlib")][1]
+    low, high = (np.frombuffer(decompress(packed[name].numpy().tobytes()), np.uint8) for name in ("low", "high"))
     values = torch.from_numpy(np.stack((low, high), -1).reshape(-1).copy()).view(torch.int16).view(torch.bfloat16)
     sizes = [math.prod(shape) for shape in packed["shapes"]]
     return {name: v.reshape(shape) for name, v, shape in zip(packed["names"], values.split(sizes), packed["shapes"])}
@@ -705,7 +715,7 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
     if "packed_weights" in state:  # an exported file (export_weights)
         try:
             state["model"] = {**state["model"], **_unpack_bf16(state.pop("packed_weights"))}
-        except (KeyError, TypeError, ValueError, RuntimeError, zlib.error) as err:
+        except (KeyError, TypeError, ValueError, RuntimeError, zlib.error, lzma.LZMAError) as err:
             raise CheckpointError(f"{path}: its packed weights do not read ({type(err).__name__}); export it again") from None
     if config is not None:
         found, asked = _dotted(_normalised(json.loads(state["config"]))), _dotted(json.loads(json.dumps(config.to_json())))

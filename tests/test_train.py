@@ -251,7 +251,8 @@ def test_a_non_finite_loss_on_one_ddp_process_stops_every_process(data, tmp_path
 
 
 def test_exported_weights_are_the_checkpoints_in_bfloat16(data, tmp_path):
-    """export_weights packs the bf16 weights (byte planes, zlib) without loss: they read back bit for bit."""
+    """export_weights packs the bf16 weights (byte planes, lzma; zlib in files of before) without loss: they read
+    back bit for bit."""
     from caret.train import export_weights
 
     train(data, tmp_path / "run", SMOKE, progress=False)
@@ -261,3 +262,9 @@ def test_exported_weights_are_the_checkpoints_in_bfloat16(data, tmp_path):
     for name, value in original.items():
         expected = value.to(torch.bfloat16) if value.is_floating_point() else value
         assert exported[name].dtype == expected.dtype and torch.equal(exported[name], expected), name
+    from caret.train import _pack_bf16, _unpack_bf16
+
+    weights = {k: v.to(torch.bfloat16) for k, v in original.items() if v.is_floating_point()}
+    older = _pack_bf16(weights, codec="zlib")
+    del older["codec"]  # as files exported before lzma hold them
+    assert all(torch.equal(v, weights[k]) for k, v in _unpack_bf16(older).items())
