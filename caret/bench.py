@@ -130,6 +130,7 @@ def bench_generate_profile(frames: int = 64, size: int = 256, warmup: int = 8, c
         for index in range(spec.scene.texture_pool):  # made once per dataset: kept out of the frames' figures
             texture_file(str(cache_dir(tmp)), index)
         generate(tmp, spec, warmup, catalog=catalog, workers=1, progress=False)
+        collecting = gc.isenabled()
         gc.collect()  # as timeit does, no collection of the caller's garbage inside the measured frames
         gc.disable()
         try:
@@ -137,7 +138,8 @@ def bench_generate_profile(frames: int = 64, size: int = 256, warmup: int = 8, c
             profiler.runcall(generate, tmp, spec, warmup + frames, catalog=catalog, workers=1, progress=False)
             total = time.perf_counter() - start
         finally:
-            gc.enable()
+            if collecting:
+                gc.enable()
     cumulative: dict[str, float] = {}
     wanted = {name for _, name in _GENERATE_PHASES}
     for (_, _, name), (_, _, _, seconds, callers) in pstats.Stats(profiler).stats.items():  # type: ignore[attr-defined]

@@ -78,11 +78,13 @@ def _inside(path: Path, folder: Path) -> bool:
 
 
 def _in_dataset_files(path: Path, data: Path) -> bool:
-    """Whether ``path`` lies among a dataset's own files: its splits' frames or its models."""
+    """Whether ``path`` is a dataset's folder or lies among its own files: its splits' frames or its models."""
     from caret.dataset import MODEL_FOLDERS
 
     if not data.is_dir():
         return False
+    if path.exists() and path.resolve() == data.resolve():
+        return True
     parts = [p for p in data.iterdir() if p.is_dir() and ((p / "split.json").exists() or p.name in MODEL_FOLDERS)]
     return any(_inside(path, part) for part in parts)
 
@@ -290,7 +292,7 @@ def _train(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else runs_dir() / f"train_{preset}"
     if out.exists() and not out.is_dir():
         raise CaretError(f"--out {out} is a file: give a run folder (it will hold last.pt, log.jsonl and config.json)")
-    if _in_dataset_files(out, data) or (out.exists() and data.exists() and out.resolve() == data.resolve()):
+    if _in_dataset_files(out, data):
         raise CaretError(f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)")
     log = train(data, out, config, split=args.split, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after, init=args.init)
     for row in log:
@@ -319,7 +321,8 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--init", default=None, metavar="CHECKPOINT",
                    help="start a new run from this model's weights (fresh optimizer and schedule), e.g. naming epochs on a "
-                        "trained model: --init data/checkpoints/caret_cpu.pt --set epochs=12 --set naming_epochs=12 --set model.crop.namer=true")
+                        "trained model (docs/training.md, row F6): --init data/checkpoints/caret_cpu.pt --set epochs=10 "
+                        "--set naming_epochs=10 --set model.crop.namer=true --set camera_noise=false")
     p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many epochs (resume later)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_train)
@@ -331,7 +334,7 @@ def _evaluate(args: argparse.Namespace) -> int:
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out) if args.out else Path(args.checkpoint).with_name("evaluation.json")
     out = _output_file(out, inputs=(args.checkpoint,), kind="evaluation report (JSON)", is_kind=_is_report)
-    if _in_dataset_files(out, data) or (out.exists() and data.exists() and out.resolve() == data.resolve()):
+    if _in_dataset_files(out, data):
         raise CaretError(f"--out {out} lies among the dataset's frames or models ({data}): write reports outside them")
     if args.figures and (Path(args.figures).is_file() or _in_dataset_files(Path(args.figures), data)):
         raise CaretError(f"--figures {args.figures} must be a folder outside the dataset's frames and models")
@@ -368,7 +371,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_evaluate)
 
 
-_INFERENCE_FIELDS = ("model.heat_naming",)  # caret.train.INFERENCE_FIELDS, without importing torch here (a test keeps them equal)
+_INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls")  # caret.train.INFERENCE_FIELDS, without importing torch here (a test keeps them equal)
 
 
 def _add_inference_settings(p: argparse.ArgumentParser) -> None:

@@ -130,7 +130,8 @@ class CropRotationNet(nn.Module):
         if config.namer:
             if not config.classify:
                 raise ValueError("CropRotationConfig.namer names candidates: it needs classify=True (CaRET: segmentation='foreground')")
-            self.namer = nn.Sequential(CropEncoder(config), nn.Linear(config.hidden, N + 1))  # the last class: "no object"
+            with torch.random.fork_rng(devices=[]):  # start_namer overwrites it: the modules built after keep their draws
+                self.namer = nn.Sequential(CropEncoder(config), nn.Linear(config.hidden, N + 1))  # the last class: "no object"
             self.register_buffer("namer_ready", torch.tensor(False))  # saved: whether start_namer has run
         if config.bins:
             self.register_buffer("anchors", anchor_rotations(config.bins), persistent=False)  # (H, 3, 3), deterministic
@@ -171,8 +172,8 @@ class CropRotationNet(nn.Module):
     @torch.no_grad()
     def start_namer(self) -> None:
         """Make the namer a copy of the crop branch's encoder and classifier, from which it names the candidates
-        (``config.namer``). Its "no object" row starts at zero weights and a bias of -3 (about 1 in 20 against
-        four equally likely categories) unless the classifier has one (``config.reject``)."""
+        (``config.namer``). Its "no object" row starts at zero weights and a bias of -3 (about 1% of the probability
+        against four equally likely categories) unless the classifier has one (``config.reject``)."""
         if self.namer is None:
             raise ValueError("this crop branch has no namer (CropRotationConfig.namer=False)")
         encoder, head = self.namer
@@ -266,7 +267,7 @@ def anchor_spacing_deg(anchors: Tensor) -> Tensor:
 
 def make_crops(
     images: Tensor, owners: Tensor, frame: Tensor, gt: Tensor, boxes: Tensor, K: Tensor, config: CropRotationConfig,
-    generator: torch.Generator | None = None,
+    generator: torch.Generator | None = None, theta: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Crops for the network and their cameras.
 
@@ -278,13 +279,14 @@ def make_crops(
         K: (B, 3, 3).
         config: crop settings.
         generator: CPU generator for the augmentation (jitter, roll); ``None``: no augmentation.
+        theta: ``(B,)`` a fixed in-plane roll of each crop, radians, where no generator draws one (test-time
+            augmentation; ``None``: none).
 
     Returns:
         ``crops`` (B, 3 or 4, S, S), ``R_crop_cam`` (B, 3, 3) and ``K_crop`` (B, 3, 3), the crops' camera.
     """
     centre, side = boxes_to_centres(boxes.to(K.dtype))
     side = side * config.context
-    theta = None
     if generator is not None:
         if config.jitter:
             centre, side = jitter_boxes(centre, side, generator)

@@ -30,7 +30,7 @@ from caret.decode import boxes_from_masks, category_masks, scale_boxes
 from caret.geometry import make_transform
 from caret.instances import assign_slots, foreground_mask, group_instances, heatmap_scores
 from caret.losses import FOCAL_PRIOR_BIAS
-from caret.rotations import get_representation
+from caret.rotations import get_representation, rotation_medoid
 from caret.runtime import evaluating
 
 
@@ -69,6 +69,10 @@ class CaretConfig:
             heatmap beside the crop classifier when the candidates are named, ``log p(n | crop of m) + heat_naming *
             heatmap_scores[m, n]`` (:func:`caret.instances.heatmap_scores`); 0: the classifier alone
             (docs/training.md, row F5).
+        test_rolls: crop branch only: at test time each object's crop is seen turned by ``360 j / test_rolls``
+            degrees about its optical axis, j = 0..test_rolls-1; the rotation is the medoid of their estimates
+            (:func:`caret.rotations.rotation_medoid`) and the translation their mean (1: one crop, docs/training.md,
+            row F7).
     """
 
     num_categories: int = 4
@@ -88,6 +92,7 @@ class CaretConfig:
     crop_signature: bool = True
     segmentation: str = "category"
     heat_naming: float = 0.0
+    test_rolls: int = 1
 
     def __post_init__(self):
         get_representation(self.rotation)  # raises with the valid names
@@ -107,6 +112,10 @@ class CaretConfig:
             raise ValueError("heat_naming weighs the heatmap when the foreground's candidates are named: set segmentation='foreground' too")
         if self.crop.reject and self.segmentation != "foreground":
             raise ValueError("crop.reject adds a 'no object' class to the foreground's classifier: set segmentation='foreground' too")
+        if isinstance(self.test_rolls, bool) or not isinstance(self.test_rolls, int) or not 1 <= self.test_rolls <= 36:
+            raise ValueError(f"test_rolls is a count of crops, 1 to 36; got {self.test_rolls!r}")
+        if self.test_rolls > 1 and self.rotation_input != "crop":
+            raise ValueError("test_rolls turns the crop branch's crops: set rotation_input='crop' too")
         if self.crop.namer and self.segmentation != "foreground":
             raise ValueError("crop.namer names the foreground's candidates: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
@@ -434,14 +443,18 @@ class CaRET(nn.Module):
                 if K is None:
                     raise ValueError("CaRET with rotation_input='crop' needs K (or crops) in forward")
                 out["masks"] = self.object_masks(images, out, K, N)
-                crops = crop_inputs(images, out["masks"], K, self.config.crop)
+                crops = crop_inputs(images, out["masks"], K, self.config.crop, repeats=self.config.test_rolls)  # rolled evenly
+                rolled = self.config.test_rolls > 1
+            else:
+                rolled = False  # the caller's crops (training: k augmented ones): the first of each slot is read
             patches, R_crop_cam, K_crop = crops  # (B, N * k, ...): k crops of each category slot, slot-major
             k = patches.shape[1] // N
             category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
             flat = patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1)  # (B * N * k, ...)
             rotation = self.crop_branch(*flat, reject_crops=reject_crops)
             best = CropRotationNet.best(rotation).unflatten(0, (B, N * k))  # (B, N * k, 3, 3)
-            R = crop_to_camera(best, R_crop_cam)[:, ::k]  # the first crop of each slot
+            R = crop_to_camera(best, R_crop_cam)  # (B, N * k, 3, 3) R_cam_canon from each crop
+            R = rotation_medoid(R.unflatten(1, (N, k)).float()) if rolled else R[:, ::k]  # (B, N, 3, 3)
             extra = {"R_crop_canon": rotation["R"].unflatten(0, (B, N * k)), "score": rotation["score"].unflatten(0, (B, N * k)),
                      "R_crop_cam": R_crop_cam, "K_crop": K_crop}  # fmt: skip
             if "category_logits" in rotation:
@@ -453,7 +466,11 @@ class CaRET(nn.Module):
                 extent = object_extent(points.float())  # (B, N)
                 extra["t_code"] = code
                 with torch.autocast(images.device.type, enabled=False):  # metres: float32, not bf16
-                    extra["t_cam_canon"] = decode_translation(code[:, ::k].float(), R_crop_cam[:, ::k].float(), K_crop[:, ::k].float(), extent, self.config.crop.crop_size)
+                    if rolled:  # every crop's estimate, averaged per slot
+                        t = decode_translation(code.float(), R_crop_cam.float(), K_crop.float(), extent.repeat_interleave(k, 1), self.config.crop.crop_size)
+                        extra["t_cam_canon"] = t.unflatten(1, (N, k)).mean(2)
+                    else:
+                        extra["t_cam_canon"] = decode_translation(code[:, ::k].float(), R_crop_cam[:, ::k].float(), K_crop[:, ::k].float(), extent, self.config.crop.crop_size)
             if rois is None:
                 rois = torch.zeros(B, N, 4, device=images.device)  # unused by the crop branch
         else:
@@ -479,6 +496,8 @@ def crop_inputs(
         K: (B, 3, 3).
         config: crop settings. generator: augmentation (jittered boxes, roll) when given.
         repeats: k, crops of each object (each with its own augmentation): more rotation samples per frame.
+            Without a generator the k crops of an object are rolled by ``360 j / k`` degrees, j = 0..k-1 (for
+            test-time augmentation: ``CaretConfig.test_rolls``).
 
     Returns:
         ``crops`` (B, N * k, C, S, S), ``R_crop_cam`` and ``K_crop`` (B, N * k, 3, 3), slot-major (the k crops
@@ -495,7 +514,10 @@ def crop_inputs(
     frame = torch.arange(B, device=images.device).repeat_interleave(N * k)
     gt = torch.arange(1, N + 1, device=images.device).repeat_interleave(k).repeat(B)
     boxes = boxes.repeat_interleave(k, 1).flatten(0, 1)
-    patches, R_crop_cam, K_crop = make_crops(images.permute(0, 2, 3, 1), labels, frame, gt, boxes, K.repeat_interleave(N * k, 0), config, generator)
+    theta = None
+    if generator is None and k > 1:
+        theta = (torch.arange(k, device=images.device, dtype=K.dtype) * (2 * math.pi / k)).repeat(B * N)
+    patches, R_crop_cam, K_crop = make_crops(images.permute(0, 2, 3, 1), labels, frame, gt, boxes, K.repeat_interleave(N * k, 0), config, generator, theta)
     return patches.unflatten(0, (B, N * k)), R_crop_cam.unflatten(0, (B, N * k)), K_crop.unflatten(0, (B, N * k))
 
 

@@ -235,6 +235,21 @@ def geodesic_angle(r1: Tensor, r2: Tensor) -> Tensor:
     return torch.atan2(sin, cos)
 
 
+def rotation_medoid(rotations: Tensor) -> Tensor:
+    """The member of each set of rotations whose summed geodesic angle to the others is least: a robust
+    consensus (one flipped estimate among several does not move it, where it would move a mean).
+
+    Args:
+        rotations: ``(..., k, 3, 3)`` sets of k rotation matrices.
+
+    Returns:
+        ``(..., 3, 3)`` one of each set's members (the first of equals).
+    """
+    angles = geodesic_angle(rotations[..., :, None, :, :], rotations[..., None, :, :, :])  # (..., k, k)
+    best = angles.sum(-1).argmin(-1)  # (...)
+    return rotations.gather(-3, best[..., None, None, None].expand(*best.shape, 1, 3, 3)).squeeze(-3)
+
+
 def chordal_distance(r1: Tensor, r2: Tensor) -> Tensor:
     """Squared Frobenius distance ``|r1 - r2|_F^2 = 4 (1 - cos(angle))``: a smooth loss on rotations.
 

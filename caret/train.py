@@ -170,6 +170,8 @@ class TrainConfig:
             raise ValueError(f"naming_epochs must be 0 to epochs ({self.epochs}) and naming_lr finite and > 0: {self.naming_epochs}, {self.naming_lr}")
         if self.naming_epochs and not self.model.crop.namer:
             raise ValueError("naming_epochs train the namer of the foreground's candidates: set model.crop.namer=true too")
+        if self.model.crop.namer and not self.naming_epochs:
+            raise ValueError("model.crop.namer is trained in the naming epochs only: set naming_epochs too (or drop the namer)")
         if self.warmup_steps < 0 or not self.weight_decay >= 0:
             raise ValueError(f"warmup_steps and weight_decay must be >= 0: {self.warmup_steps}, {self.weight_decay}")
         if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
@@ -221,7 +223,7 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
         raise CaretError(f"--set {' '.join(settings)}: {error}") from None
 
 
-INFERENCE_FIELDS = ("model.heat_naming",)
+INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls")
 """Config fields that change how a trained network's outputs are read, not what its weights are: ``evaluate`` and
 ``export`` take them in ``--set`` (:func:`inference_override`). (With ``crop_masks="predicted"`` training reads
 its own outputs too: such a run does not resume across them.)"""
@@ -319,13 +321,14 @@ PRESETS: dict[str, TrainConfig] = {
     # on masked, allocentric zoom-in crops (512 anchors + residuals, scale-invariant translation), trained in
     # units of the diameter from ground-truth masks, with a warm-up and AdamW; objects found by a class-agnostic
     # foreground and centre votes, named by the crop branch (rows S); 46 epochs on crops at the true masks, then
-    # 20 on the objects it finds itself (row F4), named by the crop classifier and the origin heatmap together (row F5);
+    # 20 on the objects it finds itself (row F4), named by the crop classifier and the origin heatmap together (row F5),
+    # each pose read from 4 rolled crops (row F7);
     # 66 epochs take about 53 minutes on 2 cores with AMX (bf16), an estimated 2.8 hours on 2 AVX2 cores (fp32:
     # precision="auto"; docs/training.md)
     "cpu": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
                           rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512), segmentation="foreground",
-                          heat_naming=4.0),
+                          heat_naming=4.0, test_rolls=4),
         epochs=66, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
         canonical_points=96, precision="auto", channels_last=True, rotation_loss="diameter", crop_repeats=2,
         crop_masks="matched", true_crop_epochs=46, warmup_steps=200, weight_decay=1e-4,
@@ -431,12 +434,11 @@ def training_step(
     if net.config.rotation_input == "crop":  # ground-truth masks, jittered boxes, rolled crops
         owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
         if crop_masks == "predicted":  # the crops the branches will see at test time
-            with torch.no_grad(), autocast(device, config.precision):
-                first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
+            first = _first_stage_outputs(net, images, config)
+            with torch.no_grad(), autocast(device, config.precision):  # named as at test time
                 owner = net.object_masks(images.float(), first, batch["K"], N) & present[..., None, None]  # (B, N, H/2, W/2)
         elif crop_masks == "matched":  # the model's own objects, each with the labels of the truth it covers
-            with torch.no_grad(), autocast(device, config.precision):
-                first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
+            first = _first_stage_outputs(net, images, config)
             candidates, valid = net.candidates(first, N)
             truth = F.interpolate(owner.float(), size=candidates.shape[-2:], mode="nearest-exact") > 0.5
             owner, _, claimed = match_to_truth(candidates, truth)  # (B, N, H/2, W/2)
@@ -519,6 +521,12 @@ def training_step(
     return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
 
 
+def _first_stage_outputs(net: CaRET, images: Tensor, config: TrainConfig) -> dict[str, Tensor]:
+    """The first stage's outputs without gradients, in float32 (where a step reads the model's own objects)."""
+    with torch.no_grad(), autocast(images.device, config.precision):
+        return {k: v.float() for k, v in net.first_stage(images)[1].items()}
+
+
 def _step_images(batch: dict[str, Tensor], config: TrainConfig, generator: torch.Generator) -> Tensor:
     """The batch's images as a step feeds them to the network: (B, 3, H, W), with the camera noise and memory
     layout of ``config``."""
@@ -542,14 +550,13 @@ def naming_step(model: CaRET, batch: dict[str, Tensor], config: TrainConfig, gen
     net = model.module if isinstance(model, DistributedDataParallel) else model
     N, device = net.config.num_categories, batch["image"].device
     images = _step_images(batch, config, generator)
-    with torch.no_grad(), autocast(device, config.precision):
-        first = {k: v.float() for k, v in net.first_stage(images)[1].items()}
+    first = _first_stage_outputs(net, images, config)
     candidates, valid = net.candidates(first, N)  # (B, N + 2, H/2, W/2)
     instances = resize_labels(batch["instance_mask"].long(), candidates.shape[-1])  # (B, H/2, W/2)
     objects = instances[:, None] == torch.arange(batch["category"].shape[1], device=device)[None, :, None, None]  # (B, A, ...)
     labels = candidate_labels(candidates, valid, objects, batch["category"], N)  # (B, N + 2)
     namer = net.crop_branch.namer
-    if not bool(valid.any()):  # nothing found in these frames: a step that changes nothing
+    if not bool(valid.any()):  # nothing found in these frames: no gradient (weight decay and momentum still move the namer)
         loss = sum(p.sum() for p in namer.parameters()) * 0.0
     else:
         k = config.crop_repeats
@@ -648,8 +655,8 @@ _CODECS = {  # name -> (compress, decompress); files written before "codec" was 
 
 def _pack_bf16(weights: dict[str, Tensor], codec: str = "lzma") -> dict[str, Any]:
     """bfloat16 tensors, losslessly smaller: their high bytes (sign, exponent) and low bytes (mantissa) apart,
-    each compressed (lzma: the high bytes shrink to about 32%, the low ones to 95%; zlib: 41% and 100%; the shipped
-    checkpoint's 33 MB of bf16 weights pack to 21 and 23.5 MB)."""
+    each compressed (the shipped model's 25.5 MB of bf16 weights pack to 17.6 MB with lzma, 18.1 with zlib; row F6b's
+    33 MB, whose namer is a lightly trained copy of an encoder, to 21.2 and 23.6)."""
     compress = _CODECS[codec][0]
     flat = torch.cat([v.detach().cpu().contiguous().view(torch.int16).flatten() for v in weights.values()]).numpy().view(np.uint8)
     planes = {name: torch.frombuffer(bytearray(compress(flat[i::2].tobytes())), dtype=torch.uint8) for i, name in enumerate(("low", "high"))}
@@ -776,9 +783,12 @@ def train(
     log: list[dict] = []
     start_epoch = 0
     checkpoint = out / "last.pt"
+    if init is not None and resume:
+        raise CheckpointError("init starts a new run from a model's weights and resume continues a run: give one of them")
     if resume:
         if not checkpoint.exists():
-            raise CheckpointError(f"{checkpoint} does not exist, so there is nothing to resume: drop --resume to start the run")
+            orphan = " (move its log.jsonl away first: it holds an earlier run's log)" if (out / "log.jsonl").exists() else ""
+            raise CheckpointError(f"{checkpoint} does not exist, so there is nothing to resume: drop --resume to start the run{orphan}")
         state = load_checkpoint(checkpoint, config)
         if state.get("kind") == "weights":
             raise CheckpointError(f"{checkpoint} holds exported weights without the optimizer: it cannot be resumed")
@@ -792,9 +802,10 @@ def train(
         raise CheckpointError(f"{out / 'log.jsonl'} holds the log of an earlier run whose last.pt is gone: move the log away to "
                               "start again in this folder, or choose another --out")  # fmt: skip
     if init is not None:
-        if resume:
-            raise CheckpointError("init starts a new run from a model's weights and resume continues a run: give one of them")
         _load_initial_weights(model, init)
+    elif config.naming_epochs == config.epochs and not resume:
+        raise TrainingError("every epoch is a naming epoch, so the namer would name the candidates of an untrained model: "
+                            "start from a trained one with --init, or set naming_epochs below epochs")  # fmt: skip
     known = _training_models(dataset)
     if rank == 0:
         out.mkdir(parents=True, exist_ok=True)

@@ -1,17 +1,18 @@
 """The crop rotation branch: inside CaRET, in the training step, and alone on a tiny set (the ladder)."""
 
+import math
 from dataclasses import replace
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-from caret.crop_rotation import CropRotationConfig, hypothesis_loss, point_distance
-from caret.crops import crop_to_camera
+from caret.crop_rotation import CropRotationConfig, CropRotationNet, hypothesis_loss, point_distance
+from caret.crops import crop_to_camera, decode_translation, object_extent
 from caret.geometry import intrinsics_matrix
 from caret.ladder import LadderConfig, load_objects, run_ladder
 from caret.models import CaRET, CaretConfig, crop_inputs
-from caret.rotations import random_rotations
+from caret.rotations import random_rotations, rotation_medoid
 from caret.train import PRESETS, TrainConfig, training_step
 from tests.helpers import first_batch, fit, small_dataset
 
@@ -329,3 +330,63 @@ def test_true_crop_epochs_come_before_the_models_own_crops(tiny, tmp_path):
     config = replace(PRESETS["smoke"], model=model, rotation_loss="diameter", crop_masks="matched", true_crop_epochs=1, epochs=3, frames_per_epoch=2, batch_size=2)
     log = list(train(tiny, tmp_path / "run", config, progress=False))
     assert [row["crop_masks"] for row in log] == ["true", "matched", "matched"]
+
+
+def test_rolled_test_crops_turn_the_crop_and_its_camera_together():
+    """crop_inputs without a generator and k > 1: the k crops of an object are its one crop turned by 360 j / k
+    degrees about the optical axis, image and camera alike (a 90-degree roll maps the crop's pixel grid onto
+    itself, so the pixels are the same ones)."""
+    from caret.crops import roll
+
+    torch.manual_seed(1)
+    images = torch.rand(1, 3, 128, 128)
+    K = intrinsics_matrix(140.0, 140.0, 63.5, 63.5)[None]
+    masks = torch.zeros(1, 1, 128, 128, dtype=torch.bool)
+    masks[:, :, 40:80, 30:90] = True
+    crops, R_crop_cam, _ = crop_inputs(images, masks, K, replace(SMALL_CROP, num_categories=1), repeats=4)
+    for j in range(1, 4):
+        assert torch.allclose(R_crop_cam[0, j], roll(torch.tensor(-j * math.pi / 2)) @ R_crop_cam[0, 0], atol=1e-6)
+        turned = [torch.rot90(crops[0, 0], k, dims=(-2, -1)) for k in (j, -j)]
+        assert min(float((t - crops[0, j]).abs().max()) for t in turned) < 1e-4, j
+
+
+def test_test_rolls_read_the_medoid_rotation_and_the_mean_translation(monkeypatch):
+    """CaretConfig.test_rolls: at test time each slot's rotation is the medoid of its rolled crops' estimates
+    and its translation their mean; crops given by the caller (training) are read from their first."""
+    with pytest.raises(ValueError, match="test_rolls"):
+        replace(CONFIG, test_rolls=0)
+    with pytest.raises(ValueError, match="rotation_input='crop'"):
+        replace(PRESETS["smoke"].model, test_rolls=4)
+    config = replace(CONFIG, translation_input="crop", test_rolls=4)
+    torch.manual_seed(0)
+    model = CaRET(config).eval()
+    B, N = 2, config.num_categories
+    images = torch.rand(B, 3, 128, 128)
+    points = torch.randn(B, N, 64, 3) * 0.05
+    K = intrinsics_matrix(140.0, 140.0, 63.5, 63.5).expand(B, 3, 3)
+    with torch.no_grad():
+        out = model(images, points, K=K)
+    each = crop_to_camera(CropRotationNet.best({"R": out["R_crop_canon"].flatten(0, 1), "score": out["score"].flatten(0, 1)}).unflatten(0, (B, N * 4)), out["R_crop_cam"])
+    each = each.unflatten(1, (N, 4))  # (B, N, 4, 3, 3) the estimate of every rolled crop
+    assert out["R_crop_canon"].shape[1] == N * 4 and out["R_cam_canon"].shape == (B, N, 3, 3)
+    assert torch.allclose(out["R_cam_canon"], rotation_medoid(each), atol=1e-6)
+    assert ((out["R_cam_canon"][:, :, None] - each).abs().flatten(-2).amax(-1) < 1e-6).any(-1).all()  # one of them
+    t = decode_translation(out["t_code"].float(), out["R_crop_cam"], out["K_crop"], object_extent(points).repeat_interleave(4, 1), config.crop.crop_size)
+    assert torch.allclose(out["t_cam_canon"], t.unflatten(1, (N, 4)).mean(2), atol=1e-5)
+    masks = torch.zeros(B, N, 128, 128, dtype=torch.bool)
+    masks[:, :, 40:80, 30:90] = True
+    with torch.no_grad():
+        given = model(images, points, crops=crop_inputs(images, masks, K, config.crop, torch.Generator().manual_seed(0), repeats=2))
+    R_first = crop_to_camera(CropRotationNet.best({"R": given["R_crop_canon"][:, ::2].flatten(0, 1), "score": given["score"][:, ::2].flatten(0, 1)}).unflatten(0, (B, N)), given["R_crop_cam"][:, ::2])
+    assert torch.allclose(given["R_cam_canon"], R_first, atol=1e-6)
+
+
+def test_rotation_medoid_ignores_a_flipped_estimate():
+    base = random_rotations(6, generator=3).reshape(2, 3, 3, 3)  # (2, 3) sets' centres
+    from caret.rotations import axis_angle_to_matrix
+
+    small = axis_angle_to_matrix(torch.tensor([[0.05, 0, 0], [0, 0.04, 0], [0, 0, -0.03], [3.0, 0, 0]]))  # three near, one flip
+    sets = base[..., None, :, :] @ small  # (2, 3, 4, 3, 3)
+    medoid = rotation_medoid(sets)
+    assert medoid.shape == (2, 3, 3, 3)
+    assert torch.allclose(medoid, sets[..., 0, :, :], atol=1e-6)  # the near one with the least summed angle

@@ -11,7 +11,7 @@ from caret.crop_rotation import CropRotationConfig
 from caret.dataset import resize_labels
 from caret.instances import candidate_labels
 from caret.models import CaRET
-from caret.train import PRESETS, CheckpointError, load_checkpoint, naming_step, train
+from caret.train import PRESETS, CheckpointError, TrainingError, load_checkpoint, naming_step, train
 from tests.helpers import first_batch, small_dataset
 
 SMALL_CROP = CropRotationConfig(crop_size=32, width=8, hidden=32)
@@ -66,6 +66,11 @@ def test_the_namer_starts_as_a_copy_of_the_classifier_and_is_saved_started():
         assert bool(copy.crop_branch.namer_ready) and torch.allclose(copy.crop_branch.classify(crops), after)
     with pytest.raises(ValueError, match="no namer"):
         CaRET(MODEL).crop_branch.start_namer()
+    torch.manual_seed(0)
+    plain = CaRET(MODEL).state_dict()
+    torch.manual_seed(0)
+    with_namer = CaRET(NAMER).state_dict()  # the namer draws from a forked generator: every other weight is the same
+    assert all(torch.equal(v, with_namer[k]) for k, v in plain.items())
 
 
 def _fixed_candidates(batch):
@@ -117,7 +122,11 @@ def test_naming_epochs_on_a_trained_model_resume_and_leave_the_rest_as_it_was(ti
         replace(base, epochs=2, naming_epochs=2)
     with pytest.raises(ValueError, match="naming_epochs must be 0 to epochs"):
         replace(base, model=NAMER, epochs=2, naming_epochs=3)
+    with pytest.raises(ValueError, match="set naming_epochs too"):
+        replace(base, model=NAMER)
     naming = replace(base, model=NAMER, epochs=2, naming_epochs=2)
+    with pytest.raises(TrainingError, match="untrained model"):
+        train(tiny, tmp_path / "scratch", naming, progress=False)
     init = tmp_path / "base" / "last.pt"
     log = train(tiny, tmp_path / "named", naming, progress=False, init=init)
     assert [row["stage"] for row in log] == ["naming", "naming"] and all(row["init"] == str(init) for row in log)
