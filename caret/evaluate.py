@@ -174,7 +174,7 @@ def predict(
             if model.crop_branch is None:
                 raise ValueError("true_masks needs a model with the crop branch (rotation_input='crop')")
             owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
-            crops = tuple(x.to(device) for x in crop_inputs(batch["image"], owner, batch["K"], model.config.crop))
+            crops = tuple(x.to(device) for x in crop_inputs(batch["image"], owner, batch["K"], model.config.crop, repeats=model.config.test_rolls))
         outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device), crops=crops)
         if true_masks:
             outputs["masks"] = owner.to(device)  # the masks the crops were cut at: boxes and "found" follow them

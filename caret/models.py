@@ -420,7 +420,9 @@ class CaRET(nn.Module):
             K: (B, 3, 3) intrinsics; needed by the crop branch when ``crops`` is not given.
             crops: crop branch only: ``(crops (B, N * k, C, S, S), R_crop_cam, K_crop (B, N * k, 3, 3))`` made
                 by the caller, ``k`` crops per category slot (training: ground-truth masks, jittered boxes and rolls,
-                :func:`crop_inputs`); by default one per slot, cut at the boxes of the predicted segmentation.
+                :func:`crop_inputs`); by default ``test_rolls`` per slot, cut at the boxes of the predicted
+                segmentation and rolled evenly. In eval mode a slot's k crops are read together (the medoid of their
+                rotations, the mean of their translations), in training mode from the first.
             reject_crops: crop branch with ``crop.reject`` only: (R, C, S, S) crops of candidates that are no
                 object, to be classified (training).
 
@@ -444,11 +446,9 @@ class CaRET(nn.Module):
                     raise ValueError("CaRET with rotation_input='crop' needs K (or crops) in forward")
                 out["masks"] = self.object_masks(images, out, K, N)
                 crops = crop_inputs(images, out["masks"], K, self.config.crop, repeats=self.config.test_rolls)  # rolled evenly
-                rolled = self.config.test_rolls > 1
-            else:
-                rolled = False  # the caller's crops (training: k augmented ones): the first of each slot is read
             patches, R_crop_cam, K_crop = crops  # (B, N * k, ...): k crops of each category slot, slot-major
             k = patches.shape[1] // N
+            rolled = k > 1 and not self.training  # at test time a slot's k looks are read together; in training its first
             category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
             flat = patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1)  # (B * N * k, ...)
             rotation = self.crop_branch(*flat, reject_crops=reject_crops)

@@ -352,7 +352,8 @@ def test_rolled_test_crops_turn_the_crop_and_its_camera_together():
 
 def test_test_rolls_read_the_medoid_rotation_and_the_mean_translation(monkeypatch):
     """CaretConfig.test_rolls: at test time each slot's rotation is the medoid of its rolled crops' estimates
-    and its translation their mean; crops given by the caller (training) are read from their first."""
+    and its translation their mean, also for crops given by the caller (evaluate --true-masks); in training mode a
+    slot is read from its first crop."""
     with pytest.raises(ValueError, match="test_rolls"):
         replace(CONFIG, test_rolls=0)
     with pytest.raises(ValueError, match="rotation_input='crop'"):
@@ -375,8 +376,12 @@ def test_test_rolls_read_the_medoid_rotation_and_the_mean_translation(monkeypatc
     assert torch.allclose(out["t_cam_canon"], t.unflatten(1, (N, 4)).mean(2), atol=1e-5)
     masks = torch.zeros(B, N, 128, 128, dtype=torch.bool)
     masks[:, :, 40:80, 30:90] = True
+    given_crops = crop_inputs(images, masks, K, config.crop, repeats=4)
     with torch.no_grad():
-        given = model(images, points, crops=crop_inputs(images, masks, K, config.crop, torch.Generator().manual_seed(0), repeats=2))
+        evaluated = model(images, points, crops=given_crops)
+        given = model.train()(images, points, crops=crop_inputs(images, masks, K, config.crop, torch.Generator().manual_seed(0), repeats=2))
+    each = crop_to_camera(CropRotationNet.best({"R": evaluated["R_crop_canon"].flatten(0, 1), "score": evaluated["score"].flatten(0, 1)}).unflatten(0, (B, N * 4)), evaluated["R_crop_cam"])
+    assert torch.allclose(evaluated["R_cam_canon"], rotation_medoid(each.unflatten(1, (N, 4))), atol=1e-6)
     R_first = crop_to_camera(CropRotationNet.best({"R": given["R_crop_canon"][:, ::2].flatten(0, 1), "score": given["score"][:, ::2].flatten(0, 1)}).unflatten(0, (B, N)), given["R_crop_cam"][:, ::2])
     assert torch.allclose(given["R_cam_canon"], R_first, atol=1e-6)
 
