@@ -151,3 +151,33 @@ def test_init_refuses_another_architecture_and_resume(tiny, tmp_path):
         train(tiny, tmp_path / "wider", wider, progress=False, init=tmp_path / "base" / "last.pt")
     with pytest.raises(CheckpointError, match="give one of them"):
         train(tiny, tmp_path / "base", base, progress=False, init=tmp_path / "base" / "last.pt", resume=True)
+
+
+def test_naming_epochs_train_on_the_candidates_labels(tiny, tmp_path, monkeypatch):
+    """Inside train(): the naming epochs label each candidate by the object it stands for (here fixed candidates:
+    each frame's first object and a square of background), and those labels reach the namer's loss."""
+    import caret.train as training
+
+    base = replace(PRESETS["smoke"], model=MODEL, rotation_loss="diameter", epochs=1, frames_per_epoch=2, batch_size=2)
+    train(tiny, tmp_path / "base", base, progress=False)
+    seen, labels = {}, []
+    step_images, label_candidates = training._step_images, training.candidate_labels
+
+    def recording(batch, config, generator):
+        seen["batch"] = batch
+        return step_images(batch, config, generator)
+
+    def labelling(*args, **kwargs):
+        labels.append(label_candidates(*args, **kwargs))
+        return labels[-1]
+
+    monkeypatch.setattr(training, "_step_images", recording)
+    monkeypatch.setattr(training, "candidate_labels", labelling)
+    monkeypatch.setattr(CaRET, "candidates", lambda self, out, slots: _fixed_candidates(seen["batch"]))
+    naming = replace(base, model=NAMER, epochs=2, naming_epochs=2)
+    log = train(tiny, tmp_path / "named", naming, progress=False, init=tmp_path / "base" / "last.pt")
+    every = torch.cat([l.flatten() for l in labels])
+    assert len(labels) == 2 and bool(((every >= 0) & (every < N)).any()) and bool((every == N).any())  # objects and "no object"
+    last, category = labels[-1], seen["batch"]["category"][:, 0].long() - 1  # candidate 0 is each frame's first object
+    assert torch.equal(last[:, 0][last[:, 0] >= 0], category[last[:, 0] >= 0]) and bool((last[:, 0] >= 0).any())
+    assert all(row["loss_category"] > 0 for row in log)
