@@ -454,7 +454,7 @@ class CaRET(nn.Module):
             rotation = self.crop_branch(*flat, reject_crops=reject_crops)
             best = CropRotationNet.best(rotation).unflatten(0, (B, N * k))  # (B, N * k, 3, 3)
             R = crop_to_camera(best, R_crop_cam)  # (B, N * k, 3, 3) R_cam_canon from each crop
-            R = rotation_medoid(R.unflatten(1, (N, k)).float()) if rolled else R[:, ::k]  # (B, N, 3, 3)
+            R = rotation_medoid(R.unflatten(1, (N, k)).float()) if rolled else R[:, ::k]  # (B, N, 3, 3): the looks' medoid, or the first
             extra = {"R_crop_canon": rotation["R"].unflatten(0, (B, N * k)), "score": rotation["score"].unflatten(0, (B, N * k)),
                      "R_crop_cam": R_crop_cam, "K_crop": K_crop}  # fmt: skip
             if "category_logits" in rotation:
@@ -466,11 +466,8 @@ class CaRET(nn.Module):
                 extent = object_extent(points.float())  # (B, N)
                 extra["t_code"] = code
                 with torch.autocast(images.device.type, enabled=False):  # metres: float32, not bf16
-                    if rolled:  # every crop's estimate, averaged per slot
-                        t = decode_translation(code.float(), R_crop_cam.float(), K_crop.float(), extent.repeat_interleave(k, 1), self.config.crop.crop_size)
-                        extra["t_cam_canon"] = t.unflatten(1, (N, k)).mean(2)
-                    else:
-                        extra["t_cam_canon"] = decode_translation(code[:, ::k].float(), R_crop_cam[:, ::k].float(), K_crop[:, ::k].float(), extent, self.config.crop.crop_size)
+                    t = decode_translation(code.float(), R_crop_cam.float(), K_crop.float(), extent.repeat_interleave(k, 1), self.config.crop.crop_size)  # (B, N * k, 3)
+                    extra["t_cam_canon"] = t.unflatten(1, (N, k)).mean(2) if rolled else t[:, ::k]  # the looks' mean, or the first
             if rois is None:
                 rois = torch.zeros(B, N, 4, device=images.device)  # unused by the crop branch
         else:

@@ -443,8 +443,7 @@ def training_step(
             truth = F.interpolate(owner.float(), size=candidates.shape[-2:], mode="nearest-exact") > 0.5
             owner, _, claimed = match_to_truth(candidates, truth)  # (B, N, H/2, W/2)
             if net.config.crop.reject and not first_stage_only:  # the candidates on no annotated object at all
-                labels = resize_labels(batch["instance_mask"].long(), candidates.shape[-1])  # (B, H/2, W/2)
-                every = labels[:, None] == torch.arange(batch["category"].shape[1], device=device)[None, :, None, None]  # (B, M, ...)
+                every = _annotation_masks(batch, candidates.shape[-1])  # (B, M, H/2, W/2)
                 unclaimed = valid & ~claimed & ~match_to_truth(candidates, every)[2]  # (B, N + 2): distractors, fragments, duplicates
                 if bool(unclaimed.any()):
                     reject_crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator)[0][unclaimed]
@@ -521,6 +520,13 @@ def training_step(
     return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
 
 
+def _annotation_masks(batch: dict[str, Tensor], size: int) -> Tensor:
+    """The visible mask of every annotated object of the batch at ``size`` x ``size``: (B, M, size, size) bool
+    (empty for padding)."""
+    labels = resize_labels(batch["instance_mask"].long(), size)  # (B, size, size), -1 none
+    return labels[:, None] == torch.arange(batch["category"].shape[1], device=labels.device)[None, :, None, None]
+
+
 def _first_stage_outputs(net: CaRET, images: Tensor, config: TrainConfig) -> dict[str, Tensor]:
     """The first stage's outputs without gradients, in float32 (where a step reads the model's own objects)."""
     with torch.no_grad(), autocast(images.device, config.precision):
@@ -552,9 +558,7 @@ def naming_step(model: CaRET, batch: dict[str, Tensor], config: TrainConfig, gen
     images = _step_images(batch, config, generator)
     first = _first_stage_outputs(net, images, config)
     candidates, valid = net.candidates(first, N)  # (B, N + 2, H/2, W/2)
-    instances = resize_labels(batch["instance_mask"].long(), candidates.shape[-1])  # (B, H/2, W/2)
-    objects = instances[:, None] == torch.arange(batch["category"].shape[1], device=device)[None, :, None, None]  # (B, A, ...)
-    labels = candidate_labels(candidates, valid, objects, batch["category"], N)  # (B, N + 2)
+    labels = candidate_labels(candidates, valid, _annotation_masks(batch, candidates.shape[-1]), batch["category"], N)  # (B, N + 2)
     namer = net.crop_branch.namer
     if not bool(valid.any()):  # nothing found in these frames: no gradient (weight decay and momentum still move the namer)
         loss = sum(p.sum() for p in namer.parameters()) * 0.0
@@ -872,7 +876,7 @@ def canonical_poses(model: CaRET, points: dict[int, Tensor], num_points: int) ->
 
 def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: int, device, progress: bool, rank: int = 0, world: int = 1) -> dict:
     """One epoch; ``runner`` is ``model`` or its DistributedDataParallel wrapper."""
-    naming = epoch >= config.epochs - config.naming_epochs if config.naming_epochs else False
+    naming = epoch >= config.epochs - config.naming_epochs
     if naming:  # the namer alone; the rest as at test time
         if not bool(model.crop_branch.namer_ready):
             model.crop_branch.start_namer()
@@ -895,7 +899,6 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
         batch = {k: v.to(device) for k, v in batch.items()}
         if naming:
             lr = _naming_lr(config, epoch, steps, len(loader))
-            first_lr = lr if steps == 0 else first_lr
             for group in optimizer.param_groups:
                 group["lr"] = lr
         elif config.warmup_steps:
@@ -943,6 +946,6 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
         "seconds": seconds,
         "world_size": world,
     }
-    if naming and steps:
-        row["lr"] = first_lr  # the epoch's first step's (the naming epochs set their own)
+    if naming:
+        row["lr"] = _naming_lr(config, epoch, 0, len(loader))  # the epoch's first step's (the naming epochs set their own)
     return row

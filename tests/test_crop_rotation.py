@@ -25,13 +25,24 @@ def tiny(tmp_path_factory):
     return small_dataset(tmp_path_factory.mktemp("tiny"), frames=4, seed=21)
 
 
+def _random_inputs(B: int, N: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``images`` (B, 3, 128, 128), ``points`` (B, N, 64, 3) and ``K`` (B, 3, 3) for a forward pass."""
+    images = torch.rand(B, 3, 128, 128)
+    points = torch.randn(B, N, 64, 3) * 0.05
+    return images, points, intrinsics_matrix(140.0, 140.0, 63.5, 63.5).expand(B, 3, 3)
+
+
+def _each_crop_rotation(out: dict, B: int, N: int, k: int) -> torch.Tensor:
+    """``R_cam_canon`` as each of a slot's k crops gives it: (B, N, k, 3, 3)."""
+    best = CropRotationNet.best({"R": out["R_crop_canon"].flatten(0, 1), "score": out["score"].flatten(0, 1)})
+    return crop_to_camera(best.unflatten(0, (B, N * k)), out["R_crop_cam"]).unflatten(1, (N, k))
+
+
 def test_caret_with_the_crop_branch_outputs_camera_rotations():
     torch.manual_seed(0)
     model = CaRET(CONFIG).eval()
     B, N = 2, CONFIG.num_categories
-    images = torch.rand(B, 3, 128, 128)
-    points = torch.randn(B, N, 64, 3) * 0.05
-    K = intrinsics_matrix(140.0, 140.0, 63.5, 63.5).expand(B, 3, 3)
+    images, points, K = _random_inputs(B, N)
     with pytest.raises(ValueError, match="needs K"):
         model(images, points)
     out = model(images, points, K=K)
@@ -362,13 +373,10 @@ def test_test_rolls_read_the_medoid_rotation_and_the_mean_translation(monkeypatc
     torch.manual_seed(0)
     model = CaRET(config).eval()
     B, N = 2, config.num_categories
-    images = torch.rand(B, 3, 128, 128)
-    points = torch.randn(B, N, 64, 3) * 0.05
-    K = intrinsics_matrix(140.0, 140.0, 63.5, 63.5).expand(B, 3, 3)
+    images, points, K = _random_inputs(B, N)
     with torch.no_grad():
         out = model(images, points, K=K)
-    each = crop_to_camera(CropRotationNet.best({"R": out["R_crop_canon"].flatten(0, 1), "score": out["score"].flatten(0, 1)}).unflatten(0, (B, N * 4)), out["R_crop_cam"])
-    each = each.unflatten(1, (N, 4))  # (B, N, 4, 3, 3) the estimate of every rolled crop
+    each = _each_crop_rotation(out, B, N, 4)  # the estimate of every rolled crop
     assert out["R_crop_canon"].shape[1] == N * 4 and out["R_cam_canon"].shape == (B, N, 3, 3)
     assert torch.allclose(out["R_cam_canon"], rotation_medoid(each), atol=1e-6)
     assert ((out["R_cam_canon"][:, :, None] - each).abs().flatten(-2).amax(-1) < 1e-6).any(-1).all()  # one of them
@@ -380,10 +388,8 @@ def test_test_rolls_read_the_medoid_rotation_and_the_mean_translation(monkeypatc
     with torch.no_grad():
         evaluated = model(images, points, crops=given_crops)
         given = model.train()(images, points, crops=crop_inputs(images, masks, K, config.crop, torch.Generator().manual_seed(0), repeats=2))
-    each = crop_to_camera(CropRotationNet.best({"R": evaluated["R_crop_canon"].flatten(0, 1), "score": evaluated["score"].flatten(0, 1)}).unflatten(0, (B, N * 4)), evaluated["R_crop_cam"])
-    assert torch.allclose(evaluated["R_cam_canon"], rotation_medoid(each.unflatten(1, (N, 4))), atol=1e-6)
-    R_first = crop_to_camera(CropRotationNet.best({"R": given["R_crop_canon"][:, ::2].flatten(0, 1), "score": given["score"][:, ::2].flatten(0, 1)}).unflatten(0, (B, N)), given["R_crop_cam"][:, ::2])
-    assert torch.allclose(given["R_cam_canon"], R_first, atol=1e-6)
+    assert torch.allclose(evaluated["R_cam_canon"], rotation_medoid(_each_crop_rotation(evaluated, B, N, 4)), atol=1e-6)
+    assert torch.allclose(given["R_cam_canon"], _each_crop_rotation(given, B, N, 2)[:, :, 0], atol=1e-6)
 
 
 def test_rotation_medoid_ignores_a_flipped_estimate():
