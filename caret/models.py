@@ -73,6 +73,9 @@ class CaretConfig:
             degrees about its optical axis, j = 0..test_rolls-1; the rotation is the medoid of their estimates
             (:func:`caret.rotations.rotation_medoid`) and the translation their mean (1: one crop, docs/training.md,
             row F7).
+        foreground_opening: ``segmentation == "foreground"`` only: the side (odd, pixels of the mask's resolution)
+            of the square morphological opening that cleans the predicted foreground before it is split into
+            candidates (:func:`caret.instances.foreground_mask`; 1: none; docs/training.md, row F8).
     """
 
     num_categories: int = 4
@@ -93,6 +96,7 @@ class CaretConfig:
     segmentation: str = "category"
     heat_naming: float = 0.0
     test_rolls: int = 1
+    foreground_opening: int = 3
 
     def __post_init__(self):
         get_representation(self.rotation)  # raises with the valid names
@@ -116,6 +120,9 @@ class CaretConfig:
             raise ValueError(f"test_rolls is a count of crops, 1 to 36; got {self.test_rolls!r}")
         if self.test_rolls > 1 and self.rotation_input != "crop":
             raise ValueError("test_rolls turns the crop branch's crops: set rotation_input='crop' too")
+        opening = self.foreground_opening
+        if isinstance(opening, bool) or not isinstance(opening, int) or not 1 <= opening <= 15 or opening % 2 == 0:
+            raise ValueError(f"foreground_opening is the odd side of a square, 1 to 15 pixels; got {opening!r}")
         if self.crop.namer and self.segmentation != "foreground":
             raise ValueError("crop.namer names the foreground's candidates: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
@@ -376,10 +383,11 @@ class CaRET(nn.Module):
         return features, out
 
     def candidates(self, out: dict[str, Tensor], slots: int) -> tuple[Tensor, Tensor]:
-        """The objects a foreground model finds: its foreground split by the centre votes into at most
+        """The objects a foreground model finds: its foreground (opened by ``foreground_opening``) split by the centre votes into at most
         ``slots + 2`` candidates (:func:`caret.instances.group_instances`), ``masks`` (B, slots + 2, H/2, W/2)
         bool and ``valid`` (B, slots + 2) bool, from the first stage's outputs ``out``."""
-        return group_instances(foreground_mask(out["seg_logits"].detach()), out["offsets"].detach(), slots + 2)
+        foreground = foreground_mask(out["seg_logits"].detach(), self.config.foreground_opening)
+        return group_instances(foreground, out["offsets"].detach(), slots + 2)
 
     def object_masks(self, images: Tensor, out: dict[str, Tensor], K: Tensor, slots: int) -> Tensor:
         """Each category slot's mask from the first stage's outputs, (B, N, H/2, W/2) bool (empty: not found).

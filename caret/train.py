@@ -223,10 +223,14 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
         raise CaretError(f"--set {' '.join(settings)}: {error}") from None
 
 
-INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls")
+INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls", "model.foreground_opening")
 """Config fields that change how a trained network's outputs are read, not what its weights are: ``evaluate`` and
 ``export`` take them in ``--set`` (:func:`inference_override`). (With ``crop_masks="predicted"`` training reads
 its own outputs too: such a run does not resume across them.)"""
+
+
+_FOREGROUND_FIELDS = {"model.heat_naming": float, "model.foreground_opening": int}
+"""The inference fields that only a ``segmentation="foreground"`` model reads, with their types."""
 
 
 def inference_override(config: TrainConfig, *settings: str) -> TrainConfig:
@@ -234,7 +238,7 @@ def inference_override(config: TrainConfig, *settings: str) -> TrainConfig:
 
     Raises:
         CaretError: for an unknown field or a bad value (as :func:`override`), any other field (its value is fixed
-            by the weights: retrain instead), or ``model.heat_naming`` on a model without a foreground.
+            by the weights: retrain instead), or ``model.heat_naming`` / ``model.foreground_opening`` on a model without a foreground.
     """
     for setting in settings:
         name = setting.partition("=")[0]
@@ -242,10 +246,10 @@ def inference_override(config: TrainConfig, *settings: str) -> TrainConfig:
             override(config, setting)  # an unknown field or a bad value: its own message
             raise CaretError(f"--set {name}: a trained network's {name} is fixed by its weights; after training only "
                              f"{', '.join(INFERENCE_FIELDS)} can change (train again for the others)")  # fmt: skip
-        if name == "model.heat_naming" and config.model.segmentation != "foreground":
-            _of_type(_parse_setting(setting)[1], float, name)  # a value that is no number: its own message first
-            raise CaretError(f"--set {name}: this network names its objects by its category segmentation "
-                             f"(model.segmentation={config.model.segmentation!r}); heat_naming applies to foreground models only")  # fmt: skip
+        if name in _FOREGROUND_FIELDS and config.model.segmentation != "foreground":
+            _of_type(_parse_setting(setting)[1], _FOREGROUND_FIELDS[name], name)  # a value of the wrong kind: its own message first
+            raise CaretError(f"--set {name}: this network finds its objects by its category segmentation "
+                             f"(model.segmentation={config.model.segmentation!r}); {name.split('.')[-1]} applies to foreground models only")  # fmt: skip
     return override(config, *settings)
 
 
@@ -688,12 +692,17 @@ def _normalised(record: dict) -> dict:
 _RESUMABLE_ACROSS = ("precision", *INFERENCE_FIELDS)
 """Config fields (dotted) a run may change when it resumes: how fast it computes or how its outputs are read,
 not what it learns (a run of the ``bf16`` presets of before ``"auto"`` resumes under ``"auto"``; each log row's
-``bf16`` says how its epoch ran). The inference fields only where training does not read the model's own
-outputs (``crop_masks != "predicted"``)."""
+``bf16`` says how its epoch ran). The inference fields only where training does not read them: none where it
+trains on its own named objects (``crop_masks="predicted"``), and not ``model.foreground_opening`` where it cuts
+crops at its own candidates at all (``"matched"`` crops, naming epochs, ``crop.reject``)."""
 
 
 def _resumable_across(config: TrainConfig) -> tuple[str, ...]:
-    return _RESUMABLE_ACROSS if config.crop_masks != "predicted" else tuple(k for k in _RESUMABLE_ACROSS if k not in INFERENCE_FIELDS)
+    if config.crop_masks == "predicted":
+        return tuple(k for k in _RESUMABLE_ACROSS if k not in INFERENCE_FIELDS)
+    if config.crop_masks == "matched" or config.naming_epochs or config.model.crop.reject:  # the candidates depend on the opening
+        return tuple(k for k in _RESUMABLE_ACROSS if k != "model.foreground_opening")
+    return _RESUMABLE_ACROSS
 
 
 def _dotted(record: dict, prefix: str = "") -> dict[str, Any]:

@@ -10,6 +10,7 @@ import torch.nn.functional as F
 from caret.crop_rotation import CropRotationConfig, CropRotationNet, hypothesis_loss, point_distance
 from caret.crops import crop_to_camera, decode_translation, object_extent
 from caret.geometry import intrinsics_matrix
+from caret.instances import centroid_offsets
 from caret.ladder import LadderConfig, load_objects, run_ladder
 from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.rotations import random_rotations, rotation_medoid
@@ -390,6 +391,30 @@ def test_test_rolls_read_the_medoid_rotation_and_the_mean_translation(monkeypatc
         given = model.train()(images, points, crops=crop_inputs(images, masks, K, config.crop, torch.Generator().manual_seed(0), repeats=2))
     assert torch.allclose(evaluated["R_cam_canon"], rotation_medoid(_each_crop_rotation(evaluated, B, N, 4)), atol=1e-6)
     assert torch.allclose(given["R_cam_canon"], _each_crop_rotation(given, B, N, 2)[:, :, 0], atol=1e-6)
+
+
+def test_foreground_opening_keeps_specks_out_of_the_candidates():
+    """CaretConfig.foreground_opening: a speck of foreground whose pixels vote for a nearby object's centre joins
+    that object's candidate (swelling its box) after the default 3 x 3 opening, and is removed by a 5 x 5 one."""
+    for bad in (0, 4, 17, True, 3.0):
+        with pytest.raises(ValueError, match="foreground_opening"):
+            replace(CONFIG, foreground_opening=bad)
+    seg = torch.zeros(1, 2, 64, 64)
+    seg[0, 1, 20:36, 20:36] = 5.0  # an object
+    seg[0, 1, 40:43, 40:43] = 5.0  # a 3 x 3 speck off it
+    labels = torch.full((1, 64, 64), -1)
+    labels[0, 20:36, 20:36] = 0
+    offsets, _ = centroid_offsets(labels)
+    offsets[0, :, 40:43, 40:43] = offsets[0, :, 35:36, 35:36]  # the speck votes as the object's corner does
+    out = {"seg_logits": seg, "offsets": offsets}
+    found = {}
+    for opening in (3, 5):
+        model = CaRET(replace(CONFIG, segmentation="foreground", foreground_opening=opening))
+        masks, valid = model.candidates(out, CONFIG.num_categories)
+        assert valid.sum() == 1
+        found[opening] = masks[valid]
+    assert found[3][0, 40:43, 40:43].all() and found[3].sum() == 16 * 16 + 9
+    assert not found[5][0, 40:43, 40:43].any() and found[5].sum() == 16 * 16
 
 
 def test_rotation_medoid_ignores_a_flipped_estimate():

@@ -218,8 +218,19 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     load_checkpoint(tmp_path / "predicted.pt", predicted)
     with pytest.raises(CheckpointError, match=r"differs in \['model.heat_naming'\]"):
         load_checkpoint(tmp_path / "predicted.pt", inference_override(predicted, "model.heat_naming=2"))
-    with pytest.raises(CaretError, match="foreground models only"):
-        inference_override(PRESETS["smoke"], "model.heat_naming=2")
+    matched = dataclasses.replace(config, crop_masks="matched")  # its crops are cut at its own candidates
+    state["config"] = json.dumps(matched.to_json())
+    torch.save(state, tmp_path / "matched.pt")
+    load_checkpoint(tmp_path / "matched.pt", inference_override(matched, "model.heat_naming=2"))  # the naming it does not read
+    with pytest.raises(CheckpointError, match=r"differs in \['model.foreground_opening'\]"):
+        load_checkpoint(tmp_path / "matched.pt", inference_override(matched, "model.foreground_opening=5"))
+    load_checkpoint(checkpoint, inference_override(config, "model.foreground_opening=5"))  # true-mask crops only
+    for setting in ("model.heat_naming=2", "model.foreground_opening=5"):
+        with pytest.raises(CaretError, match="foreground models only"):
+            inference_override(PRESETS["smoke"], setting)
+    assert inference_override(config, "model.foreground_opening=5").model.foreground_opening == 5
+    with pytest.raises(CaretError, match="foreground_opening is the odd side"):
+        inference_override(config, "model.foreground_opening=4")
     with pytest.raises(CaretError, match="expected float"):  # a bad value is named first, whatever the model
         inference_override(PRESETS["smoke"], 'model.heat_naming="abc"')
     report = tmp_path / "report.json"
