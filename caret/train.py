@@ -105,6 +105,8 @@ class TrainConfig:
             The other epochs' cosine then spans ``epochs - naming_epochs``.
         naming_lr: the naming epochs' learning rate, after a warm-up of 50 steps annealed by a cosine over
             those epochs.
+        offset_weight: ``model.segmentation == "foreground"`` only: the weight of the L1 loss on the centre offsets
+            that split the foreground into objects (docs/training.md, row F8; the thesis has no offsets).
     """
 
     model: CaretConfig = CaretConfig()
@@ -135,6 +137,7 @@ class TrainConfig:
     weight_decay: float = 0.0
     naming_epochs: int = 0
     naming_lr: float = 3e-4
+    offset_weight: float = 1.0
 
     def __post_init__(self):
         if self.rotation_loss not in ("scene", "diameter"):
@@ -157,6 +160,8 @@ class TrainConfig:
             raise ValueError(f"true_crop_epochs={self.true_crop_epochs} comes before crop_masks 'predicted' or 'matched'; with 'true' set it to 0")
         if self.model.crop.reject and self.crop_masks != "matched":
             raise ValueError("model.crop.reject learns 'no object' from the unmatched candidates: set crop_masks='matched'")
+        if not 0 <= self.offset_weight < math.inf:
+            raise ValueError(f"offset_weight is a loss weight, a finite number at least 0; got {self.offset_weight}")
         if not (math.isfinite(self.lr) and self.lr > 0 and math.isfinite(self.metric_loss_scale) and self.metric_loss_scale > 0):
             raise ValueError(f"lr and metric_loss_scale must be finite and > 0: {self.lr}, {self.metric_loss_scale}")
         if not all(math.isfinite(w) and w >= 0 for w in (self.alpha, self.beta, self.gamma, self.reg_threshold)):
@@ -520,7 +525,7 @@ def training_step(
     rotation = config.alpha * terms["scene"] + terms["translation"]
     if config.rotation_loss == "scene":
         metric, rotation = metric + rotation, 0.0  # SceneLoss is in m^2 too
-    loss = terms["seg"] + terms["offset"] + terms["category"] + terms["heat"] + rotation + config.metric_loss_scale * metric
+    loss = terms["seg"] + config.offset_weight * terms["offset"] + terms["category"] + terms["heat"] + rotation + config.metric_loss_scale * metric
     return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
 
 

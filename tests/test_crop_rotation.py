@@ -332,6 +332,21 @@ def test_object_masks_classify_as_at_test_time_inside_a_training_step(tiny):
     assert all(torch.equal(v, model.crop_branch.state_dict()[k]) for k, v in statistics.items())
 
 
+def test_offset_weight_scales_the_offset_loss_alone(tiny):
+    """TrainConfig.offset_weight multiplies the foreground's offset term in the total and nothing else."""
+    with pytest.raises(ValueError, match="offset_weight"):
+        replace(PRESETS["smoke"], offset_weight=-1.0)
+    config = replace(PRESETS["smoke"], model=replace(CONFIG, segmentation="foreground"), rotation_loss="diameter")
+    batch = first_batch(tiny)
+    results = {}
+    for weight in (1.0, 3.0):
+        torch.manual_seed(0)
+        model = CaRET(config.model).train()
+        results[weight] = training_step(model, batch, replace(config, offset_weight=weight), torch.Generator().manual_seed(0))
+    assert results[1.0].terms["offset"] > 0 and results[1.0].terms == {**results[3.0].terms, "total": results[1.0].terms["total"]}
+    assert results[3.0].loss.item() - results[1.0].loss.item() == pytest.approx(2 * results[1.0].terms["offset"], rel=1e-4)
+
+
 def test_true_crop_epochs_come_before_the_models_own_crops(tiny, tmp_path):
     """A curriculum: the first true_crop_epochs cut the training crops at the true masks, then crop_masks applies."""
     from caret.train import train
