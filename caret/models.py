@@ -75,7 +75,7 @@ class CaretConfig:
             row F7).
         foreground_opening: ``segmentation == "foreground"`` only: the side (odd, pixels of the mask's resolution)
             of the square morphological opening that cleans the predicted foreground before it is split into
-            candidates (:func:`caret.instances.foreground_mask`; 1: none; docs/training.md, row F8).
+            candidates (:func:`caret.instances.foreground_mask`; 1 to 15, 1: none; docs/training.md, row F8).
     """
 
     num_categories: int = 4
@@ -123,6 +123,8 @@ class CaretConfig:
         opening = self.foreground_opening
         if isinstance(opening, bool) or not isinstance(opening, int) or not 1 <= opening <= 15 or opening % 2 == 0:
             raise ValueError(f"foreground_opening is the odd side of a square, 1 to 15 pixels; got {opening!r}")
+        if opening != 3 and self.segmentation != "foreground":
+            raise ValueError("foreground_opening cleans the foreground's candidates: set segmentation='foreground' too")
         if self.crop.namer and self.segmentation != "foreground":
             raise ValueError("crop.namer names the foreground's candidates: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":

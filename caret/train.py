@@ -105,8 +105,9 @@ class TrainConfig:
             The other epochs' cosine then spans ``epochs - naming_epochs``.
         naming_lr: the naming epochs' learning rate, after a warm-up of 50 steps annealed by a cosine over
             those epochs.
-        offset_weight: ``model.segmentation == "foreground"`` only: the weight of the L1 loss on the centre offsets
-            that split the foreground into objects (docs/training.md, row F8; the thesis has no offsets).
+        offset_weight: ``model.segmentation == "foreground"`` only (elsewhere it must stay 1): the weight of the L1
+            loss on the centre offsets that split the foreground into objects (docs/training.md, row F8b; the
+            thesis has no offsets).
     """
 
     model: CaretConfig = CaretConfig()
@@ -162,6 +163,8 @@ class TrainConfig:
             raise ValueError("model.crop.reject learns 'no object' from the unmatched candidates: set crop_masks='matched'")
         if not 0 <= self.offset_weight < math.inf:
             raise ValueError(f"offset_weight is a loss weight, a finite number at least 0; got {self.offset_weight}")
+        if self.offset_weight != 1.0 and self.model.segmentation != "foreground":
+            raise ValueError("offset_weight weighs the foreground's centre offsets: set model.segmentation='foreground' too")
         if not (math.isfinite(self.lr) and self.lr > 0 and math.isfinite(self.metric_loss_scale) and self.metric_loss_scale > 0):
             raise ValueError(f"lr and metric_loss_scale must be finite and > 0: {self.lr}, {self.metric_loss_scale}")
         if not all(math.isfinite(w) and w >= 0 for w in (self.alpha, self.beta, self.gamma, self.reg_threshold)):
@@ -230,8 +233,8 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
 
 INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls", "model.foreground_opening")
 """Config fields that change how a trained network's outputs are read, not what its weights are: ``evaluate`` and
-``export`` take them in ``--set`` (:func:`inference_override`). (With ``crop_masks="predicted"`` training reads
-its own outputs too: such a run does not resume across them.)"""
+``export`` take them in ``--set`` (:func:`inference_override`). Where training reads them too, a run does not
+resume across them (:data:`_RESUMABLE_ACROSS`)."""
 
 
 _FOREGROUND_FIELDS = {"model.heat_naming": float, "model.foreground_opening": int}
@@ -699,13 +702,13 @@ _RESUMABLE_ACROSS = ("precision", *INFERENCE_FIELDS)
 not what it learns (a run of the ``bf16`` presets of before ``"auto"`` resumes under ``"auto"``; each log row's
 ``bf16`` says how its epoch ran). The inference fields only where training does not read them: none where it
 trains on its own named objects (``crop_masks="predicted"``), and not ``model.foreground_opening`` where it cuts
-crops at its own candidates at all (``"matched"`` crops, naming epochs, ``crop.reject``)."""
+crops at its own candidates at all (``"matched"`` crops, which ``crop.reject`` needs, or naming epochs)."""
 
 
 def _resumable_across(config: TrainConfig) -> tuple[str, ...]:
     if config.crop_masks == "predicted":
         return tuple(k for k in _RESUMABLE_ACROSS if k not in INFERENCE_FIELDS)
-    if config.crop_masks == "matched" or config.naming_epochs or config.model.crop.reject:  # the candidates depend on the opening
+    if config.crop_masks == "matched" or config.naming_epochs:  # the candidates depend on the opening
         return tuple(k for k in _RESUMABLE_ACROSS if k != "model.foreground_opening")
     return _RESUMABLE_ACROSS
 

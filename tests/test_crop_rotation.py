@@ -336,6 +336,8 @@ def test_offset_weight_scales_the_offset_loss_alone(tiny):
     """TrainConfig.offset_weight multiplies the foreground's offset term in the total and nothing else."""
     with pytest.raises(ValueError, match="offset_weight"):
         replace(PRESETS["smoke"], offset_weight=-1.0)
+    with pytest.raises(ValueError, match="segmentation='foreground'"):
+        replace(PRESETS["smoke"], offset_weight=2.0)  # a category model predicts no offsets
     config = replace(PRESETS["smoke"], model=replace(CONFIG, segmentation="foreground"), rotation_loss="diameter")
     batch = first_batch(tiny)
     results = {}
@@ -414,13 +416,15 @@ def test_foreground_opening_keeps_specks_out_of_the_candidates():
     for bad in (0, 4, 17, True, 3.0):
         with pytest.raises(ValueError, match="foreground_opening"):
             replace(CONFIG, foreground_opening=bad)
+    with pytest.raises(ValueError, match="segmentation='foreground'"):
+        replace(CONFIG, foreground_opening=5)  # a category model has no foreground to open
     seg = torch.zeros(1, 2, 64, 64)
     seg[0, 1, 20:36, 20:36] = 5.0  # an object
     seg[0, 1, 40:43, 40:43] = 5.0  # a 3 x 3 speck off it
     labels = torch.full((1, 64, 64), -1)
     labels[0, 20:36, 20:36] = 0
     offsets, _ = centroid_offsets(labels)
-    offsets[0, :, 40:43, 40:43] = offsets[0, :, 35:36, 35:36]  # the speck votes as the object's corner does
+    offsets[0, :, 40:43, 40:43] = offsets[0, :, 35:36, 35:36]  # its votes land near the object's centre (too few for a candidate of its own)
     out = {"seg_logits": seg, "offsets": offsets}
     found = {}
     for opening in (3, 5):

@@ -195,7 +195,8 @@ def test_comparison_table_places_ours_beside_the_thesis():
 
 
 def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path, capsys):
-    """``evaluate --set`` and ``export --set`` take the fields that do not change the weights (heat_naming), and
+    """``evaluate --set`` and ``export --set`` take the fields that do not change the weights (heat_naming,
+    foreground_opening), and
     refuse the others; a checkpoint of another caret version is a clear error."""
     from caret.cli import _INFERENCE_FIELDS
     from caret.crop_rotation import CropRotationConfig
@@ -225,6 +226,12 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     with pytest.raises(CheckpointError, match=r"differs in \['model.foreground_opening'\]"):
         load_checkpoint(tmp_path / "matched.pt", inference_override(matched, "model.foreground_opening=5"))
     load_checkpoint(checkpoint, inference_override(config, "model.foreground_opening=5"))  # true-mask crops only
+    named = dataclasses.replace(config, naming_epochs=1, model=dataclasses.replace(model, crop=dataclasses.replace(model.crop, namer=True)))
+    state["config"] = json.dumps(named.to_json())  # true-mask crops, but naming epochs on its own candidates
+    torch.save(state, tmp_path / "named.pt")
+    with pytest.raises(CheckpointError, match=r"differs in \['model.foreground_opening'\]"):
+        load_checkpoint(tmp_path / "named.pt", inference_override(named, "model.foreground_opening=5"))
+    assert load_model(checkpoint, torch.device("cpu"), ["model.foreground_opening=5"])[0].config.foreground_opening == 5
     for setting in ("model.heat_naming=2", "model.foreground_opening=5"):
         with pytest.raises(CaretError, match="foreground models only"):
             inference_override(PRESETS["smoke"], setting)

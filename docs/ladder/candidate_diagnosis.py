@@ -12,6 +12,8 @@ to the truth, so the differences apportion the gap:
   to other candidates come back);
 * ``true``: the true mask at the candidates' resolution.
 
+``--first-stage-from OTHER`` reads with OTHER's first stage (backbone, segmentation, offset, z-map and heatmap
+heads) and --checkpoint's everything else (rows F8a / F8b: a fine-tuned first stage under the shipped pose branches).
 Research script, kept as it ran:
 
     python docs/ladder/candidate_diagnosis.py --checkpoint data/checkpoints/caret_cpu.pt --data data/caret --split val_known --frames 96
@@ -33,10 +35,15 @@ p.add_argument("--checkpoint", required=True)
 p.add_argument("--data", required=True)
 p.add_argument("--split", default="val_known")
 p.add_argument("--frames", type=int, default=96)
+p.add_argument("--first-stage-from", default=None)
 args = p.parse_args()
 
 torch.set_grad_enabled(False)
 model, config, _ = load_model(args.checkpoint, torch.device("cpu"))
+if args.first_stage_from:
+    other = load_model(args.first_stage_from, torch.device("cpu"))[0]
+    for name in ("backbone", "seg_head", "offset_head", "z_head", "heat_head"):
+        getattr(model, name).load_state_dict(getattr(other, name).state_dict())
 N = model.config.num_categories
 data = PoseDataset(args.data, args.split)
 loader = torch.utils.data.DataLoader(torch.utils.data.Subset(data, range(min(args.frames, len(data)))), batch_size=8)
@@ -66,7 +73,7 @@ for batch in loader:
             rows[name].setdefault(key, []).append(value)
     first += batch["image"].shape[0]
 
-print(f"{args.checkpoint} on {args.split}, {first} frames")
+print(f"{args.checkpoint}" + (f" with the first stage of {args.first_stage_from}" if args.first_stage_from else "") + f" on {args.split}, {first} frames")
 for name in names:
     figures = summarise({k: torch.cat(v) for k, v in rows[name].items()})
     a = figures["all"]

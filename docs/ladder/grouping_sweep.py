@@ -123,7 +123,7 @@ N = model.config.num_categories
 data = PoseDataset(a.data, a.split)
 batches = list(torch.utils.data.DataLoader(torch.utils.data.Subset(data, range(min(a.frames, len(data)))), batch_size=8))
 for kw in json.loads(a.variants):
-    model.candidates = types.MethodType(lambda self, out, slots: group(fgmask(out["seg_logits"], kw.get("margin", 0.0), kw.get("open", 3)), out["offsets"], slots + 2, **{k: v for k, v in kw.items() if k not in ("margin", "open")}), model)
+    model.candidates = types.MethodType(lambda self, out, slots: group(fgmask(out["seg_logits"], kw.get("margin", 0.0), kw.get("open", model.config.foreground_opening)), out["offsets"], slots + 2, **{k: v for k, v in kw.items() if k not in ("margin", "open")}), model)
     rows = {"named": {}, "oracle": {}}; ious = []; frag = []; merged = []; prec = []; rec = []; first = 0
     for batch in batches:
         index, present = category_slots(batch["category"], N)
@@ -148,7 +148,7 @@ for kw in json.loads(a.variants):
         anyobj = truth.any(1, keepdim=True)
         other = (masks & anyobj & ~truth).flatten(2).sum(-1).float() / masks.flatten(2).sum(-1).float().clamp_min(1)
         merged.append(other[b, n])
-        fgp = fgmask(fs["seg_logits"], kw.get("margin", 0.0), kw.get("open", 3))
+        fgp = fgmask(fs["seg_logits"], kw.get("margin", 0.0), kw.get("open", model.config.foreground_opening))
         onobj = (batch["instance_mask"] >= 0)[:, None].float()
         onobj = F.interpolate(onobj, size=fgp.shape[-2:], mode="nearest-exact")[:, 0] > 0.5
         prec.append((fgp & onobj).sum() / fgp.sum().clamp_min(1)); rec.append((fgp & onobj).sum() / onobj.sum().clamp_min(1))
