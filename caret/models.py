@@ -385,9 +385,9 @@ class CaRET(nn.Module):
         return features, out
 
     def candidates(self, out: dict[str, Tensor], slots: int) -> tuple[Tensor, Tensor]:
-        """The objects a foreground model finds: its foreground (opened by ``foreground_opening``) split by the centre votes into at most
-        ``slots + 2`` candidates (:func:`caret.instances.group_instances`), ``masks`` (B, slots + 2, H/2, W/2)
-        bool and ``valid`` (B, slots + 2) bool, from the first stage's outputs ``out``."""
+        """The objects a foreground model finds: its foreground (opened by ``foreground_opening``) split by the
+        centre votes into at most ``slots + 2`` candidates (:func:`caret.instances.group_instances`), ``masks``
+        (B, slots + 2, H/2, W/2) bool and ``valid`` (B, slots + 2) bool, from the first stage's outputs ``out``."""
         foreground = foreground_mask(out["seg_logits"].detach(), self.config.foreground_opening)
         return group_instances(foreground, out["offsets"].detach(), slots + 2)
 
