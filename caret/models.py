@@ -419,8 +419,9 @@ class CaRET(nn.Module):
         K: Tensor | None = None,
         crops: tuple[Tensor, Tensor, Tensor] | None = None,
         reject_crops: Tensor | None = None,
+        first_stage_only: bool = False,
     ) -> dict[str, Tensor]:
-        """Run both stages.
+        """Run both stages (or the first alone).
 
         Args:
             images: (B, 3, H, W) float in [0, 1].
@@ -435,6 +436,9 @@ class CaRET(nn.Module):
                 rotations, the mean of their translations), in training mode from the first.
             reject_crops: crop branch with ``crop.reject`` only: (R, C, S, S) crops of candidates that are no
                 object, to be classified (training).
+            first_stage_only: return the first stage's outputs, ``signature`` and ``T_canon_obj`` alone (staged
+                training): the rotation and translation branches do not run, so their BatchNorm statistics
+                stay as they are.
 
         Returns:
             The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N * k, H, 3, 3)
@@ -450,6 +454,8 @@ class CaRET(nn.Module):
             T_canon_obj = self.canonical(signature)
         else:
             T_canon_obj = torch.eye(4, device=images.device, dtype=signature.dtype).expand(B, N, 4, 4)
+        if first_stage_only:
+            return {**out, "signature": signature, "T_canon_obj": T_canon_obj}
         if self.crop_branch is not None:
             if crops is None:
                 if K is None:

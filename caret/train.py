@@ -73,7 +73,8 @@ class TrainConfig:
             does not state its units. At `cpu` scale 100 gave a better z-map but a worse heatmap and worse
             poses than 1 (``docs/training.md``), so every preset keeps 1.
         reg_threshold: squared distance (m^2) from the canonical origin to the object under which L_reg is 0.
-        first_stage_epochs: epochs that train segmentation, z-map and heatmap only (staged training).
+        first_stage_epochs: epochs that train segmentation, offsets, z-map and heatmap only (staged training;
+            the branches do not run, so their BatchNorm statistics stay as they are: a first-stage fine-tune).
         freeze_canonical_after: epoch after which the canonical module stops learning (``None``: never).
         point_noise_deg: largest rotational noise on the input points, degrees (0: none).
         camera_noise: apply Stillleben's camera model to the images.
@@ -425,7 +426,8 @@ def training_step(
         batch: a collated batch of :class:`caret.dataset.PoseDataset` samples, on the model's device.
         config: loss weights and noise settings.
         generator: CPU generator for the point sub-sampling and the noise.
-        first_stage_only: only the segmentation, z-map and heatmap losses (staged training).
+        first_stage_only: only the segmentation, offset, z-map and heatmap losses (staged training); the
+            branches do not run, so their BatchNorm statistics stay as they are.
         crop_masks: where the crops come from in this step (``None``: ``config.crop_masks``; the training loop
             passes ``"true"`` during ``config.true_crop_epochs``).
     """
@@ -444,7 +446,7 @@ def training_step(
         noisy, T_noise_obj = points, torch.eye(4, device=device).expand(*points.shape[:2], 4, 4)
 
     crops = reject_crops = None
-    if net.config.rotation_input == "crop":  # ground-truth masks, jittered boxes, rolled crops
+    if net.config.rotation_input == "crop" and not first_stage_only:  # ground-truth masks, jittered boxes, rolled crops
         owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
         if crop_masks == "predicted":  # the crops the branches will see at test time
             first = _first_stage_outputs(net, images, config)
@@ -455,14 +457,14 @@ def training_step(
             candidates, valid = net.candidates(first, N)
             truth = F.interpolate(owner.float(), size=candidates.shape[-2:], mode="nearest-exact") > 0.5
             owner, _, claimed = match_to_truth(candidates, truth)  # (B, N, H/2, W/2)
-            if net.config.crop.reject and not first_stage_only:  # the candidates on no annotated object at all
+            if net.config.crop.reject:  # the candidates on no annotated object at all
                 every = _annotation_masks(batch, candidates.shape[-1])  # (B, M, H/2, W/2)
                 unclaimed = valid & ~claimed & ~match_to_truth(candidates, every)[2]  # (B, N + 2): distractors, fragments, duplicates
                 if bool(unclaimed.any()):
                     reject_crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator)[0][unclaimed]
         crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator, repeats=config.crop_repeats)
     with autocast(device, config.precision):
-        out = model(images, noisy, crops=crops, reject_crops=reject_crops)
+        out = model(images, noisy, crops=crops, reject_crops=reject_crops, first_stage_only=first_stage_only)
     out = {k: v.float() for k, v in out.items()}
 
     # eq. 4.6-4.7: targets follow the predicted canonical origin (the prediction itself is not trained by them)

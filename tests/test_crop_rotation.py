@@ -349,6 +349,24 @@ def test_offset_weight_scales_the_offset_loss_alone(tiny):
     assert results[3.0].loss.item() - results[1.0].loss.item() == pytest.approx(2 * results[1.0].terms["offset"], rel=1e-4)
 
 
+def test_first_stage_steps_leave_the_branches_statistics_alone(tiny):
+    """Staged training (first_stage_epochs): a first-stage step trains the first stage and moves its BatchNorm
+    statistics, but neither runs nor moves the crop branches (a fine-tune of the first stage keeps the pose
+    branches as they were)."""
+    model_config = replace(CONFIG, segmentation="foreground", translation_input="crop")
+    config = replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter", crop_masks="matched")
+    torch.manual_seed(0)
+    model = CaRET(model_config).train()
+    buffers = lambda module: [b.clone() for b in module.buffers()]  # noqa: E731
+    branches, first = buffers(model.crop_branch) + buffers(model.crop_translation), buffers(model.backbone)
+    result = training_step(model, first_batch(tiny), config, torch.Generator().manual_seed(0), first_stage_only=True)
+    result.loss.backward()
+    assert result.terms["scene"] == result.terms["translation"] == result.terms["category"] == 0 and result.terms["offset"] > 0
+    assert all(torch.equal(a, b) for a, b in zip(branches, buffers(model.crop_branch) + buffers(model.crop_translation)))
+    assert not all(torch.equal(a, b) for a, b in zip(first, buffers(model.backbone)))
+    assert all(p.grad is None for p in model.crop_branch.parameters()) and model.seg_head[-1].weight.grad.abs().sum() > 0
+
+
 def test_true_crop_epochs_come_before_the_models_own_crops(tiny, tmp_path):
     """A curriculum: the first true_crop_epochs cut the training crops at the true masks, then crop_masks applies."""
     from caret.train import train
