@@ -347,9 +347,9 @@ def _evaluate(args: argparse.Namespace) -> int:
     print(f"report: {write_report(report, out)}")
     if args.figures:
         from caret.evaluate import write_figures
-        from caret.train import load_checkpoint
+        from caret.train import load_checkpoint, training_history
 
-        log = json.loads(load_checkpoint(Path(args.checkpoint))["log"])
+        log = training_history(load_checkpoint(Path(args.checkpoint)))
         paths = write_figures(report, args.figures, log, prefix=args.figure_prefix)
         print("figures:", ", ".join(str(p) for p in paths))
     return 0

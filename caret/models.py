@@ -448,12 +448,14 @@ class CaRET(nn.Module):
             ``reject_crops`` also ``reject_logits`` (R, N + 1).
         """
         features, out = self.first_stage(images)
-        signature = self.pointnet(points)  # (B, N, F)
-        B, N = signature.shape[:2]
-        if self.canonical is not None:
-            T_canon_obj = self.canonical(signature)
-        else:
-            T_canon_obj = torch.eye(4, device=images.device, dtype=signature.dtype).expand(B, N, 4, 4)
+        # staged training reads the canonical frame (for the targets) without training it: no graph to keep
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not first_stage_only):
+            signature = self.pointnet(points)  # (B, N, F)
+            B, N = signature.shape[:2]
+            if self.canonical is not None:
+                T_canon_obj = self.canonical(signature)
+            else:
+                T_canon_obj = torch.eye(4, device=images.device, dtype=signature.dtype).expand(B, N, 4, 4)
         if first_stage_only:
             return {**out, "signature": signature, "T_canon_obj": T_canon_obj}
         if self.crop_branch is not None:

@@ -630,8 +630,11 @@ def _epoch_indices(n: int, config: TrainConfig, epoch: int) -> list[int]:
     return torch.randint(n, (config.frames_per_epoch,), generator=epoch_generator(config.seed, epoch, 0)).tolist()
 
 
-def save_checkpoint(path: Path, model, optimizer, scheduler, epoch: int, config: TrainConfig, log: list[dict]) -> None:
-    """Write everything needed to continue after ``epoch`` epochs, atomically (loadable with weights_only)."""
+def save_checkpoint(
+    path: Path, model, optimizer, scheduler, epoch: int, config: TrainConfig, log: list[dict], earlier_logs: list[list[dict]] = ()
+) -> None:
+    """Write everything needed to continue after ``epoch`` epochs, atomically (loadable with weights_only).
+    ``earlier_logs``: the logs of the runs this one started from (``init``), oldest first (:func:`training_history`)."""
     state = {
         "format": 1,
         "epoch": epoch,
@@ -640,6 +643,7 @@ def save_checkpoint(path: Path, model, optimizer, scheduler, epoch: int, config:
         "optimizer": optimizer.state_dict(),
         "scheduler": scheduler.state_dict(),
         "log": json.dumps(log),
+        "earlier_logs": json.dumps(list(earlier_logs)),
     }
     buffer = io.BytesIO()
     torch.save(state, buffer)
@@ -660,7 +664,7 @@ def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | Non
     weights = {k: v.to(torch.bfloat16) for k, v in state["model"].items() if v.is_floating_point()}
     others = {k: v for k, v in state["model"].items() if not v.is_floating_point()}
     exported = {"format": 1, "kind": "weights", "epoch": state["epoch"], "config": state["config"], "model": others,
-                "packed_weights": _pack_bf16(weights), "log": state["log"], "metadata": json.dumps(metadata or {}, sort_keys=True)}  # fmt: skip
+                "packed_weights": _pack_bf16(weights), "log": state["log"], "earlier_logs": state.get("earlier_logs", "[]"), "metadata": json.dumps(metadata or {}, sort_keys=True)}  # fmt: skip
     buffer = io.BytesIO()
     torch.save(exported, buffer)
     return write_bytes(Path(out), buffer.getvalue())
@@ -724,6 +728,21 @@ def _dotted(record: dict, prefix: str = "") -> dict[str, Any]:
     return flat
 
 
+def training_history(state: dict) -> list[dict]:
+    """A checkpoint's whole training as one log: the logs of the runs it started from (``train(init=...)``),
+    oldest first, then its own; each row with ``epoch`` counted on across the runs and ``run`` (0: the first).
+
+    Args:
+        state: a checkpoint as :func:`load_checkpoint` reads it (files written before the runs' logs were kept
+            hold their own log only).
+    """
+    rows, done = [], 0
+    for run, log in enumerate(json.loads(state.get("earlier_logs", "[]")) + [json.loads(state["log"])]):
+        rows += [{**row, "epoch": done + row["epoch"], "run": run} for row in log]
+        done += log[-1]["epoch"] if log else 0
+    return rows
+
+
 def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
     """Read a checkpoint (``weights_only=True``), checking it against ``config`` when given.
 
@@ -783,7 +802,8 @@ def train(
         init: a new run starts from this checkpoint's weights (a run's ``last.pt`` or an exported file) with a
             fresh optimizer and schedule, e.g. naming epochs on a trained model (``--set epochs=K --set
             naming_epochs=K --set model.crop.namer=true``). Its architecture must be the config's, except that
-            a namer it lacks starts as the config says. Recorded in each log row's ``init``.
+            a namer it lacks starts as the config says. Recorded in each log row's ``init``; the checkpoints
+            keep its log and those it started from (:func:`training_history`).
 
     Returns:
         The log: one dict per epoch with every loss term, the learning rate, the throughput, ``crop_masks``,
@@ -805,6 +825,7 @@ def train(
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)  # wd 0: Adam
     scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(config.epochs - config.naming_epochs, 1))
     log: list[dict] = []
+    earlier_logs: list[list[dict]] = []  # of the runs this one started from (init), oldest first
     start_epoch = 0
     checkpoint = out / "last.pt"
     if init is not None and resume:
@@ -820,13 +841,14 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, log = state["epoch"], json.loads(state["log"])
+        earlier_logs = json.loads(state.get("earlier_logs", "[]"))
     elif checkpoint.exists():
         raise CheckpointError(f"{checkpoint} exists: pass --resume to continue it, or choose another --out")
     elif (out / "log.jsonl").exists():  # a run whose checkpoint was deleted (e.g. a damaged one): keep its log
         raise CheckpointError(f"{out / 'log.jsonl'} holds the log of an earlier run whose last.pt is gone: move the log away to "
                               "start again in this folder, or choose another --out")  # fmt: skip
     if init is not None:
-        _load_initial_weights(model, init)
+        earlier_logs = _load_initial_weights(model, init)
     elif config.naming_epochs == config.epochs and not resume:
         raise TrainingError("every epoch is a naming epoch, so the namer would name the candidates of an untrained model: "
                             "start from a trained one with --init, or set naming_epochs below epochs")  # fmt: skip
@@ -851,17 +873,19 @@ def train(
         scheduler.step()
         log.append(row)
         if rank == 0:
-            save_checkpoint(checkpoint, model, optimizer, scheduler, epoch + 1, config, log)
+            save_checkpoint(checkpoint, model, optimizer, scheduler, epoch + 1, config, log, earlier_logs)
             write_bytes(out / "log.jsonl", "".join(json.dumps(r, sort_keys=True) + "\n" for r in log).encode())
         if world > 1:
             dist.barrier()
     return log
 
 
-def _load_initial_weights(model: CaRET, path: str | Path) -> None:
+def _load_initial_weights(model: CaRET, path: str | Path) -> list[list[dict]]:
     """``model`` takes the weights of the checkpoint at ``path``; only a namer (``model.crop.namer``) may be
-    missing from it (it starts as a copy in the naming epochs)."""
-    weights = load_checkpoint(Path(path))["model"]
+    missing from it (it starts as a copy in the naming epochs). Returns the logs of that checkpoint's training,
+    oldest first (the earlier logs of a run started from it)."""
+    state = load_checkpoint(Path(path))
+    weights = state["model"]
     ours = model.state_dict()
     differ = [k for k in ours if k not in weights and not k.startswith("crop_branch.namer")]
     differ += [k for k, v in weights.items() if k not in ours or ours[k].shape != v.shape]
@@ -870,6 +894,7 @@ def _load_initial_weights(model: CaRET, path: str | Path) -> None:
         raise CheckpointError(f"{path} holds another architecture than this run's config (weights {names} differ): start from "
                               "a checkpoint of the same preset and model settings")  # fmt: skip
     model.load_state_dict(weights, strict=False)
+    return json.loads(state.get("earlier_logs", "[]")) + [json.loads(state["log"])]
 
 
 def _training_models(dataset: PoseDataset) -> dict[int, Tensor]:

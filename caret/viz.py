@@ -500,14 +500,19 @@ def plot_visibility(visib_fractions: np.ndarray) -> plt.Figure:
 
 
 def plot_training_log(log: list[dict]) -> plt.Figure:
-    """Every loss term of a training log (``caret.train.train``'s return value or its log.jsonl) per epoch; terms
-    that are zero throughout (a head the model does not have) are left out."""
+    """Every loss term of a training log (``caret.train.train``'s return value, its log.jsonl, or a checkpoint's
+    :func:`caret.train.training_history`) per epoch; terms that are zero throughout (a head the model does not
+    have) are left out, and a dotted line marks where a run started from the one before (``run``)."""
     epochs = [row["epoch"] for row in log]
     terms = sorted(k for k in log[0] if k.startswith("loss_") and any(row.get(k, 0) for row in log)) if log else []
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for key in terms:
         values = [max(row[key], 1e-8) for row in log]
         ax.plot(epochs, values, label=key[5:], lw=2.5 if key == "loss_total" else 1.2)
+    for before, row in zip(log, log[1:]):
+        if row.get("run", 0) != before.get("run", 0):
+            ax.axvline(before["epoch"] + 0.5, color="0.4", ls=":", lw=1)
+            ax.annotate(f"run {row['run'] + 1}", (before["epoch"] + 0.5, 1), xycoords=("data", "axes fraction"), fontsize=7, va="top", ha="left")
     ax.set(xlabel="epoch", ylabel="loss (mean over the epoch)", yscale="log", title="training")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, ncol=2)

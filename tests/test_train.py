@@ -15,7 +15,9 @@ from caret.rotations import random_rotations
 from caret.scenes import SceneConfig
 from caret.shapes import build_catalog
 from caret.errors import CaretError
-from caret.train import PRESETS, CheckpointError, TrainConfig, category_slots, load_checkpoint, override, train, training_step
+from caret.train import (
+    PRESETS, CheckpointError, TrainConfig, category_slots, export_weights, load_checkpoint, override, train, training_history, training_step,
+)
 
 SMOKE = dataclasses.replace(PRESETS["smoke"], camera_noise=False)
 
@@ -175,8 +177,25 @@ def test_override_sets_any_field_nested_ones_too():
             override(cpu, bad)
 
 
-def test_two_process_ddp_with_gloo(data, tmp_path):
-    """torchrun with 2 CPU processes (gloo): both train, rank 0 writes one log and one checkpoint."""
+def test_a_run_from_another_keeps_the_training_history(data, tmp_path):
+    """train(init=...) keeps the logs of the runs it started from, through a resume and an export:
+    training_history reads a checkpoint's whole training as one log, its epochs counted on across the runs."""
+    first = train(data, tmp_path / "a", dataclasses.replace(SMOKE, epochs=2), progress=False)
+    staged = dataclasses.replace(SMOKE, epochs=2, first_stage_epochs=2)
+    train(data, tmp_path / "b", staged, progress=False, init=tmp_path / "a" / "last.pt", stop_after=1)
+    second = train(data, tmp_path / "b", staged, progress=False, resume=True)
+    export_weights(tmp_path / "b" / "last.pt", tmp_path / "b.pt")
+    third = train(data, tmp_path / "c", dataclasses.replace(SMOKE, epochs=1), progress=False, init=tmp_path / "b.pt")
+    history = training_history(load_checkpoint(tmp_path / "c" / "last.pt"))
+    assert [(row["run"], row["epoch"], row["stage"]) for row in history] == [(0, 1, "full"), (0, 2, "full"), (1, 3, "first"), (1, 4, "first"), (2, 5, "full")]
+    assert [row["loss_total"] for row in history] == [row["loss_total"] for row in first + second + third]
+    assert training_history(load_checkpoint(tmp_path / "a" / "last.pt")) == [{**row, "run": 0} for row in first]
+
+
+@pytest.mark.parametrize("staged", [False, True], ids=["full", "first-stage-epoch"])
+def test_two_process_ddp_with_gloo(data, tmp_path, staged):
+    """torchrun with 2 CPU processes (gloo): both train, rank 0 writes one log and one checkpoint; also with a
+    first-stage epoch, whose steps give most parameters no gradient (the branches do not run)."""
     import os
     import subprocess
     import sys
@@ -185,12 +204,14 @@ def test_two_process_ddp_with_gloo(data, tmp_path):
     env.pop("CARET_DEVICE", None)
     done = subprocess.run(
         [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-         "-m", "caret", "train", "--data", str(data), "--out", str(tmp_path / "ddp"), "--preset", "smoke", "--quiet"],
+         "-m", "caret", "train", "--data", str(data), "--out", str(tmp_path / "ddp"), "--preset", "smoke", "--quiet",
+         *(["--set", "first_stage_epochs=1"] if staged else [])],
         env=env, capture_output=True, text=True, timeout=600,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
     log = [json.loads(line) for line in (tmp_path / "ddp" / "log.jsonl").read_text().splitlines()]
     assert [r["epoch"] for r in log] == [1, 2] and all(r["world_size"] == 2 for r in log)
+    assert [r["stage"] for r in log] == (["first", "full"] if staged else ["full", "full"])
     assert all(torch.isfinite(torch.tensor(r["loss_total"])) for r in log)
     state = load_checkpoint(tmp_path / "ddp" / "last.pt")
     assert state["epoch"] == 2

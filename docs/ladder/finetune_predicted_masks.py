@@ -69,6 +69,6 @@ while time.perf_counter() - start < args.seconds:
     epoch += 1
 out = Path(args.out)
 out.mkdir(parents=True, exist_ok=True)
-save_checkpoint(out / "last.pt", model, optimizer, scheduler, state["epoch"], config, json.loads(state["log"]))
+save_checkpoint(out / "last.pt", model, optimizer, scheduler, state["epoch"], config, json.loads(state["log"]), json.loads(state.get("earlier_logs", "[]")))
 (out / "log.json").write_text(json.dumps({"args": vars(args), "log": log}, indent=1))
 print(f"wrote {out / 'last.pt'} after {step} steps")
