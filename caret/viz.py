@@ -502,12 +502,13 @@ def plot_visibility(visib_fractions: np.ndarray) -> plt.Figure:
 def plot_training_log(log: list[dict]) -> plt.Figure:
     """Every loss term of a training log (``caret.train.train``'s return value, its log.jsonl, or a checkpoint's
     :func:`caret.train.training_history`) per epoch; terms that are zero throughout (a head the model does not
-    have) are left out, and a dotted line marks where a run started from the one before (``run``)."""
+    have) are left out, epochs that do not train a term (e.g. first-stage epochs) leave a gap in its line, and a
+    dotted line marks where a run started from the one before (``run``)."""
     epochs = [row["epoch"] for row in log]
     terms = sorted(k for k in log[0] if k.startswith("loss_") and any(row.get(k, 0) for row in log)) if log else []
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for key in terms:
-        values = [max(row[key], 1e-8) for row in log]
+        values = [row[key] if row.get(key, 0) > 0 else float("nan") for row in log]  # a term an epoch does not train: a gap
         ax.plot(epochs, values, label=key[5:], lw=2.5 if key == "loss_total" else 1.2)
     for before, row in zip(log, log[1:]):
         if row.get("run", 0) != before.get("run", 0):
