@@ -437,8 +437,8 @@ class CaRET(nn.Module):
             reject_crops: crop branch with ``crop.reject`` only: (R, C, S, S) crops of candidates that are no
                 object, to be classified (training).
             first_stage_only: return the first stage's outputs, ``signature`` and ``T_canon_obj`` alone (staged
-                training): the rotation and translation branches do not run, so their BatchNorm statistics
-                stay as they are.
+                training; the latter two without gradients): the rotation and translation branches do not run,
+                so their BatchNorm statistics stay as they are.
 
         Returns:
             The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N * k, H, 3, 3)

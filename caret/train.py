@@ -652,8 +652,9 @@ def save_checkpoint(
 
 def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | None = None, config: TrainConfig | None = None) -> Path:
     """A small file to ship from a training checkpoint: the weights in bfloat16 (half the bytes; the
-    network trains under bf16 autocast anyway), the config, the log and ``metadata`` (command, code
-    version, evaluation), without the optimizer. :func:`load_checkpoint` reads it; ``--resume`` refuses it.
+    network trains under bf16 autocast anyway), the config, the log, the logs of the runs it started from
+    (``earlier_logs``, :func:`training_history`) and ``metadata`` (command, code version, evaluation), without
+    the optimizer. :func:`load_checkpoint` reads it; ``--resume`` refuses it.
     ``config``: the config to store instead of the checkpoint's (one of :func:`inference_override`).
 
     Evaluate the exported file, not the checkpoint: its weights are rounded.
@@ -731,6 +732,7 @@ def _dotted(record: dict, prefix: str = "") -> dict[str, Any]:
 def training_history(state: dict) -> list[dict]:
     """A checkpoint's whole training as one log: the logs of the runs it started from (``train(init=...)``),
     oldest first, then its own; each row with ``epoch`` counted on across the runs and ``run`` (0: the first).
+    Steps outside ``train`` leave no rows (``docs/ladder/finetune_predicted_masks.py`` keeps the log it read).
 
     Args:
         state: a checkpoint as :func:`load_checkpoint` reads it (files written before the runs' logs were kept
@@ -841,7 +843,7 @@ def train(
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
         start_epoch, log = state["epoch"], json.loads(state["log"])
-        earlier_logs = json.loads(state.get("earlier_logs", "[]"))
+        earlier_logs = json.loads(state.get("earlier_logs", "[]"))  # none in a run begun before they were kept
     elif checkpoint.exists():
         raise CheckpointError(f"{checkpoint} exists: pass --resume to continue it, or choose another --out")
     elif (out / "log.jsonl").exists():  # a run whose checkpoint was deleted (e.g. a damaged one): keep its log

@@ -505,11 +505,11 @@ def plot_training_log(log: list[dict]) -> plt.Figure:
     have) are left out, epochs that do not train a term (e.g. first-stage epochs) leave a gap in its line, and a
     dotted line marks where a run started from the one before (``run``)."""
     epochs = [row["epoch"] for row in log]
-    terms = sorted(k for k in log[0] if k.startswith("loss_") and any(row.get(k, 0) for row in log)) if log else []
+    terms = sorted({k for row in log for k in row if k.startswith("loss_") and row[k]})  # over every row: runs may differ
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for key in terms:
         values = [row[key] if row.get(key, 0) > 0 else float("nan") for row in log]  # a term an epoch does not train: a gap
-        ax.plot(epochs, values, label=key[5:], lw=2.5 if key == "loss_total" else 1.2)
+        ax.plot(epochs, values, label=key[5:], lw=2.5 if key == "loss_total" else 1.2, marker=".", ms=3)  # a lone epoch shows
     for before, row in zip(log, log[1:]):
         if row.get("run", 0) != before.get("run", 0):
             ax.axvline(before["epoch"] + 0.5, color="0.4", ls=":", lw=1)

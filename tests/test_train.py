@@ -190,6 +190,13 @@ def test_a_run_from_another_keeps_the_training_history(data, tmp_path):
     assert [(row["run"], row["epoch"], row["stage"]) for row in history] == [(0, 1, "full"), (0, 2, "full"), (1, 3, "first"), (1, 4, "first"), (2, 5, "full")]
     assert [row["loss_total"] for row in history] == [row["loss_total"] for row in first + second + third]
     assert training_history(load_checkpoint(tmp_path / "a" / "last.pt")) == [{**row, "run": 0} for row in first]
+    assert training_history({"log": json.dumps(first)}) == [{**row, "run": 0} for row in first]  # a file of before
+    from caret.viz import plot_training_log
+
+    axes = plot_training_log(history).axes[0]  # the run boundaries marked; scene drawn in runs 1 and 3 only
+    assert [t.get_text() for t in axes.texts] == ["run 2", "run 3"]
+    scene = next(line for line in axes.lines if line.get_label() == "scene").get_ydata()
+    assert [math.isnan(v) for v in scene] == [False, False, True, True, False]
 
 
 @pytest.mark.parametrize("staged", [False, True], ids=["full", "first-stage-epoch"])
