@@ -729,17 +729,23 @@ def _dotted(record: dict, prefix: str = "") -> dict[str, Any]:
     return flat
 
 
+def run_logs(state: dict) -> list[list[dict]]:
+    """Every run's log in a checkpoint, oldest first, its own last: the runs it started from (``train(init=...)``)
+    and its own. ``state``: as :func:`load_checkpoint` reads it (files written before the earlier runs' logs were
+    kept hold their own log only)."""
+    return json.loads(state.get("earlier_logs", "[]")) + [json.loads(state["log"])]
+
+
 def training_history(state: dict) -> list[dict]:
     """A checkpoint's whole training as one log: the logs of the runs it started from (``train(init=...)``),
     oldest first, then its own; each row with ``epoch`` counted on across the runs and ``run`` (0: the first).
     Steps outside ``train`` leave no rows (``docs/ladder/finetune_predicted_masks.py`` keeps the log it read).
 
     Args:
-        state: a checkpoint as :func:`load_checkpoint` reads it (files written before the runs' logs were kept
-            hold their own log only).
+        state: a checkpoint as :func:`load_checkpoint` reads it (:func:`run_logs`).
     """
     rows, done = [], 0
-    for run, log in enumerate(json.loads(state.get("earlier_logs", "[]")) + [json.loads(state["log"])]):
+    for run, log in enumerate(run_logs(state)):
         rows += [{**row, "epoch": done + row["epoch"], "run": run} for row in log]
         done += log[-1]["epoch"] if log else 0
     return rows
@@ -842,8 +848,8 @@ def train(
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         scheduler.load_state_dict(state["scheduler"])
-        start_epoch, log = state["epoch"], json.loads(state["log"])
-        earlier_logs = json.loads(state.get("earlier_logs", "[]"))  # none in a run begun before they were kept
+        start_epoch = state["epoch"]
+        *earlier_logs, log = run_logs(state)
     elif checkpoint.exists():
         raise CheckpointError(f"{checkpoint} exists: pass --resume to continue it, or choose another --out")
     elif (out / "log.jsonl").exists():  # a run whose checkpoint was deleted (e.g. a damaged one): keep its log
@@ -896,7 +902,7 @@ def _load_initial_weights(model: CaRET, path: str | Path) -> list[list[dict]]:
         raise CheckpointError(f"{path} holds another architecture than this run's config (weights {names} differ): start from "
                               "a checkpoint of the same preset and model settings")  # fmt: skip
     model.load_state_dict(weights, strict=False)
-    return json.loads(state.get("earlier_logs", "[]")) + [json.loads(state["log"])]
+    return run_logs(state)
 
 
 def _training_models(dataset: PoseDataset) -> dict[int, Tensor]:

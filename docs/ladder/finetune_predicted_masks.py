@@ -18,7 +18,7 @@ import torch
 from caret.dataset import PoseDataset
 from caret.evaluate import load_model
 from caret.models import CaRET
-from caret.train import PRESETS, _epoch_indices, save_checkpoint, training_step
+from caret.train import PRESETS, _epoch_indices, run_logs, save_checkpoint, training_step
 
 p = argparse.ArgumentParser()
 p.add_argument("--checkpoint", required=True, help="the cpu run's last.pt")
@@ -69,6 +69,7 @@ while time.perf_counter() - start < args.seconds:
     epoch += 1
 out = Path(args.out)
 out.mkdir(parents=True, exist_ok=True)
-save_checkpoint(out / "last.pt", model, optimizer, scheduler, state["epoch"], config, json.loads(state["log"]), json.loads(state.get("earlier_logs", "[]")))
+*earlier_logs, own_log = run_logs(state)
+save_checkpoint(out / "last.pt", model, optimizer, scheduler, state["epoch"], config, own_log, earlier_logs)
 (out / "log.json").write_text(json.dumps({"args": vars(args), "log": log}, indent=1))
 print(f"wrote {out / 'last.pt'} after {step} steps")
