@@ -420,8 +420,9 @@ class CaRET(nn.Module):
         crops: tuple[Tensor, Tensor, Tensor] | None = None,
         reject_crops: Tensor | None = None,
         first_stage_only: bool = False,
+        branches_only: bool = False,
     ) -> dict[str, Tensor]:
-        """Run both stages (or the first alone).
+        """Run both stages (or one alone).
 
         Args:
             images: (B, 3, H, W) float in [0, 1].
@@ -439,6 +440,9 @@ class CaRET(nn.Module):
             first_stage_only: return the first stage's outputs, ``signature`` and ``T_canon_obj`` alone (staged
                 training; the latter two without gradients): the rotation and translation branches do not run,
                 so their BatchNorm statistics stay as they are.
+            branches_only: crop branch only: run the crop branches alone on the given ``crops`` (training them
+                without the first stage); the first stage does not run and its outputs are left out, and the
+                signature and ``T_canon_obj`` come without gradients.
 
         Returns:
             The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N * k, H, 3, 3)
@@ -447,9 +451,11 @@ class CaRET(nn.Module):
             ``t_code`` (B, N * k, 3) and ``t_cam_canon`` (B, N, 3) from the first crop of each slot. With
             ``reject_crops`` also ``reject_logits`` (R, N + 1).
         """
-        features, out = self.first_stage(images)
+        if branches_only and (crops is None or self.crop_branch is None):
+            raise ValueError("branches_only trains the crop branches on the crops it is given: pass crops (rotation_input='crop')")
+        features, out = (None, {}) if branches_only else self.first_stage(images)
         # staged training reads the canonical frame (for the targets) without training it: no graph to keep
-        with torch.set_grad_enabled(torch.is_grad_enabled() and not first_stage_only):
+        with torch.set_grad_enabled(torch.is_grad_enabled() and not (first_stage_only or branches_only)):
             signature = self.pointnet(points)  # (B, N, F)
             B, N = signature.shape[:2]
             if self.canonical is not None:

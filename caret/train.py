@@ -106,6 +106,11 @@ class TrainConfig:
             The other epochs' cosine then spans ``epochs - naming_epochs``.
         naming_lr: the naming epochs' learning rate, after a warm-up of 50 steps annealed by a cosine over
             those epochs.
+        branch_epochs: the first epochs of the run train only the crop branches (rotation, translation and the
+            category head), on the crops that ``true_crop_epochs`` and ``crop_masks`` give; the first stage, the
+            PointNet and the canonical module stay as they are (in eval mode; the first stage runs without
+            gradients where the crops are the model's own). A fine-tune of a trained model's pose branches
+            (``--init``; docs/training.md, row B2); 0: none (the thesis has no crops).
         offset_weight: ``model.segmentation == "foreground"`` only (elsewhere it must stay 1): the weight of the L1
             loss on the centre offsets that split the foreground into objects (docs/training.md, row F8b; the
             thesis has no offsets).
@@ -140,6 +145,7 @@ class TrainConfig:
     naming_epochs: int = 0
     naming_lr: float = 3e-4
     offset_weight: float = 1.0
+    branch_epochs: int = 0
 
     def __post_init__(self):
         if self.rotation_loss not in ("scene", "diameter"):
@@ -181,6 +187,14 @@ class TrainConfig:
             raise ValueError("naming_epochs train the namer of the foreground's candidates: set model.crop.namer=true too")
         if self.model.crop.namer and not self.naming_epochs:
             raise ValueError("model.crop.namer is trained in the naming epochs only: set naming_epochs too (or drop the namer)")
+        if self.branch_epochs:
+            if self.model.rotation_input != "crop":
+                raise ValueError("branch_epochs train the crop branches alone: set model.rotation_input='crop' (or branch_epochs=0)")
+            if self.first_stage_epochs:
+                raise ValueError("branch_epochs and first_stage_epochs are both the first epochs of a run: set one of them to 0 "
+                                 "(fine-tune the first stage and the branches in two runs, each --init the one before)")  # fmt: skip
+            if not 0 <= self.branch_epochs <= self.epochs - self.naming_epochs:
+                raise ValueError(f"branch_epochs must be 0 to epochs - naming_epochs ({self.epochs - self.naming_epochs}), not {self.branch_epochs}")
         if self.warmup_steps < 0 or not self.weight_decay >= 0:
             raise ValueError(f"warmup_steps and weight_decay must be >= 0: {self.warmup_steps}, {self.weight_decay}")
         if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
@@ -418,6 +432,7 @@ def training_step(
     generator: torch.Generator,
     first_stage_only: bool = False,
     crop_masks: str | None = None,
+    branches_only: bool = False,
 ) -> StepResult:
     """The loss of one batch (see the module docstring); call ``.loss.backward()`` on the result.
 
@@ -430,6 +445,8 @@ def training_step(
             branches do not run, so their BatchNorm statistics stay as they are.
         crop_masks: where the crops come from in this step (``None``: ``config.crop_masks``; the training loop
             passes ``"true"`` during ``config.true_crop_epochs``).
+        branches_only: only the crop branches' losses (rotation, translation, category; ``config.branch_epochs``):
+            the first stage runs only to find the objects where ``crop_masks`` asks for them, without gradients.
     """
     crop_masks = crop_masks or config.crop_masks
     net = model.module if isinstance(model, DistributedDataParallel) else model
@@ -464,28 +481,17 @@ def training_step(
                     reject_crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator)[0][unclaimed]
         crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator, repeats=config.crop_repeats)
     with autocast(device, config.precision):
-        out = model(images, noisy, crops=crops, reject_crops=reject_crops, first_stage_only=first_stage_only)
+        out = model(images, noisy, crops=crops, reject_crops=reject_crops, first_stage_only=first_stage_only, branches_only=branches_only)
     out = {k: v.float() for k, v in out.items()}
 
     # eq. 4.6-4.7: targets follow the predicted canonical origin (the prediction itself is not trained by them)
     T_canon_noise = out["T_canon_obj"]
     T_cam_canon_true = T_cam_obj @ invert_transform(T_canon_noise.detach() @ T_noise_obj)  # (B, N, 4, 4)
-    origins = translation_of(batch["T_cam_obj"]).clone()  # (B, M, 3): other objects keep their own origin
-    b, n = present.nonzero(as_tuple=True)
-    origins[b, index[b, n]] = translation_of(T_cam_canon_true)[b, n]
-    H, W = batch["image"].shape[-2:]  # the heads' output sizes follow the image (256 -> 128 / 64 / 32)
-    sizes = TargetSizes(seg=H // 2, zmap=H // 4, heatmap=H // 8)
-    targets = dense_targets(batch["instance_mask"].long(), batch["category"], origins, batch["K"], num_categories=N, sizes=sizes)
-
-    terms = {
-        "seg": F.cross_entropy(out["seg_logits"], targets["seg"].clamp_max(out["seg_logits"].shape[1] - 1)),  # foreground: 0 / 1
-        "z": (((out["zmap"] - targets["zmap"]) ** 2) * targets["zmask"]).sum() / targets["zmask"].sum().clamp_min(1),
-        "heat": focal_loss(out["heatmap_logits"], targets["heatmap"]),
-    }
-    zero = out["zmap"].sum() * 0
+    zero = (out["R_crop_canon"] if branches_only else out["zmap"]).sum() * 0
+    terms = {"seg": zero, "z": zero, "heat": zero} if branches_only else _first_stage_terms(out, batch, T_cam_canon_true, index, present, N)
     terms["offset"] = terms["category"] = terms["translation"] = zero  # the foreground's and the crop branch's
     if "offsets" in out:  # L1 on the offsets to the centre of each object's visible pixels
-        offsets, on_object = centroid_offsets(resize_labels(batch["instance_mask"].long(), sizes.seg))
+        offsets, on_object = centroid_offsets(resize_labels(batch["instance_mask"].long(), batch["image"].shape[-2] // 2))  # the segmentation's size
         if bool(on_object.any()):
             terms["offset"] = (out["offsets"] - offsets).abs().sum(1)[on_object].mean()
     if first_stage_only or not bool(present.any()):
@@ -525,14 +531,33 @@ def training_step(
             terms["scene"] = scene_loss(T_cam_noise_pred[sel], T_cam_noise_true[sel], noisy[sel], symmetric[sel]).mean()
         canon_points = _subsample(noisy, config.canonical_points, generator)
         categories = torch.arange(1, N + 1, device=device).expand_as(present)
-        terms["canonical"] = canonical_loss(canon_points[sel], T_canon_noise[sel], categories[sel])
-        terms["reg"] = origin_surface_penalty(apply_transform(T_canon_noise[sel], canon_points[sel]), config.reg_threshold).mean()
+        if branches_only:  # the canonical module runs without gradients: nothing to train
+            terms["canonical"] = terms["reg"] = zero
+        else:
+            terms["canonical"] = canonical_loss(canon_points[sel], T_canon_noise[sel], categories[sel])
+            terms["reg"] = origin_surface_penalty(apply_transform(T_canon_noise[sel], canon_points[sel]), config.reg_threshold).mean()
     metric = terms["z"] + config.beta * terms["canonical"] + config.gamma * terms["reg"]  # m^2
     rotation = config.alpha * terms["scene"] + terms["translation"]
     if config.rotation_loss == "scene":
         metric, rotation = metric + rotation, 0.0  # SceneLoss is in m^2 too
     loss = terms["seg"] + config.offset_weight * terms["offset"] + terms["category"] + terms["heat"] + rotation + config.metric_loss_scale * metric
     return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
+
+
+def _first_stage_terms(out: dict[str, Tensor], batch: dict[str, Tensor], T_cam_canon_true: Tensor, index: Tensor, present: Tensor, N: int) -> dict[str, Tensor]:
+    """The segmentation, z-map and heatmap losses; the heatmap and z-map targets follow each slot's canonical origin
+    in ``T_cam_canon_true`` (B, N, 4, 4) (eq. 4.6-4.7)."""
+    origins = translation_of(batch["T_cam_obj"]).clone()  # (B, M, 3): other objects keep their own origin
+    b, n = present.nonzero(as_tuple=True)
+    origins[b, index[b, n]] = translation_of(T_cam_canon_true)[b, n]
+    H, W = batch["image"].shape[-2:]  # the heads' output sizes follow the image (256 -> 128 / 64 / 32)
+    sizes = TargetSizes(seg=H // 2, zmap=H // 4, heatmap=H // 8)
+    targets = dense_targets(batch["instance_mask"].long(), batch["category"], origins, batch["K"], num_categories=N, sizes=sizes)
+    return {
+        "seg": F.cross_entropy(out["seg_logits"], targets["seg"].clamp_max(out["seg_logits"].shape[1] - 1)),  # foreground: 0 / 1
+        "z": (((out["zmap"] - targets["zmap"]) ** 2) * targets["zmask"]).sum() / targets["zmask"].sum().clamp_min(1),
+        "heat": focal_loss(out["heatmap_logits"], targets["heatmap"]),
+    }
 
 
 def _annotation_masks(batch: dict[str, Tensor], size: int) -> Tensor:
@@ -935,12 +960,18 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
             model.crop_branch.start_namer()
         model.eval().requires_grad_(False)
         model.crop_branch.namer.train().requires_grad_(True)
+    elif epoch < config.branch_epochs:  # the crop branches alone; the rest as at test time
+        model.eval().requires_grad_(False)
+        for branch in (model.crop_branch, model.crop_translation):
+            if branch is not None:
+                branch.train().requires_grad_(True)
     else:
         model.train().requires_grad_(True)
         if model.canonical is not None:
             frozen = config.freeze_canonical_after is not None and epoch >= config.freeze_canonical_after
             model.canonical.requires_grad_(not frozen)
     first_stage_only = epoch < config.first_stage_epochs
+    branches_only = not naming and epoch < config.branch_epochs
     crop_masks = "true" if epoch < config.true_crop_epochs else config.crop_masks
     subset = torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch)[rank::world])
     loader = torch.utils.data.DataLoader(subset, batch_size=config.batch_size, shuffle=False, num_workers=config.workers, drop_last=False)
@@ -958,7 +989,7 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
             warm = min(1.0, (epoch * len(loader) + steps + 1) / config.warmup_steps)
             for group, lr in zip(optimizer.param_groups, epoch_lr):
                 group["lr"] = lr * warm
-        result = naming_step(runner, batch, config, generator) if naming else training_step(runner, batch, config, generator, first_stage_only, crop_masks)
+        result = naming_step(runner, batch, config, generator) if naming else training_step(runner, batch, config, generator, first_stage_only, crop_masks, branches_only)
         finite = math.isfinite(result.terms["total"])
         if world > 1:  # every process stops at the same step (alone, one would leave the others waiting)
             flag = torch.tensor([0.0 if finite else 1.0], device=device)
@@ -992,7 +1023,7 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
         means[:-1] /= world
     row = {
         "epoch": epoch + 1,
-        "stage": "naming" if naming else "first" if first_stage_only else "full",
+        "stage": "naming" if naming else "first" if first_stage_only else "branches" if branches_only else "full",
         "crop_masks": "matched" if naming else crop_masks,
         **{f"loss_{k}": float(v) for k, v in zip(LOSS_TERMS, means[:-1])},
         "frames_per_second": float(means[-1]) / seconds if seconds > 0 else math.nan,

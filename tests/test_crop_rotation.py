@@ -367,6 +367,43 @@ def test_first_stage_steps_leave_the_branches_statistics_alone(tiny):
     assert all(p.grad is None for p in model.crop_branch.parameters()) and model.seg_head[-1].weight.grad.abs().sum() > 0
 
 
+def test_branch_steps_train_the_crop_branches_alone(tiny):
+    """branch_epochs: a branch step trains the rotation, translation and category heads on crops at the true masks;
+    the first stage does not run (no first-stage losses), and the PointNet and canonical module get no gradients."""
+    model_config = replace(CONFIG, segmentation="foreground", translation_input="crop")
+    config = replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter", crop_masks="matched")
+    torch.manual_seed(0)
+    model = CaRET(model_config).train()
+    result = training_step(model, first_batch(tiny), config, torch.Generator().manual_seed(0), branches_only=True)
+    result.loss.backward()
+    assert result.terms["seg"] == result.terms["offset"] == result.terms["heat"] == result.terms["z"] == result.terms["canonical"] == 0
+    assert min(result.terms["scene"], result.terms["translation"], result.terms["category"]) > 0
+    assert all(p.grad is None for module in (model.backbone, model.seg_head, model.pointnet, model.canonical) for p in module.parameters())
+    assert model.crop_branch.classifier.weight.grad.abs().sum() > 0 and all(p.grad is not None for p in model.crop_translation.parameters())
+
+
+def test_branch_epochs_keep_the_first_stage_and_the_canonical_frame(tiny, tmp_path):
+    """A run of branch epochs from a model (--init) changes the crop branches' weights and statistics only, on
+    the crops of the curriculum (true masks, then the model's own)."""
+    from caret.train import train
+
+    with pytest.raises(ValueError, match="first_stage_epochs"):
+        replace(PRESETS["smoke"], model=CONFIG, rotation_loss="diameter", branch_epochs=1, first_stage_epochs=1)
+    with pytest.raises(ValueError, match="rotation_input"):
+        replace(PRESETS["smoke"], branch_epochs=1)
+    model_config = replace(CONFIG, segmentation="foreground", translation_input="crop")
+    config = replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter", epochs=1, frames_per_epoch=4, batch_size=2)
+    train(tiny, tmp_path / "a", config, progress=False)
+    fine_tune = replace(config, epochs=2, branch_epochs=2, true_crop_epochs=1, crop_masks="matched")
+    log = train(tiny, tmp_path / "b", fine_tune, progress=False, init=tmp_path / "a" / "last.pt")
+    assert [(row["stage"], row["crop_masks"]) for row in log] == [("branches", "true"), ("branches", "matched")]
+    before, after = (torch.load(tmp_path / run / "last.pt", weights_only=True)["model"] for run in ("a", "b"))
+    branch = ("crop_branch.", "crop_translation.")
+    assert all(torch.equal(before[k], v) for k, v in after.items() if not k.startswith(branch))
+    moved = [k for k, v in after.items() if k.startswith(branch) and not torch.equal(before[k], v)]
+    assert any(k.endswith("running_mean") for k in moved) and any(k.startswith("crop_translation.") for k in moved)
+
+
 def test_true_crop_epochs_come_before_the_models_own_crops(tiny, tmp_path):
     """A curriculum: the first true_crop_epochs cut the training crops at the true masks, then crop_masks applies."""
     from caret.train import train
