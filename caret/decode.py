@@ -127,6 +127,26 @@ def mean_depth(zmap: Tensor, masks: Tensor) -> Tensor:
     return torch.where(count > 0, masked, zmap.mean((-1, -2)))
 
 
+def blend_depth(t_cam: Tensor, depth: Tensor, weight: float, min_depth: float = 1e-3) -> Tensor:
+    """Move each translation along its own ray to a depth between its own and another estimate's.
+
+    The new depth is ``exp((1 - weight) log t_z + weight log depth)`` (a weighted geometric mean: depth errors are
+    relative), and the point keeps the pixel it projects to.
+
+    Args:
+        t_cam: (..., 3) translations in the camera frame, metres.
+        depth: (...) the other estimate of their depths (z), metres.
+        weight: the other estimate's weight, 0 (``t_cam`` as it is) to 1 (its depth alone).
+        min_depth: depths are clamped to at least this, metres (the logarithm needs them positive).
+
+    Returns:
+        (..., 3) metres.
+    """
+    z = t_cam[..., 2].clamp_min(min_depth)
+    blended = torch.exp((1 - weight) * torch.log(z) + weight * torch.log(depth.clamp_min(min_depth)))
+    return t_cam * (blended / z)[..., None]
+
+
 def translations(pixels: Tensor, depth: Tensor, K: Tensor) -> Tensor:
     """Back-project origin pixels at their depths: ``t_cam_canon``.
 

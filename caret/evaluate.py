@@ -175,7 +175,8 @@ def predict(
                 raise ValueError("true_masks needs a model with the crop branch (rotation_input='crop')")
             owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
             crops = tuple(x.to(device) for x in crop_inputs(batch["image"], owner, batch["K"], model.config.crop, repeats=model.config.test_rolls))
-        outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device), crops=crops)
+        masks = owner.to(device) if true_masks else None  # the objects the true-mask crops were cut at (zmap_depth reads them)
+        outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device), crops=crops, masks=masks)
         if true_masks:
             outputs["masks"] = owner.to(device)  # the masks the crops were cut at: boxes and "found" follow them
         for key, value in rows_from_outputs({k: v.float().cpu() for k, v in outputs.items()}, batch, N, first).items():

@@ -26,7 +26,7 @@ from torch import Tensor, nn
 from caret.blocks import BasicBlock, conv3x3
 from caret.crop_rotation import CropRotationConfig, CropRotationNet, CropTranslationNet, make_crops
 from caret.crops import crop_to_camera, decode_translation, object_extent
-from caret.decode import boxes_from_masks, category_masks, scale_boxes
+from caret.decode import blend_depth, boxes_from_masks, category_masks, mean_depth, scale_boxes
 from caret.geometry import make_transform
 from caret.instances import assign_slots, foreground_mask, group_instances, heatmap_scores
 from caret.losses import FOCAL_PRIOR_BIAS
@@ -76,6 +76,11 @@ class CaretConfig:
         foreground_opening: ``segmentation == "foreground"`` only: the side (odd, pixels of the mask's resolution)
             of the square morphological opening that cleans the predicted foreground before it is split into
             candidates (:func:`caret.instances.foreground_mask`; 1 to 15, 1: none; docs/training.md, row F8).
+        zmap_depth: ``translation_input == "crop"`` only: the weight ``w`` of the first stage's z-map in the
+            canonical origin's depth, ``log z = (1 - w) log z_crop + w log z_map`` along the crop translation's ray,
+            with ``z_map`` the z-map averaged over the object's mask (the thesis's decoding,
+            :func:`caret.decode.mean_depth`): the z-map does not rest on the mask's box, whose errors the crop's
+            depth follows (0: the crop's alone; 0 to 1; docs/training.md, row B3).
     """
 
     num_categories: int = 4
@@ -97,6 +102,7 @@ class CaretConfig:
     heat_naming: float = 0.0
     test_rolls: int = 1
     foreground_opening: int = 3
+    zmap_depth: float = 0.0
 
     def __post_init__(self):
         get_representation(self.rotation)  # raises with the valid names
@@ -129,6 +135,10 @@ class CaretConfig:
             raise ValueError("crop.namer names the foreground's candidates: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
+        if isinstance(self.zmap_depth, bool) or not 0 <= self.zmap_depth <= 1:
+            raise ValueError(f"zmap_depth is the z-map's weight in the depth, 0 to 1; got {self.zmap_depth!r}")
+        if self.zmap_depth and self.translation_input != "crop":
+            raise ValueError("zmap_depth blends the z-map into the crop translation's depth: set translation_input='crop' too")
         if self.rotation_input == "crop" and self.rotation != "6d":
             raise ValueError("the crop rotation branch predicts 6D rotations: use rotation='6d' with rotation_input='crop'")
         if self.roi_size < 4 or self.roi_size & (self.roi_size - 1):
@@ -421,6 +431,7 @@ class CaRET(nn.Module):
         reject_crops: Tensor | None = None,
         first_stage_only: bool = False,
         branches_only: bool = False,
+        masks: Tensor | None = None,
     ) -> dict[str, Tensor]:
         """Run both stages (or one alone).
 
@@ -443,6 +454,8 @@ class CaRET(nn.Module):
             branches_only: crop branch only: run the crop branches alone on the given ``crops`` (training them
                 without the first stage); the first stage does not run and its outputs are left out, and the
                 signature and ``T_canon_obj`` come without gradients.
+            masks: (B, N, h, w) bool, the objects the given ``crops`` were cut at, for ``config.zmap_depth`` (the
+                crops cut here bring their own; without masks the crop's depth is read alone).
 
         Returns:
             The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N * k, H, 3, 3)
@@ -491,7 +504,11 @@ class CaRET(nn.Module):
                 extra["t_code"] = code
                 with torch.autocast(images.device.type, enabled=False):  # metres: float32, not bf16
                     t = decode_translation(code.float(), R_crop_cam.float(), K_crop.float(), extent.repeat_interleave(k, 1), self.config.crop.crop_size)  # (B, N * k, 3)
-                    extra["t_cam_canon"] = t.unflatten(1, (N, k)).mean(2) if rolled else t[:, ::k]  # the looks' mean, or the first
+                    t = t.unflatten(1, (N, k)).mean(2) if rolled else t[:, ::k]  # (B, N, 3) the looks' mean, or the first
+                    masks = out.get("masks") if masks is None else masks
+                    if self.config.zmap_depth and masks is not None:  # the z-map over each object's mask (eq. 4.7) too
+                        t = blend_depth(t, mean_depth(out["zmap"].float(), masks), self.config.zmap_depth)
+                    extra["t_cam_canon"] = t
             if rois is None:
                 rois = torch.zeros(B, N, 4, device=images.device)  # unused by the crop branch
         else:

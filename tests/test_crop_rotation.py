@@ -500,3 +500,29 @@ def test_rotation_medoid_ignores_a_flipped_estimate():
     medoid = rotation_medoid(sets)
     assert medoid.shape == (2, 3, 3, 3)
     assert torch.allclose(medoid, sets[..., 0, :, :], atol=1e-6)  # the near one with the least summed angle
+
+
+def test_zmap_depth_puts_the_origin_at_the_zmaps_depth_over_the_mask():
+    """model.zmap_depth = 1: the crop translation keeps its ray and takes the z-map's depth over each object's mask
+    (the masks the crops were cut at); 0 or no masks: the crop's own depth."""
+    from caret.decode import mean_depth
+
+    with pytest.raises(ValueError, match="translation_input"):
+        replace(CONFIG, zmap_depth=0.5)
+    with pytest.raises(ValueError, match="0 to 1"):
+        replace(CONFIG, translation_input="crop", zmap_depth=1.5)
+    torch.manual_seed(0)
+    images, points, K = _random_inputs(2, CONFIG.num_categories)
+    masks = torch.zeros(2, CONFIG.num_categories, 64, 64, dtype=torch.bool)
+    masks[:, :, 10:40, 20:50] = True
+    crops = crop_inputs(images, masks, K, CONFIG.crop)
+    plain = CaRET(replace(CONFIG, translation_input="crop")).eval()
+    blended = CaRET(replace(CONFIG, translation_input="crop", zmap_depth=1.0)).eval()
+    blended.load_state_dict(plain.state_dict())
+    with torch.no_grad():
+        a = plain(images, points, crops=crops, masks=masks)
+        b = blended(images, points, crops=crops, masks=masks)
+        c = blended(images, points, crops=crops)
+    assert torch.allclose(b["t_cam_canon"][..., 2], mean_depth(a["zmap"], masks), rtol=1e-5)
+    assert torch.allclose(b["t_cam_canon"] / b["t_cam_canon"][..., 2:], a["t_cam_canon"] / a["t_cam_canon"][..., 2:], atol=1e-5)
+    assert torch.equal(c["t_cam_canon"], a["t_cam_canon"])

@@ -7,6 +7,7 @@ import torch
 
 from caret.dataset import TargetSizes, dense_targets
 from caret.decode import (
+    blend_depth,
     boxes_from_masks,
     category_masks,
     compose_pose,
@@ -15,7 +16,7 @@ from caret.decode import (
     mean_depth,
     scale_boxes,
 )
-from caret.geometry import invert_transform, make_transform
+from caret.geometry import intrinsics_matrix, invert_transform, make_transform, project
 from caret.rotations import random_rotations
 
 K = torch.tensor([[280.0, 0, 127.5], [0, 280.0, 127.5], [0, 0, 1]])
@@ -103,3 +104,15 @@ def test_decode_recovers_a_known_scene():
     # boxes in image pixels enclose the masks
     x0, y0, x1, y1 = d["boxes"][0, 0].tolist()
     assert x0 <= 80 and y0 <= 60 and x1 >= 119 and y1 >= 99 and x1 - x0 < 44
+
+
+def test_blend_depth_keeps_the_pixel_and_mixes_the_depths_geometrically():
+    """blend_depth moves a point along its own ray: it projects where it did, at exp((1 - w) log z + w log z')."""
+    K = intrinsics_matrix(300.0, 300.0, 128.0, 128.0, dtype=torch.float64)
+    t = torch.tensor([[0.1, -0.05, 0.8], [-0.2, 0.1, 1.2]], dtype=torch.float64)
+    other = torch.tensor([1.0, 0.6], dtype=torch.float64)
+    assert torch.equal(blend_depth(t, other, 0.0), t)
+    for w in (0.25, 0.75, 1.0):
+        moved = blend_depth(t, other, w)
+        assert torch.allclose(moved[:, 2], t[:, 2] ** (1 - w) * other**w)
+        assert torch.allclose(project(moved[:, None], K)[:, 0], project(t[:, None], K)[:, 0])

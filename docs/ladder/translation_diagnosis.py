@@ -30,7 +30,7 @@ p.add_argument("--frames", type=int, default=None)
 p.add_argument("--true-masks", action="store_true")
 args = p.parse_args()
 
-model, config, _ = load_model(args.checkpoint, torch.device("cpu"))
+model, config, _ = load_model(args.checkpoint, torch.device("cpu"), ["model.zmap_depth=0"])  # the crop's depth as trained (rows B)
 data = PoseDataset(args.data, args.split, sizes=None)
 rows = predict(model, data, num_points=config.num_points, limit=args.frames, true_masks=args.true_masks)
 points = {i: torch.from_numpy(data.store.models[i].points).double() for i in data.store.models}
