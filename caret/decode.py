@@ -137,7 +137,8 @@ def blend_depth(t_cam: Tensor, depth: Tensor, weight: float, min_depth: float = 
         t_cam: (..., 3) translations in the camera frame, metres.
         depth: (...) the other estimate of their depths (z), metres.
         weight: the other estimate's weight, 0 (``t_cam`` as it is) to 1 (its depth alone).
-        min_depth: depths are clamped to at least this, metres (the logarithm needs them positive).
+        min_depth: depths are clamped to at least this, metres (the logarithm needs them positive; a translation
+            at or behind the camera, which no crop of an object in view decodes to, does not keep its pixel).
 
     Returns:
         (..., 3) metres.

@@ -455,17 +455,22 @@ class CaRET(nn.Module):
                 without the first stage); the first stage does not run and its outputs are left out, and the
                 signature and ``T_canon_obj`` come without gradients.
             masks: (B, N, h, w) bool, the objects the given ``crops`` were cut at, for ``config.zmap_depth`` (the
-                crops cut here bring their own; without masks the crop's depth is read alone).
+                crops cut here bring their own; given crops without masks read the crop's depth alone, as in
+                training).
 
         Returns:
             The dict described in the class docstring; the crop branch adds ``R_crop_canon`` (B, N * k, H, 3, 3)
             (its hypotheses for every crop), ``score`` (B, N * k, H), ``R_crop_cam`` and ``K_crop`` (B, N * k, 3, 3);
-            ``R_cam_canon`` is read from the first crop of each slot. With ``translation_input == "crop"`` also
-            ``t_code`` (B, N * k, 3) and ``t_cam_canon`` (B, N, 3) from the first crop of each slot. With
+            ``R_cam_canon`` is read from the first crop of each slot (in eval mode: the medoid of its k crops). With
+            ``translation_input == "crop"`` also ``t_code`` (B, N * k, 3) and ``t_cam_canon`` (B, N, 3) from the first
+            crop of each slot (in eval mode: the mean of its k crops, its depth blended with the z-map's where
+            ``config.zmap_depth`` and the masks say so). With ``branches_only`` the first stage's outputs are absent. With
             ``reject_crops`` also ``reject_logits`` (R, N + 1).
         """
-        if branches_only and (crops is None or self.crop_branch is None):
-            raise ValueError("branches_only trains the crop branches on the crops it is given: pass crops (rotation_input='crop')")
+        if branches_only and (crops is None or self.crop_branch is None or masks is not None):
+            raise ValueError("branches_only trains the crop branches on the crops it is given: pass crops (rotation_input='crop'), no masks")
+        if masks is not None and crops is None:
+            raise ValueError("masks name the objects the given crops were cut at: pass them with crops (without crops the model cuts its own)")
         features, out = (None, {}) if branches_only else self.first_stage(images)
         # staged training reads the canonical frame (for the targets) without training it: no graph to keep
         with torch.set_grad_enabled(torch.is_grad_enabled() and not (first_stage_only or branches_only)):
@@ -485,7 +490,7 @@ class CaRET(nn.Module):
                 crops = crop_inputs(images, out["masks"], K, self.config.crop, repeats=self.config.test_rolls)  # rolled evenly
             patches, R_crop_cam, K_crop = crops  # (B, N * k, ...): k crops of each category slot, slot-major
             k = patches.shape[1] // N
-            rolled = k > 1 and not self.training  # at test time a slot's k looks are read together; in training its first
+            rolled = k > 1 and not (self.training or branches_only)  # at test time a slot's k looks are read together; in training its first
             category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
             flat = patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1)  # (B * N * k, ...)
             rotation = self.crop_branch(*flat, reject_crops=reject_crops)

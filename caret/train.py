@@ -882,6 +882,9 @@ def train(
                               "start again in this folder, or choose another --out")  # fmt: skip
     if init is not None:
         earlier_logs = _load_initial_weights(model, init)
+    elif config.branch_epochs and not resume:
+        raise TrainingError("branch epochs train the crop branches of a trained model, whose first stage and canonical frame stay "
+                            "as they are: start from one with --init (or set branch_epochs=0)")  # fmt: skip
     elif config.naming_epochs == config.epochs and not resume:
         raise TrainingError("every epoch is a naming epoch, so the namer would name the candidates of an untrained model: "
                             "start from a trained one with --init, or set naming_epochs below epochs")  # fmt: skip

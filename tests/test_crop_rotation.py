@@ -14,7 +14,7 @@ from caret.instances import centroid_offsets
 from caret.ladder import LadderConfig, load_objects, run_ladder
 from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.rotations import random_rotations, rotation_medoid
-from caret.train import PRESETS, TrainConfig, training_step
+from caret.train import PRESETS, TrainConfig, TrainingError, training_step
 from tests.helpers import first_batch, fit, small_dataset
 
 SMALL_CROP = CropRotationConfig(crop_size=32, width=8, hidden=32)
@@ -395,6 +395,8 @@ def test_branch_epochs_keep_the_first_stage_and_the_canonical_frame(tiny, tmp_pa
     config = replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter", epochs=1, frames_per_epoch=4, batch_size=2)
     train(tiny, tmp_path / "a", config, progress=False)
     fine_tune = replace(config, epochs=2, branch_epochs=2, true_crop_epochs=1, crop_masks="matched")
+    with pytest.raises(TrainingError, match="--init"):  # a random first stage and canonical frame would stay random
+        train(tiny, tmp_path / "c", fine_tune, progress=False)
     log = train(tiny, tmp_path / "b", fine_tune, progress=False, init=tmp_path / "a" / "last.pt")
     assert [(row["stage"], row["crop_masks"]) for row in log] == [("branches", "true"), ("branches", "matched")]
     before, after = (torch.load(tmp_path / run / "last.pt", weights_only=True)["model"] for run in ("a", "b"))
@@ -526,3 +528,6 @@ def test_zmap_depth_puts_the_origin_at_the_zmaps_depth_over_the_mask():
     assert torch.allclose(b["t_cam_canon"][..., 2], mean_depth(a["zmap"], masks), rtol=1e-5)
     assert torch.allclose(b["t_cam_canon"] / b["t_cam_canon"][..., 2:], a["t_cam_canon"] / a["t_cam_canon"][..., 2:], atol=1e-5)
     assert torch.equal(c["t_cam_canon"], a["t_cam_canon"])
+    with torch.no_grad():  # the model's own objects: their masks, found by the model, are read too
+        own = blended(images, points, K=K)
+    assert torch.allclose(own["t_cam_canon"][..., 2], mean_depth(own["zmap"], own["masks"]), rtol=1e-5)

@@ -169,7 +169,7 @@ while True:
     if "translation" in parts:
         code = net.crop_translation(crops, category, g["signature"])
         usable = torch.isfinite(g["code"]).all(-1) & (g["code"][..., :2].abs() <= 1).all(-1)
-        tl = (code[usable] - g["code"][usable]).abs().sum(-1).mean()
+        tl = (code[usable] - g["code"][usable]).abs().sum(-1).mean() if bool(usable.any()) else code.sum() * 0
         loss = loss + tl
         sums["translation"] += float(tl.detach())
     sums["n"] += 1

@@ -68,7 +68,7 @@ for batch in loader:
             outputs = model(batch["image"], points, K=batch["K"])
         else:
             crops = crop_inputs(batch["image"], masks[name], batch["K"], model.config.crop, repeats=model.config.test_rolls)
-            outputs = {**model(batch["image"], points, K=batch["K"], crops=crops), "masks": masks[name]}
+            outputs = {**model(batch["image"], points, K=batch["K"], crops=crops, masks=masks[name]), "masks": masks[name]}
         for key, value in rows_from_outputs({k: v.float() for k, v in outputs.items()}, batch, N, first).items():
             rows[name].setdefault(key, []).append(value)
     first += batch["image"].shape[0]

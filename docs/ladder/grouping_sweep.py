@@ -137,7 +137,7 @@ for kw in json.loads(a.variants):
         masks, matched, _ = match_to_truth(cand & valid[..., None, None], truth, 0.01)
         masks = masks & matched[..., None, None]  # the best-overlapping candidate, or nothing
         crops = crop_inputs(batch["image"], masks, batch["K"], model.config.crop, repeats=model.config.test_rolls)
-        o = model(batch["image"], points, K=batch["K"], crops=crops); o["masks"] = masks
+        o = model(batch["image"], points, K=batch["K"], crops=crops, masks=masks); o["masks"] = masks
         for k, v in rows_from_outputs({k: v.float() for k, v in o.items()}, batch, N, first).items():
             rows["oracle"].setdefault(k, []).append(v)
         b, n = present.nonzero(as_tuple=True)

@@ -1,4 +1,4 @@
-"""Probe: which part of the canonical origin's translation costs the ADD-S AUC (docs/training.md, row T0).
+"""Probe: which part of the canonical origin's translation costs the ADD-S AUC (docs/training.md, rows B).
 
 With the true canonical origin put in for the predicted one, the shipped model's ADD-S AUC is in the 80s (the
 ``gt_translation`` figures of ``evaluate``) where it is in the 40s as predicted: the translation is the lever of
