@@ -178,7 +178,7 @@ def predict(
         masks = owner.to(device) if true_masks else None  # the objects the true-mask crops were cut at (zmap_depth reads them)
         outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device), crops=crops, masks=masks)
         if true_masks:
-            outputs["masks"] = owner.to(device)  # the masks the crops were cut at: boxes and "found" follow them
+            outputs["masks"] = masks  # the masks the crops were cut at: boxes and "found" follow them
         for key, value in rows_from_outputs({k: v.float().cpu() for k, v in outputs.items()}, batch, N, first).items():
             rows.setdefault(key, []).append(value)
         first += batch["image"].shape[0]
