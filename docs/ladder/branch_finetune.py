@@ -6,11 +6,16 @@ continues a checkpoint's rotation, translation and category heads on batches of 
 frames (crops at the true masks, jittered and rolled as in training; the first stage, PointNet and canonical module
 frozen), for a wall-clock budget, and measures the branch on a held-out split every ``--eval-every`` seconds:
 median rotation error per category (bottle: its axis), median translation error, category accuracy, with the
-crops at the true masks. It writes a training checkpoint (``last.pt``) that ``python -m caret evaluate`` reads.
-Research script:
+crops at the true masks (and, with ``--own-masks``, at the model's own candidates). It writes a training checkpoint
+(``last.pt``) that ``python -m caret evaluate`` reads.
+
+``--own-masks P`` cuts a share P of the training crops at the model's own objects instead (row B4): the candidates
+its frozen first stage finds in the un-augmented frame, each matched to the true object it overlaps most
+(:func:`caret.instances.match_to_truth`, as ``TrainConfig.crop_masks = "matched"``), so the labels stay true; an
+object no candidate matches keeps its true mask. Research script:
 
     python docs/ladder/branch_finetune.py --checkpoint data/checkpoints/caret_cpu.pt --data data/caret \
-        --seconds 1800 --out runs/branch
+        --seconds 1800 --out runs/branch [--own-masks 0.75]
 """
 
 import argparse
@@ -19,14 +24,17 @@ import math
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
-from caret.crop_rotation import CropRotationNet, branch_loss, rotation_errors_deg
+from caret.crop_rotation import CropRotationNet, branch_loss, make_crops, rotation_errors_deg
 from caret.crops import camera_to_crop, crop_to_camera, decode_translation, encode_translation, object_extent
-from caret.dataset import FrameStore
+from caret.dataset import FrameStore, resize_labels
+from caret.decode import boxes_from_masks, scale_boxes
 from caret.evaluate import load_model
 from caret.geometry import apply_transform, invert_transform, make_transform, rotation_of, translation_of
+from caret.instances import match_to_truth
 from caret.io import write_json
 from caret.ladder import load_objects
 from caret.shapes import CATEGORIES
@@ -44,6 +52,7 @@ p.add_argument("--warmup", type=int, default=100)
 p.add_argument("--eval-every", type=float, default=300)
 p.add_argument("--min-visib", type=float, default=0.1)
 p.add_argument("--parts", default="rotation,translation,category", help="which heads learn: rotation (and the category head), translation")
+p.add_argument("--own-masks", type=float, default=0.0, help="share of the training crops cut at the model's own (matched) candidates")
 p.add_argument("--out", required=True)
 args = p.parse_args()
 torch.manual_seed(0)
@@ -57,13 +66,51 @@ def with_translations(objects, split):
     """The objects' ``t_cam_obj`` (O, 3), read in the order :func:`load_objects` keeps them."""
     store = FrameStore(args.data, split)
     t = [store.annotations(int(i))[int(g)].T_cam_obj[:3, 3] for i, g in zip(objects.frame, objects.gt)]
-    return torch.tensor(t, dtype=torch.float32)
+    return torch.tensor(np.stack(t), dtype=torch.float32)
 
 
 train = load_objects(args.data, args.train_split, 10**9, args.min_visib)
 test = load_objects(args.data, args.eval_split, 10**9, args.min_visib)
 t_train, t_test = with_translations(train, args.train_split), with_translations(test, args.eval_split)
 print(f"{len(train)} training objects, {len(test)} {args.eval_split} objects", flush=True)
+
+
+@torch.no_grad()
+def own_candidates(objects, batch=16):
+    """Each object's own candidate: ``owners`` (F, H, W) int8 (the annotation index a candidate is matched to, -1
+    none), ``boxes`` (O, 4) and ``matched`` (O,) bool (False: no candidate overlaps the object by a quarter)."""
+    model.eval()
+    frames, H, W = objects.owners.shape
+    owners = torch.full_like(objects.owners, -1)
+    per_frame_boxes, per_frame_matched = [], []
+    A = int(objects.owners.max()) + 1
+    for start in range(0, frames, batch):
+        f = torch.arange(start, min(start + batch, frames))
+        images = (objects.images[f].permute(0, 3, 1, 2).float() / 255).contiguous(memory_format=torch.channels_last)
+        candidates, _ = net.candidates(net.first_stage(images)[1], net.config.num_categories)  # (b, N + 2, H/2, W/2)
+        h = candidates.shape[-1]
+        truth = resize_labels(objects.owners[f].long(), h)[:, None] == torch.arange(A)[None, :, None, None]  # (b, A, h, h)
+        masks, matched, _ = match_to_truth(candidates, truth)
+        up = F.interpolate(masks.float(), size=(H, W), mode="nearest") > 0.5
+        for a in range(A):
+            owners[f] = torch.where(up[:, a] & matched[:, a, None, None], torch.tensor(a, dtype=owners.dtype), owners[f])
+        per_frame_boxes.append(scale_boxes(boxes_from_masks(masks)[0], W / h))
+        per_frame_matched.append(matched)
+    boxes, matched = torch.cat(per_frame_boxes), torch.cat(per_frame_matched)  # (F, A, 4), (F, A)
+    return owners, boxes[objects.frame, objects.gt], matched[objects.frame, objects.gt]
+
+
+def own_crops(objects, own, index, generator=None):
+    """:func:`make_crops` for objects ``index`` at their own candidates."""
+    owners, boxes, _ = own
+    return make_crops(objects.images, owners, objects.frame[index], objects.gt[index], boxes[index], objects.K[index], crop, generator)
+
+
+if args.own_masks:
+    start = time.perf_counter()
+    own_train, own_test = own_candidates(train), own_candidates(test)
+    print(f"own candidates: {float(own_train[2].double().mean()) * 100:.1f}% of the training objects and "
+          f"{float(own_test[2].double().mean()) * 100:.1f}% of the {args.eval_split} objects matched ({time.perf_counter() - start:.0f} s)", flush=True)  # fmt: skip
 
 
 @torch.no_grad()
@@ -89,12 +136,14 @@ def targets(objects, t, index, crop_cameras):
 
 
 @torch.no_grad()
-def measure():
+def measure(own=None):
+    """The branches on the held-out objects' crops, at the true masks (or at their own candidates, where matched)."""
     net.crop_branch.eval(), net.crop_translation.eval()
     R_err, t_err, right = [], [], []
-    for start in range(0, len(test), 256):
-        index = torch.arange(start, min(start + 256, len(test)))
-        crops, R_crop_cam, K_crop = test.crops(index, crop)
+    every = torch.arange(len(test)) if own is None else own[2].nonzero()[:, 0]
+    for start in range(0, len(every), 256):
+        index = every[start : start + 256]
+        crops, R_crop_cam, K_crop = test.crops(index, crop) if own is None else own_crops(test, own, index)
         crops = crops.contiguous(memory_format=torch.channels_last)
         g = targets(test, t_test, index, (R_crop_cam, K_crop))
         out = net.crop_branch(crops, test.category[index], g["signature"])
@@ -109,7 +158,7 @@ def measure():
     R_err, t_err, right = torch.cat(R_err), torch.cat(t_err), torch.cat(right)
     row = {}
     for c, name in enumerate(CATEGORIES):
-        sel = test.category == c
+        sel = test.category[every] == c
         row[name] = {"rotation": round(float(R_err[sel].median()), 1), "translation_cm": round(float(t_err[sel].median()), 2),
                      "named": round(float(right[sel].double().mean()) * 100, 1)}  # fmt: skip
     return row
@@ -143,7 +192,7 @@ while True:
     if elapsed - last_eval >= args.eval_every or done:
         last_eval = elapsed
         row = {"seconds": round(elapsed, 1), "samples": seen, "steps": step, **{k: round(v / max(sums["n"], 1), 4) for k, v in sums.items() if k != "n"},
-               "test": measure()}  # fmt: skip
+               "test": measure(), **({"test_own": measure(own_test)} if args.own_masks else {})}  # fmt: skip
         sums = {k: 0.0 for k in sums} | {"n": 0}
         log.append(row)
         print(json.dumps(row), flush=True)
@@ -154,7 +203,13 @@ while True:
     for group in optimizer.param_groups:
         group["lr"] = lr
     index = torch.randint(len(train), (args.batch,), generator=generator)
-    crops, R_crop_cam, K_crop = train.crops(index, crop, generator)
+    if args.own_masks:  # the first objects of the batch at the true masks, the rest at their own candidates
+        own = own_train[2][index] & (torch.rand(args.batch, generator=generator) < args.own_masks)
+        index = torch.cat((index[~own], index[own]))
+        parts_ = [train.crops(index[: int((~own).sum())], crop, generator), own_crops(train, own_train, index[int((~own).sum()) :], generator)]
+        crops, R_crop_cam, K_crop = (torch.cat(x) for x in zip(*parts_))
+    else:
+        crops, R_crop_cam, K_crop = train.crops(index, crop, generator)
     crops = crops.contiguous(memory_format=torch.channels_last)
     g = targets(train, t_train, index, (R_crop_cam, K_crop))
     category = train.category[index]
