@@ -9,10 +9,12 @@ median rotation error per category (bottle: its axis), median translation error,
 crops at the true masks (and, with ``--own-masks``, at the model's own candidates). It writes a training checkpoint
 (``last.pt``) that ``python -m caret evaluate`` reads.
 
-``--own-masks P`` cuts a share P of the training crops at the model's own objects instead (row B4): the candidates
-its frozen first stage finds in the un-augmented frame, each matched to the true object it overlaps most
-(:func:`caret.instances.match_to_truth`, as ``TrainConfig.crop_masks = "matched"``), so the labels stay true; an
-object no candidate matches keeps its true mask. Research script:
+``--own-masks P`` cuts the crop of each training object that has a candidate of the model's own at that candidate
+instead, with probability P (rows B4-B5): the candidates its frozen first stage finds in the un-augmented frame, matched
+one to one to the frame's annotated objects (:func:`caret.instances.match_to_truth`: a linear assignment maximising the
+summed IoU, at least 0.25; all annotated objects take part, also those under ``--min-visib``, as in ``train``'s
+``crop_masks = "matched"``), so the labels stay true; an object left without a candidate keeps its true mask.
+Research script:
 
     python docs/ladder/branch_finetune.py --checkpoint data/checkpoints/caret_cpu.pt --data data/caret \
         --seconds 1800 --out runs/branch [--own-masks 0.75]
@@ -78,9 +80,10 @@ print(f"{len(train)} training objects, {len(test)} {args.eval_split} objects", f
 @torch.no_grad()
 def own_candidates(objects, batch=16):
     """Each object's own candidate: ``owners`` (F, H, W) int8 (the annotation index a candidate is matched to, -1
-    none), ``boxes`` (O, 4) and ``matched`` (O,) bool (False: no candidate overlaps the object by a quarter)."""
+    none), ``boxes`` (O, 4) and ``matched`` (O,) bool (False: the assignment left the object without a candidate)."""
     model.eval()
     frames, H, W = objects.owners.shape
+    assert H == W, "resize_labels makes square masks: square frames only"
     owners = torch.full_like(objects.owners, -1)
     per_frame_boxes, per_frame_matched = [], []
     A = int(objects.owners.max()) + 1
@@ -88,13 +91,13 @@ def own_candidates(objects, batch=16):
         f = torch.arange(start, min(start + batch, frames))
         images = (objects.images[f].permute(0, 3, 1, 2).float() / 255).contiguous(memory_format=torch.channels_last)
         candidates, _ = net.candidates(net.first_stage(images)[1], net.config.num_categories)  # (b, N + 2, H/2, W/2)
-        h = candidates.shape[-1]
-        truth = resize_labels(objects.owners[f].long(), h)[:, None] == torch.arange(A)[None, :, None, None]  # (b, A, h, h)
+        w = candidates.shape[-1]
+        truth = resize_labels(objects.owners[f].long(), w)[:, None] == torch.arange(A)[None, :, None, None]  # (b, A, w, w)
         masks, matched, _ = match_to_truth(candidates, truth)
         up = F.interpolate(masks.float(), size=(H, W), mode="nearest") > 0.5
         for a in range(A):
             owners[f] = torch.where(up[:, a] & matched[:, a, None, None], torch.tensor(a, dtype=owners.dtype), owners[f])
-        per_frame_boxes.append(scale_boxes(boxes_from_masks(masks)[0], W / h))
+        per_frame_boxes.append(scale_boxes(boxes_from_masks(masks)[0], W / w))
         per_frame_matched.append(matched)
     boxes, matched = torch.cat(per_frame_boxes), torch.cat(per_frame_matched)  # (F, A, 4), (F, A)
     return owners, boxes[objects.frame, objects.gt], matched[objects.frame, objects.gt]
@@ -106,9 +109,12 @@ def own_crops(objects, own, index, generator=None):
     return make_crops(objects.images, owners, objects.frame[index], objects.gt[index], boxes[index], objects.K[index], crop, generator)
 
 
+own_summary = {}
 if args.own_masks:
     start = time.perf_counter()
     own_train, own_test = own_candidates(train), own_candidates(test)
+    own_summary = {"train_matched": float(own_train[2].double().mean()), "test_matched": float(own_test[2].double().mean()),
+                   "seconds": round(time.perf_counter() - start, 1)}  # fmt: skip
     print(f"own candidates: {float(own_train[2].double().mean()) * 100:.1f}% of the training objects and "
           f"{float(own_test[2].double().mean()) * 100:.1f}% of the {args.eval_split} objects matched ({time.perf_counter() - start:.0f} s)", flush=True)  # fmt: skip
 
@@ -137,7 +143,8 @@ def targets(objects, t, index, crop_cameras):
 
 @torch.no_grad()
 def measure(own=None):
-    """The branches on the held-out objects' crops, at the true masks (or at their own candidates, where matched)."""
+    """The branches on the held-out objects' crops, at the true masks (or, with ``own``, the objects that have a
+    candidate of their own, at it: a subset)."""
     net.crop_branch.eval(), net.crop_translation.eval()
     R_err, t_err, right = [], [], []
     every = torch.arange(len(test)) if own is None else own[2].nonzero()[:, 0]
@@ -159,6 +166,8 @@ def measure(own=None):
     row = {}
     for c, name in enumerate(CATEGORIES):
         sel = test.category[every] == c
+        if not bool(sel.any()):
+            continue
         row[name] = {"rotation": round(float(R_err[sel].median()), 1), "translation_cm": round(float(t_err[sel].median()), 2),
                      "named": round(float(right[sel].double().mean()) * 100, 1)}  # fmt: skip
     return row
@@ -196,7 +205,7 @@ while True:
         sums = {k: 0.0 for k in sums} | {"n": 0}
         log.append(row)
         print(json.dumps(row), flush=True)
-        write_json(out_dir / "log.json", {"args": vars(args), "log": log})
+        write_json(out_dir / "log.json", {"args": vars(args), "own_candidates": own_summary, "log": log})
         if done:
             break
     lr = args.lr * min(1.0, (step + 1) / args.warmup) * 0.5 * (1 + math.cos(math.pi * min(elapsed / args.seconds, 1.0)))
@@ -205,8 +214,9 @@ while True:
     index = torch.randint(len(train), (args.batch,), generator=generator)
     if args.own_masks:  # the first objects of the batch at the true masks, the rest at their own candidates
         own = own_train[2][index] & (torch.rand(args.batch, generator=generator) < args.own_masks)
-        index = torch.cat((index[~own], index[own]))
-        parts_ = [train.crops(index[: int((~own).sum())], crop, generator), own_crops(train, own_train, index[int((~own).sum()) :], generator)]
+        true_part, own_part = index[~own], index[own]
+        index = torch.cat((true_part, own_part))
+        parts_ = ([train.crops(true_part, crop, generator)] if len(true_part) else []) + ([own_crops(train, own_train, own_part, generator)] if len(own_part) else [])
         crops, R_crop_cam, K_crop = (torch.cat(x) for x in zip(*parts_))
     else:
         crops, R_crop_cam, K_crop = train.crops(index, crop, generator)
