@@ -21,6 +21,7 @@ Research script:
 """
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -30,7 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from caret.crop_rotation import CropRotationNet, branch_loss, make_crops, rotation_errors_deg
+from caret.crop_rotation import CropRotationNet, branch_loss, rotation_errors_deg
 from caret.crops import camera_to_crop, crop_to_camera, decode_translation, encode_translation, object_extent
 from caret.dataset import FrameStore, resize_labels
 from caret.decode import boxes_from_masks, scale_boxes
@@ -79,8 +80,9 @@ print(f"{len(train)} training objects, {len(test)} {args.eval_split} objects", f
 
 @torch.no_grad()
 def own_candidates(objects, batch=16):
-    """Each object's own candidate: ``owners`` (F, H, W) int8 (the annotation index a candidate is matched to, -1
-    none), ``boxes`` (O, 4) and ``matched`` (O,) bool (False: the assignment left the object without a candidate)."""
+    """The objects at their own candidates: ``objects`` with ``owners`` (F, H, W) holding the annotation index each
+    candidate is matched to (-1 none) and ``boxes`` (O, 4) those candidates', and ``matched`` (O,) bool (False: the
+    assignment left the object without a candidate; its box and mask there are empty)."""
     model.eval()
     frames, H, W = objects.owners.shape
     assert H == W, "resize_labels makes square masks: square frames only"
@@ -100,23 +102,17 @@ def own_candidates(objects, batch=16):
         per_frame_boxes.append(scale_boxes(boxes_from_masks(masks)[0], W / w))
         per_frame_matched.append(matched)
     boxes, matched = torch.cat(per_frame_boxes), torch.cat(per_frame_matched)  # (F, A, 4), (F, A)
-    return owners, boxes[objects.frame, objects.gt], matched[objects.frame, objects.gt]
-
-
-def own_crops(objects, own, index, generator=None):
-    """:func:`make_crops` for objects ``index`` at their own candidates."""
-    owners, boxes, _ = own
-    return make_crops(objects.images, owners, objects.frame[index], objects.gt[index], boxes[index], objects.K[index], crop, generator)
+    return dataclasses.replace(objects, owners=owners, boxes=boxes[objects.frame, objects.gt]), matched[objects.frame, objects.gt]
 
 
 own_summary = {}
 if args.own_masks:
     start = time.perf_counter()
-    own_train, own_test = own_candidates(train), own_candidates(test)
-    own_summary = {"train_matched": float(own_train[2].double().mean()), "test_matched": float(own_test[2].double().mean()),
+    (own_train, matched_train), (own_test, matched_test) = own_candidates(train), own_candidates(test)
+    own_summary = {"train_matched": float(matched_train.double().mean()), "test_matched": float(matched_test.double().mean()),
                    "seconds": round(time.perf_counter() - start, 1)}  # fmt: skip
-    print(f"own candidates: {float(own_train[2].double().mean()) * 100:.1f}% of the training objects and "
-          f"{float(own_test[2].double().mean()) * 100:.1f}% of the {args.eval_split} objects matched ({time.perf_counter() - start:.0f} s)", flush=True)  # fmt: skip
+    print(f"own candidates: {own_summary['train_matched'] * 100:.1f}% of the training objects and "
+          f"{own_summary['test_matched'] * 100:.1f}% of the {args.eval_split} objects matched ({time.perf_counter() - start:.0f} s)", flush=True)  # fmt: skip
 
 
 @torch.no_grad()
@@ -142,15 +138,16 @@ def targets(objects, t, index, crop_cameras):
 
 
 @torch.no_grad()
-def measure(own=None):
+def measure(own=False):
     """The branches on the held-out objects' crops, at the true masks (or, with ``own``, the objects that have a
     candidate of their own, at it: a subset)."""
+    source = own_test if own else test
     net.crop_branch.eval(), net.crop_translation.eval()
     R_err, t_err, right = [], [], []
-    every = torch.arange(len(test)) if own is None else own[2].nonzero()[:, 0]
+    every = matched_test.nonzero()[:, 0] if own else torch.arange(len(test))
     for start in range(0, len(every), 256):
         index = every[start : start + 256]
-        crops, R_crop_cam, K_crop = test.crops(index, crop) if own is None else own_crops(test, own, index)
+        crops, R_crop_cam, K_crop = source.crops(index, crop)
         crops = crops.contiguous(memory_format=torch.channels_last)
         g = targets(test, t_test, index, (R_crop_cam, K_crop))
         out = net.crop_branch(crops, test.category[index], g["signature"])
@@ -201,7 +198,7 @@ while True:
     if elapsed - last_eval >= args.eval_every or done:
         last_eval = elapsed
         row = {"seconds": round(elapsed, 1), "samples": seen, "steps": step, **{k: round(v / max(sums["n"], 1), 4) for k, v in sums.items() if k != "n"},
-               "test": measure(), **({"test_own": measure(own_test)} if args.own_masks else {})}  # fmt: skip
+               "test": measure(), **({"test_own": measure(own=True)} if args.own_masks else {})}  # fmt: skip
         sums = {k: 0.0 for k in sums} | {"n": 0}
         log.append(row)
         print(json.dumps(row), flush=True)
@@ -213,10 +210,10 @@ while True:
         group["lr"] = lr
     index = torch.randint(len(train), (args.batch,), generator=generator)
     if args.own_masks:  # the first objects of the batch at the true masks, the rest at their own candidates
-        own = own_train[2][index] & (torch.rand(args.batch, generator=generator) < args.own_masks)
+        own = matched_train[index] & (torch.rand(args.batch, generator=generator) < args.own_masks)
         true_part, own_part = index[~own], index[own]
         index = torch.cat((true_part, own_part))
-        parts_ = ([train.crops(true_part, crop, generator)] if len(true_part) else []) + ([own_crops(train, own_train, own_part, generator)] if len(own_part) else [])
+        parts_ = ([train.crops(true_part, crop, generator)] if len(true_part) else []) + ([own_train.crops(own_part, crop, generator)] if len(own_part) else [])
         crops, R_crop_cam, K_crop = (torch.cat(x) for x in zip(*parts_))
     else:
         crops, R_crop_cam, K_crop = train.crops(index, crop, generator)
