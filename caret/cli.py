@@ -328,6 +328,45 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_train)
 
 
+def _train_branches(args: argparse.Namespace) -> int:
+    from caret.branch_training import BranchTrainingConfig, train_branches
+
+    config = BranchTrainingConfig(crops=args.crops, seconds=args.seconds, batch_size=args.batch_size, lr=args.lr, own_masks=args.own_masks,
+                                  eval_every=args.eval_every, parts=tuple(args.parts.split(",")), seed=args.seed)  # fmt: skip
+    data = Path(args.data) if args.data else data_dir() / "caret"
+    out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise CaretError(f"--out {out} is a file: give a run folder (it will hold last.pt and log.json)")
+    if _in_dataset_files(out, data):
+        raise CaretError(f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)")
+    eval_split = None if args.eval_split == "none" else args.eval_split
+    train_branches(args.init, data, out, config, split=args.split, eval_split=eval_split, resume=args.resume, progress=not args.quiet,
+                   stop_after=args.stop_after)  # fmt: skip
+    print(f"checkpoint: {out / 'last.pt'}; log: {out / 'log.json'}")
+    return 0
+
+
+def _add_train_branches(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("train-branches", help="train a trained model's crop branches alone, on objects from all frames (docs/training.md, rows B; --resume)")
+    p.add_argument("--init", required=True, metavar="CHECKPOINT", help="the trained model (a run's last.pt or an exported file)")
+    p.add_argument("--data", default=None, help="dataset folder (default: data/caret)")
+    p.add_argument("--split", default="train")
+    p.add_argument("--eval-split", default="val_known", help="measured every --eval-every crops and at the end ('none': never)")
+    p.add_argument("--out", required=True, help="run folder (it will hold last.pt and log.json)")
+    p.add_argument("--crops", type=POSITIVE, default=120_000, help="the budget: crops seen (about 30 minutes on a 2-core CPU)")
+    p.add_argument("--seconds", type=_number(float, 0, 10**7, above=True), default=None, help="a wall-clock budget instead of --crops")
+    p.add_argument("--own-masks", type=_number(float, 0, 1), default=0.75, help="share of the crops cut at the model's own matched candidates")
+    p.add_argument("--batch-size", type=_number(int, 1, 4096), default=64)
+    p.add_argument("--lr", type=_number(float, 0, 10, above=True), default=3e-4)
+    p.add_argument("--eval-every", type=_number(int, 0, 10**9), default=0, help="crops between measurements (0: at the end only)")
+    p.add_argument("--parts", default="rotation,translation", help="the branches that learn: rotation (with the category head), translation")
+    p.add_argument("--seed", type=SEED, default=1)
+    p.add_argument("--resume", action="store_true", help="continue the run in --out")
+    p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many steps (resume later)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(run=_train_branches)
+
+
 def _evaluate(args: argparse.Namespace) -> int:
     from caret.evaluate import evaluate, format_report, write_report
 
@@ -572,7 +611,7 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for add in (_add_quickstart, _add_race, _add_generate, _add_train, _add_evaluate, _add_export, _add_mosaic, _add_stats, _add_bench, _add_rotation_ladder):
+    for add in (_add_quickstart, _add_race, _add_generate, _add_train, _add_train_branches, _add_evaluate, _add_export, _add_mosaic, _add_stats, _add_bench, _add_rotation_ladder):
         add(sub)
     return parser
 

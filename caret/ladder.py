@@ -40,6 +40,7 @@ class ObjectSet:
     boxes: Tensor  # (O, 4) inclusive xyxy
     K: Tensor  # (O, 3, 3)
     R_cam_obj: Tensor  # (O, 3, 3)
+    t_cam_obj: Tensor  # (O, 3) metres
     diameter: Tensor  # (O,)
     symmetric: Tensor  # (O,) bool
     axis: Tensor  # (O, 3)
@@ -71,7 +72,7 @@ def load_objects(root: str | Path, split: str, max_frames: int, min_visib: float
                 continue
             x, y, w, h = a.bbox_visib
             sym = info[str(a.obj_id)].get("symmetries_continuous") or [{"axis": [0.0, 0.0, 1.0]}]
-            rows.append((i, gt, model.class_id - 1, [x, y, x + w, y + h], store.K(i), a.T_cam_obj[:3, :3],
+            rows.append((i, gt, model.class_id - 1, [x, y, x + w, y + h], store.K(i), a.T_cam_obj[:3, :3], a.T_cam_obj[:3, 3],
                          model.diameter, model.symmetric, sym[0]["axis"], model.points[:num_points]))  # fmt: skip
     columns = list(zip(*rows))
     f32 = torch.float32
@@ -79,8 +80,9 @@ def load_objects(root: str | Path, split: str, max_frames: int, min_visib: float
         images=torch.stack(images), owners=torch.stack(owners),
         frame=torch.tensor(columns[0]), gt=torch.tensor(columns[1]), category=torch.tensor(columns[2]),
         boxes=torch.tensor(columns[3], dtype=f32), K=torch.tensor(np.stack(columns[4]), dtype=f32),
-        R_cam_obj=torch.tensor(np.stack(columns[5]), dtype=f32), diameter=torch.tensor(columns[6], dtype=f32),
-        symmetric=torch.tensor(columns[7]), axis=torch.tensor(columns[8], dtype=f32), points=torch.tensor(np.stack(columns[9])),
+        R_cam_obj=torch.tensor(np.stack(columns[5]), dtype=f32), t_cam_obj=torch.tensor(np.stack(columns[6]), dtype=f32),
+        diameter=torch.tensor(columns[7], dtype=f32), symmetric=torch.tensor(columns[8]), axis=torch.tensor(columns[9], dtype=f32),
+        points=torch.tensor(np.stack(columns[10])),
     )  # fmt: skip
 
 

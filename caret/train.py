@@ -656,10 +656,12 @@ def _epoch_indices(n: int, config: TrainConfig, epoch: int) -> list[int]:
 
 
 def save_checkpoint(
-    path: Path, model, optimizer, scheduler, epoch: int, config: TrainConfig, log: list[dict], earlier_logs: list[list[dict]] = ()
+    path: Path, model, optimizer, scheduler, epoch: int, config: TrainConfig, log: list[dict], earlier_logs: list[list[dict]] = (),
+    extra: dict[str, Any] | None = None,
 ) -> None:
     """Write everything needed to continue after ``epoch`` epochs, atomically (loadable with weights_only).
-    ``earlier_logs``: the logs of the runs this one started from (``init``), oldest first (:func:`training_history`)."""
+    ``earlier_logs``: the logs of the runs this one started from (``init``), oldest first (:func:`training_history`).
+    ``extra``: more entries (strings and tensors), e.g. :func:`caret.branch_training.train_branches`' progress."""
     state = {
         "format": 1,
         "epoch": epoch,
@@ -669,6 +671,7 @@ def save_checkpoint(
         "scheduler": scheduler.state_dict(),
         "log": json.dumps(log),
         "earlier_logs": json.dumps(list(earlier_logs)),
+        **(extra or {}),
     }
     buffer = io.BytesIO()
     torch.save(state, buffer)
@@ -868,6 +871,8 @@ def train(
             orphan = " (move its log.jsonl away first: it holds an earlier run's log)" if (out / "log.jsonl").exists() else ""
             raise CheckpointError(f"{checkpoint} does not exist, so there is nothing to resume: drop --resume to start the run{orphan}")
         state = load_checkpoint(checkpoint, config)
+        if "branch_training" in state:
+            raise CheckpointError(f"{checkpoint} was written by train-branches: resume it with `python -m caret train-branches --resume`")
         if state.get("kind") == "weights":
             raise CheckpointError(f"{checkpoint} holds exported weights without the optimizer: it cannot be resumed")
         model.load_state_dict(state["model"])

@@ -1,0 +1,122 @@
+"""train-branches: the crop branches of a trained model trained alone, on objects from all frames (caret.branch_training)."""
+
+import json
+from dataclasses import replace
+
+import pytest
+import torch
+
+from caret.branch_training import BranchTrainingConfig, own_candidates, train_branches
+from caret.crop_rotation import CropRotationConfig
+from caret.ladder import load_objects
+from caret.train import PRESETS, CheckpointError, TrainConfig, load_checkpoint, run_logs, train
+from tests.helpers import small_dataset
+
+BRANCHES = ("crop_branch.", "crop_translation.")
+CPU = torch.device("cpu")  # bit-for-bit comparisons: no nondeterministic GPU kernels
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """A tiny dataset and a foreground model with crop branches trained on it for one epoch."""
+    root = tmp_path_factory.mktemp("branches")
+    data = small_dataset(root / "data", frames=4, seed=33)
+    model = replace(PRESETS["smoke"].model, rotation_input="crop", translation_input="crop", segmentation="foreground",
+                    crop=CropRotationConfig(crop_size=32, width=8, hidden=32))  # fmt: skip
+    config = replace(PRESETS["smoke"], model=model, rotation_loss="diameter", epochs=1, frames_per_epoch=4, batch_size=2)
+    train(data, root / "init", config, progress=False)
+    return data, root / "init" / "last.pt"
+
+
+def _weights(path):
+    return load_checkpoint(path)["model"]
+
+
+def test_own_candidates_are_matched_objects_of_the_frame(trained):
+    """Each object's own crop lies where its matched candidate is: a box inside the frame, over pixels that the
+    candidate assigns to that object; unmatched objects own no pixels."""
+    from caret.evaluate import load_model
+
+    data, init = trained
+    model, _, _ = load_model(init, CPU)
+    objects = load_objects(data, "train", 10**9, 0.1)
+    own, matched = own_candidates(model, objects)
+    assert bool(matched.any()), "the one-epoch model finds none of the objects: the test would check nothing"
+    assert own.owners.shape == objects.owners.shape and torch.equal(own.images, objects.images) and matched.shape == (len(objects),)
+    for o in range(len(objects)):
+        pixels = own.owners[objects.frame[o]] == objects.gt[o]
+        assert bool(pixels.any()) == bool(matched[o])
+        if matched[o]:
+            x0, y0, x1, y1 = own.boxes[o].tolist()
+            ys, xs = pixels.nonzero(as_tuple=True)
+            assert 0 <= x0 <= x1 < objects.images.shape[2] and 0 <= y0 <= y1 < objects.images.shape[1]
+            assert xs.min() >= x0 - 2 and xs.max() <= x1 + 2 and ys.min() >= y0 - 2 and ys.max() <= y1 + 2
+
+
+def test_branches_learn_alone_and_the_rest_keeps_its_weights(trained, tmp_path):
+    """The branches' loss falls on the objects they train on; every other weight and statistic, the config,
+    epoch and training logs stay those of the model it started from."""
+    data, init = trained
+    config = BranchTrainingConfig(crops=8 * 40, batch_size=8, lr=3e-3, warmup_steps=5, own_masks=0.5, eval_every=8 * 20)
+    log = train_branches(init, data, tmp_path / "run", config, eval_split="train", progress=False, device=CPU)
+    assert [row["steps"] for row in log] == [0, 20, 40]
+    first, last = log[1], log[2]
+    assert last["rotation"] + last["translation"] < first["rotation"] + first["translation"]
+    assert set(last["eval"]) <= {"drill", "bottle", "camera", "sprayer"} and "eval_own" in last
+    before, after = load_checkpoint(init), load_checkpoint(tmp_path / "run" / "last.pt")
+    assert all(torch.equal(before["model"][k], v) for k, v in after["model"].items() if not k.startswith(BRANCHES))
+    moved = [k for k, v in after["model"].items() if k.startswith(BRANCHES) and not torch.equal(before["model"][k], v)]
+    assert any(k.startswith("crop_translation.") for k in moved) and any(k.startswith("crop_branch.") for k in moved)
+    assert any(k.endswith("running_mean") for k in moved)
+    assert after["epoch"] == before["epoch"] and after["config"] == before["config"] and run_logs(after) == run_logs(before)
+    assert json.loads((tmp_path / "run" / "log.json").read_text())["log"] == json.loads(json.dumps(log))
+
+
+def test_an_interrupted_run_resumes_to_the_same_weights_and_log(trained, tmp_path):
+    """A run stopped after some steps and resumed ends bit for bit where the uninterrupted run does, with the same
+    log; a resume with other settings, a second run into the same folder, or `train --resume` there is refused."""
+    data, init = trained
+    config = BranchTrainingConfig(crops=8 * 12, batch_size=8, warmup_steps=3, own_masks=0.5, eval_every=8 * 5, checkpoint_every=5)
+    go = dict(eval_split="train", progress=False, device=CPU)
+    whole_log = train_branches(init, data, tmp_path / "whole", config, **go)
+    train_branches(init, data, tmp_path / "split", config, stop_after=7, **go)
+    assert json.loads(load_checkpoint(tmp_path / "split" / "last.pt")["branch_training"])["step"] == 7
+    with pytest.raises(CheckpointError, match="another run"):
+        train_branches(init, data, tmp_path / "split", replace(config, lr=1e-3), resume=True, **go)
+    with pytest.raises(CheckpointError, match="--resume"):
+        train_branches(init, data, tmp_path / "split", config, **go)
+    with pytest.raises(CheckpointError, match="train-branches --resume"):
+        train(data, tmp_path / "split", TrainConfig.from_json(json.loads(load_checkpoint(init)["config"])), resume=True, progress=False)
+    split_log = train_branches(init, data, tmp_path / "split", replace(config, checkpoint_every=3), resume=True, **go)
+    strip = lambda log: [{k: v for k, v in row.items() if k != "seconds"} for row in log]  # noqa: E731
+    assert strip(split_log) == strip(whole_log) and [row["steps"] for row in whole_log] == [0, 5, 10, 12]
+    whole, split = _weights(tmp_path / "whole" / "last.pt"), _weights(tmp_path / "split" / "last.pt")
+    assert all(torch.equal(whole[k], split[k]) for k in whole)
+    assert not all(torch.equal(whole[k], v) for k, v in _weights(init).items())
+    assert train_branches(init, data, tmp_path / "split", config, resume=True, **go) == split_log  # finished: nothing to do
+
+
+def test_only_the_named_parts_learn(trained, tmp_path):
+    """parts=("translation",): the rotation branch and its statistics stay as they were."""
+    data, init = trained
+    config = BranchTrainingConfig(crops=8 * 4, batch_size=8, own_masks=0.0, parts=("translation",))
+    train_branches(init, data, tmp_path / "t", config, eval_split=None, progress=False, device=CPU)
+    before, after = _weights(init), _weights(tmp_path / "t" / "last.pt")
+    assert all(torch.equal(before[k], v) for k, v in after.items() if not k.startswith("crop_translation."))
+    assert not all(torch.equal(before[k], v) for k, v in after.items() if k.startswith("crop_translation."))
+
+
+def test_the_command_line_reaches_the_config():
+    from caret.cli import build_parser
+
+    args = build_parser().parse_args(["train-branches", "--init", "m.pt", "--out", "r", "--crops", "640", "--own-masks", "0.5", "--parts", "rotation"])
+    assert (args.crops, args.own_masks, args.parts, args.eval_split) == (640, 0.5, "rotation", "val_known")
+
+
+def test_bad_settings_are_refused():
+    with pytest.raises(ValueError, match="own_masks"):
+        BranchTrainingConfig(own_masks=1.5)
+    with pytest.raises(ValueError, match="parts"):
+        BranchTrainingConfig(parts=("rotation", "zmap"))
+    with pytest.raises(ValueError, match="one batch"):
+        BranchTrainingConfig(crops=10, batch_size=64)
