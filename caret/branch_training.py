@@ -365,6 +365,7 @@ def train_branches(
         model, train_config, state = load_model(init, device)
         run = {**record, "step": 0, "crops_seen": 0, "seconds": 0.0, "finished": False, "sums": {}, "steps_summed": 0, "log": []}
     _check_model(model, config, init)
+    out.mkdir(parents=True, exist_ok=True)  # before the minutes of reading and candidates, so a bad --out shows at once
     model.to(memory_format=torch.channels_last)  # about 1.25x on the 2-core CPUs here (fp32)
     *earlier_logs, own_log = run_logs(state)  # the model's own training logs, kept as they are
 
@@ -406,7 +407,6 @@ def train_branches(
                         extra={"branch_training": json.dumps(run), "branch_generator": generator.get_state()})  # fmt: skip
         write_json(out / "log.json", run)
 
-    out.mkdir(parents=True, exist_ok=True)
     started, before = time.perf_counter(), run["seconds"]
     clock = lambda: before + time.perf_counter() - started  # noqa: E731  (the run's seconds, across resumes)
     if step == 0 and config.eval_every and held_out is not None:
