@@ -2,7 +2,7 @@
 
 Inside :func:`caret.train.train` the crop branches learn in steps of whole frames (every object of 16 frames) and
 each step also pays for the first stage. The rotation ladder's recipe teaches them more per second
-(docs/training.md, rows B1-B5): batches of objects drawn from every training frame, the first stage, PointNet and
+(docs/training.md, rows B1-B7): batches of objects drawn from every training frame, the first stage, PointNet and
 canonical module frozen (weights and BatchNorm statistics), so only the rotation, translation and category heads
 learn. A share ``own_masks`` of the crops is cut where the model itself finds the object: the frozen first stage's
 candidates in each un-augmented frame, computed once and matched one to one to the frame's annotated objects
@@ -51,8 +51,8 @@ PARTS = ("rotation", "translation")
 class BranchTrainingConfig:
     """One run of :func:`train_branches`: the budget, the batches and which crops they hold."""
 
-    crops: int = 120_000  # the budget in crops seen (rows B4 and B5: 125k and 115k in 30 minutes on the 2-core AMD machine)
-    seconds: float | None = None  # a wall-clock budget instead (the probe of rows B4-B5); the schedule then follows the clock
+    crops: int = 120_000  # the budget in crops seen (rows B4-B6: 115k-129k in 30 minutes on the 2-core AMD machine)
+    seconds: float | None = None  # a wall-clock budget instead (the probe of rows B4-B6); the schedule then follows the clock
     batch_size: int = 64  # objects per step, each from any training frame
     lr: float = 3e-4  # AdamW, linear warm-up, then a cosine over the budget
     warmup_steps: int = 100

@@ -332,7 +332,7 @@ def _train_branches(args: argparse.Namespace) -> int:
     from caret.branch_training import BranchTrainingConfig, train_branches
 
     config = BranchTrainingConfig(crops=args.crops, seconds=args.seconds, batch_size=args.batch_size, lr=args.lr, own_masks=args.own_masks,
-                                  eval_every=args.eval_every, parts=tuple(args.parts.split(",")), seed=args.seed)  # fmt: skip
+                                  eval_every=args.eval_every, parts=tuple(args.parts.split(",")), seed=args.seed, precision=args.precision)  # fmt: skip
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -361,8 +361,9 @@ def _add_train_branches(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--eval-every", type=_number(int, 0, 10**9), default=0, help="crops between measurements (0: at the end only)")
     p.add_argument("--parts", default="rotation,translation", help="the branches that learn: rotation (with the category head), translation")
     p.add_argument("--seed", type=SEED, default=1)
+    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="the forward passes' autocast (rows B ran in fp32)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many steps (resume later)")
+    p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many steps in all (resume later)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_train_branches)
 
