@@ -2,7 +2,7 @@
 
 Inside :func:`caret.train.train` the crop branches learn in steps of whole frames (every object of 16 frames) and
 each step also pays for the first stage. The rotation ladder's recipe teaches them more per second
-(docs/training.md, rows B1-B7): batches of objects drawn from every training frame, the first stage, PointNet and
+(docs/training.md, rows B1-B9): batches of objects drawn from every training frame, the first stage, PointNet and
 canonical module frozen (weights and BatchNorm statistics), so only the rotation, translation and category heads
 learn. A share ``own_masks`` of the crops is cut where the model itself finds the object: the frozen first stage's
 candidates in each un-augmented frame, computed once and matched one to one to the frame's annotated objects
