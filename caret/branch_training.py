@@ -28,7 +28,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from caret.crop_rotation import CropRotationConfig, CropRotationNet, branch_loss, rotation_errors_deg
+from caret.crop_rotation import CropRotationConfig, CropRotationNet, branch_loss, rotation_errors_deg, widen_stem
 from caret.crops import camera_to_crop, crop_to_camera, decode_translation, encode_translation, object_extent
 from caret.dataset import resize_labels
 from caret.decode import boxes_from_masks, scale_boxes
@@ -42,7 +42,7 @@ from caret.models import CaRET
 from caret.runtime import autocast, check_precision, evaluating
 from caret.runtime import device as default_device
 from caret.shapes import CATEGORIES
-from caret.train import CheckpointError, TrainingError, load_checkpoint, run_logs, save_checkpoint
+from caret.train import CheckpointError, TrainConfig, TrainingError, load_checkpoint, run_logs, save_checkpoint
 
 PARTS = ("rotation", "translation")
 
@@ -63,6 +63,7 @@ class BranchTrainingConfig:
     parts: tuple[str, ...] = PARTS  # which branches learn: "rotation" (with the category head), "translation"
     seed: int = 1  # of the batches, their jitter and rolls
     precision: str = "fp32"  # caret.runtime.PRECISIONS; rows B ran in fp32 (the 2-core AMD machine has no native bf16)
+    unmasked: bool = False  # widen the crop encoders to read the crop's image unmasked beside the mask (CropRotationConfig.unmasked; row B10)
 
     def __post_init__(self):
         if self.batch_size < 1:
@@ -290,6 +291,24 @@ def _freeze_all_but(model: CaRET, parts: tuple[str, ...]) -> list[torch.nn.Param
     return params
 
 
+def with_unmasked_crops(model: CaRET, train_config: TrainConfig) -> tuple[CaRET, TrainConfig]:
+    """The same model with crop encoders that also read the crop's image unmasked (``CropRotationConfig.unmasked``).
+
+    The stems' new input channels start at zero, so the wider model computes exactly what ``model`` did until it
+    learns; every other weight and buffer is ``model``'s. Returns the model (on ``model``'s device, in eval mode)
+    and ``train_config`` with the changed model config, which the run's checkpoint then holds.
+    """
+    model_config = dataclasses.replace(model.config, crop=dataclasses.replace(model.config.crop, unmasked=True))
+    wide = CaRET(model_config)
+    target, state = wide.state_dict(), model.state_dict()
+    for key, weight in state.items():
+        if key.endswith("stem.0.weight") and target[key].shape[1] != weight.shape[1]:
+            state[key] = widen_stem(weight, target[key].shape[1])
+    wide.load_state_dict(state)
+    device = next(model.parameters()).device
+    return wide.to(device).eval(), dataclasses.replace(train_config, model=model_config)
+
+
 def _check_model(model: CaRET, config: BranchTrainingConfig, init: str | Path) -> None:
     """Refuse a model that :func:`train_branches` cannot train as ``config`` asks, saying what to do."""
     if model.crop_branch is None or model.crop_translation is None:
@@ -363,6 +382,8 @@ def train_branches(
         raise CheckpointError(f"{checkpoint} exists: pass --resume to continue it, or choose another --out")
     else:
         model, train_config, state = load_model(init, device)
+        if config.unmasked and not model.config.crop.unmasked:
+            model, train_config = with_unmasked_crops(model, train_config)
         run = {**record, "step": 0, "crops_seen": 0, "seconds": 0.0, "finished": False, "sums": {}, "steps_summed": 0, "log": []}
     _check_model(model, config, init)
     out.mkdir(parents=True, exist_ok=True)  # before the minutes of reading and candidates, so a bad --out shows at once

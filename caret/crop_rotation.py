@@ -38,6 +38,9 @@ class CropRotationConfig:
         num_categories: one head per category.
         hypotheses: rotations predicted per object (1: plain regression).
         masked: add the object's mask as a fourth channel and black out everything else.
+        unmasked: with ``masked``, also the crop's image as it is (three more channels after the mask), so that a
+            mask that misses part of its object, or claims a neighbour's pixels, hides nothing from the network
+            (docs/training.md, row B10; ``False`` in every preset, so the thesis's method is unchanged).
         allocentric: crops through the virtual camera aimed at the box (``False``: an affine cut of the image,
             labels stay egocentric).
         inplane_deg: in-plane roll augmentation, uniform in ``[-inplane_deg, inplane_deg]``.
@@ -69,6 +72,7 @@ class CropRotationConfig:
     num_categories: int = len(CATEGORIES)
     hypotheses: int = 1
     masked: bool = True
+    unmasked: bool = False
     allocentric: bool = True
     inplane_deg: float = 180.0
     jitter: bool = True
@@ -83,8 +87,27 @@ class CropRotationConfig:
     def __post_init__(self):
         if self.crop_size < 16 or self.crop_size % 16:
             raise ValueError(f"crop_size must be a multiple of 16 (>= 16), got {self.crop_size}")
+        if self.unmasked and not self.masked:
+            raise ValueError("unmasked adds the image beside the masked one: it needs masked=True")
         if min(self.width, self.hidden, self.num_categories, self.hypotheses) < 1 or self.context <= 0 or self.bins < 0:
             raise ValueError(f"sizes must be positive: {self}")
+
+
+def crop_channels(config: CropRotationConfig) -> int:
+    """Channels of :func:`make_crops`' crops: RGB (3); masked: RGB outside the mask blacked out, and the mask (4);
+    unmasked too: those and the RGB as it is (7)."""
+    return 3 + int(config.masked) + 3 * int(config.unmasked)
+
+
+def widen_stem(weight: Tensor, channels: int) -> Tensor:
+    """A stem convolution's ``(out, c, k, k)`` weight for ``channels >= c`` input channels, the new ones at zero.
+
+    The wider stem computes exactly what the narrow one did on the first ``c`` channels, so a trained crop
+    encoder can start learning from more inputs (e.g. ``unmasked``) without losing what it knows.
+    """
+    if channels < weight.shape[1]:
+        raise ValueError(f"a stem of {weight.shape[1]} input channels cannot narrow to {channels}")
+    return torch.cat((weight, weight.new_zeros(weight.shape[0], channels - weight.shape[1], *weight.shape[2:])), 1)
 
 
 class CropEncoder(nn.Module):
@@ -93,7 +116,7 @@ class CropEncoder(nn.Module):
 
     def __init__(self, config: CropRotationConfig):
         super().__init__()
-        w, c_in = config.width, 3 + int(config.masked)
+        w, c_in = config.width, crop_channels(config)
         self.stem = nn.Sequential(nn.Conv2d(c_in, w, 3, padding=1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True))
         stages, c = [], w
         for cout in (w, 2 * w, 4 * w, 8 * w):  # S -> S/2 -> S/4 -> S/8 -> S/16
@@ -283,7 +306,7 @@ def make_crops(
             augmentation; ``None``: none).
 
     Returns:
-        ``crops`` (B, 3 or 4, S, S), ``R_crop_cam`` (B, 3, 3) and ``K_crop`` (B, 3, 3), the crops' camera.
+        ``crops`` (B, :func:`crop_channels`, S, S), ``R_crop_cam`` (B, 3, 3) and ``K_crop`` (B, 3, 3), the crops' camera.
     """
     centre, side = boxes_to_centres(boxes.to(K.dtype))
     side = side * config.context
@@ -305,7 +328,7 @@ def make_crops(
         crops = crops / 255
     if config.masked:
         mask = (sample_frames(owners[..., None], frame, pixels, mode="nearest")[:, 0] == gt[:, None, None]).to(crops.dtype)
-        crops = torch.cat((crops * mask[:, None], mask[:, None]), 1)
+        crops = torch.cat((crops * mask[:, None], mask[:, None], *((crops,) if config.unmasked else ())), 1)
     return crops, R_crop_cam, K_crop
 
 

@@ -6,8 +6,10 @@ from dataclasses import replace
 import pytest
 import torch
 
-from caret.branch_training import BranchTrainingConfig, own_candidates, train_branches
-from caret.crop_rotation import CropRotationConfig
+from caret.branch_training import BranchTrainingConfig, own_candidates, train_branches, with_unmasked_crops
+from caret.crop_rotation import CropRotationConfig, make_crops
+from caret.dataset import PoseDataset
+from caret.evaluate import load_model, predict
 from caret.ladder import load_objects
 from caret.train import PRESETS, CheckpointError, TrainConfig, load_checkpoint, run_logs, train
 from tests.helpers import small_dataset
@@ -35,8 +37,6 @@ def _weights(path):
 def test_own_candidates_are_matched_objects_of_the_frame(trained):
     """Each object's own crop lies where its matched candidate is: a box inside the frame, over pixels that the
     candidate assigns to that object; unmatched objects own no pixels."""
-    from caret.evaluate import load_model
-
     data, init = trained
     model, _, _ = load_model(init, CPU)
     objects = load_objects(data, "train", 10**9, 0.1)
@@ -106,11 +106,40 @@ def test_only_the_named_parts_learn(trained, tmp_path):
     assert not all(torch.equal(before[k], v) for k, v in after.items() if k.startswith("crop_translation."))
 
 
+def test_unmasked_crops_start_where_the_model_was_and_learn_from_the_image(trained, tmp_path):
+    """Widened to read the image unmasked beside the mask, the model first predicts what it did; its crops hold
+    the masked crop, the mask and the image as it is; a run trains the new inputs and its checkpoint loads as
+    the wider model."""
+    data, init = trained
+    model, train_config, _ = load_model(init, CPU)
+    wide, wide_config = with_unmasked_crops(model, train_config)
+    assert wide_config.model.crop.unmasked and not train_config.model.crop.unmasked and wide_config.model == wide.config
+    split = PoseDataset(data, "train", sizes=None)
+    before, after = (predict(m, split, num_points=train_config.num_points, limit=2) for m in (model, wide))
+    torch.testing.assert_close(after["T_est"], before["T_est"], atol=1e-5, rtol=1e-5)
+
+    objects = load_objects(data, "train", 10**9, 0.1)
+    args = (objects.images, objects.owners, objects.frame, objects.gt, objects.boxes, objects.K)
+    narrow_crops, _, _ = make_crops(*args, model.config.crop)
+    wide_crops, _, _ = make_crops(*args, wide.config.crop)
+    assert wide_crops.shape[1] == 7 and torch.equal(wide_crops[:, :4], narrow_crops)
+    mask = narrow_crops[:, 3:4]
+    assert torch.equal(wide_crops[:, 4:] * mask, narrow_crops[:, :3]) and bool((wide_crops[:, 4:] * (1 - mask)).abs().sum() > 0)
+
+    config = BranchTrainingConfig(crops=8 * 6, batch_size=8, warmup_steps=2, own_masks=0.5, unmasked=True)
+    train_branches(init, data, tmp_path / "u", config, eval_split=None, progress=False, device=CPU)
+    trained_wide, trained_config, _ = load_model(tmp_path / "u" / "last.pt", CPU)
+    assert trained_config.model.crop.unmasked
+    stem = trained_wide.crop_branch.encoder.stem[0].weight
+    assert stem.shape[1] == 7 and bool(stem[:, 4:].abs().sum() > 0), "the new inputs did not learn"
+
+
 def test_the_command_line_reaches_the_config():
     from caret.cli import build_parser
 
     args = build_parser().parse_args(["train-branches", "--init", "m.pt", "--out", "r", "--crops", "640", "--own-masks", "0.5", "--parts", "rotation"])
-    assert (args.crops, args.own_masks, args.parts, args.eval_split) == (640, 0.5, "rotation", "val_known")
+    assert (args.crops, args.own_masks, args.parts, args.eval_split, args.unmasked) == (640, 0.5, "rotation", "val_known", False)
+    assert build_parser().parse_args(["train-branches", "--init", "m.pt", "--out", "r", "--unmasked"]).unmasked
 
 
 def test_bad_settings_are_refused():
