@@ -2,7 +2,7 @@
 
 Inside :func:`caret.train.train` the crop branches learn in steps of whole frames (every object of 16 frames) and
 each step also pays for the first stage. The rotation ladder's recipe teaches them more per second
-(docs/training.md, rows B1-B9): batches of objects drawn from every training frame, the first stage, PointNet and
+(docs/training.md, rows B1-B11): batches of objects drawn from every training frame, the first stage, PointNet and
 canonical module frozen (weights and BatchNorm statistics), so only the rotation, translation and category heads
 learn. A share ``own_masks`` of the crops is cut where the model itself finds the object: the frozen first stage's
 candidates in each un-augmented frame, computed once and matched one to one to the frame's annotated objects
@@ -11,7 +11,8 @@ as in training (:func:`caret.crop_rotation.make_crops`).
 
 ``python -m caret train-branches --init CHECKPOINT`` runs :func:`train_branches`. It writes a training checkpoint
 (``out/last.pt``) that ``evaluate`` and ``export`` read and ``--resume`` continues; the model's config, epoch and
-training logs stay those of the checkpoint it started from.
+training logs stay those of the checkpoint it started from (with ``unmasked``, only its crop config changes: the
+crop encoders then read the image unmasked beside the mask, :func:`with_unmasked_crops`).
 """
 
 from __future__ import annotations
