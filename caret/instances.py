@@ -10,7 +10,10 @@ fast (docs/training.md, rows S). With ``CaretConfig.segmentation = "foreground"`
 
 Each foreground pixel then votes for the centre ``pixel + offset``; the votes are counted on a coarse grid and the
 grid's local maxima are the objects (:func:`group_instances`), so objects that touch in the image (60% of the
-objects of a ``test_known`` frame share a connected component with another) still come apart. The crop branch
+objects of a ``test_known`` frame share a connected component with another) still come apart. With
+``CaretConfig.centre_head`` the centres are instead the peaks of a class-agnostic centre heatmap of their own
+(:func:`centre_targets`, :func:`centre_peaks`; Panoptic-DeepLab's centre prediction), and the votes only choose
+each pixel's centre. The crop branch
 names each candidate's category from its crop, the per-category origin heatmap can vote beside it
 (:func:`heatmap_scores`, ``CaretConfig.heat_naming``), and :func:`assign_slots` gives every category slot the
 candidate it scores highest (a linear assignment: one object per slot, one slot per object).
@@ -30,6 +33,22 @@ OFFSET_UNIT = 16.0
 """Offsets are predicted in units of this many pixels of the mask's resolution (so most lie in [-2, 2])."""
 
 
+def _visible_centroids(instance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """The centroid of each object's visible pixels: ``centres`` (B, M, 2) ``(u, v)`` pixels, ``count`` (B, M) its
+    pixels, ``labels`` (B, h, w) each pixel's object (0 where none; see ``instance >= 0``); M = the largest label + 1."""
+    B, h, w = instance.shape
+    valid = instance >= 0
+    labels = torch.where(valid, instance.long(), 0)
+    M = int(labels.max()) + 1 if valid.any() else 1
+    v, u = torch.meshgrid(torch.arange(h, device=instance.device), torch.arange(w, device=instance.device), indexing="ij")
+    flat = (labels + M * torch.arange(B, device=instance.device)[:, None, None]).flatten()  # one bin per (frame, object)
+    weight = valid.flatten().float()
+    count = torch.zeros(B * M, device=instance.device).index_add_(0, flat, weight)
+    sums = [torch.zeros(B * M, device=instance.device).index_add_(0, flat, weight * c.expand(B, h, w).flatten().float()) for c in (u, v)]
+    centres = torch.stack(sums, -1) / count.clamp_min(1)[:, None]  # (B * M, 2)
+    return centres.view(B, M, 2), count.view(B, M), labels
+
+
 def centroid_offsets(instance: Tensor) -> tuple[Tensor, Tensor]:
     """Offset targets: from every pixel of an object to the centroid of the object's pixels.
 
@@ -42,15 +61,59 @@ def centroid_offsets(instance: Tensor) -> tuple[Tensor, Tensor]:
     """
     B, h, w = instance.shape
     valid = instance >= 0
-    labels = torch.where(valid, instance.long(), 0)
-    M = int(labels.max()) + 1 if valid.any() else 1
+    centres, _, labels = _visible_centroids(instance)
     v, u = torch.meshgrid(torch.arange(h, device=instance.device), torch.arange(w, device=instance.device), indexing="ij")
-    flat = (labels + M * torch.arange(B, device=instance.device)[:, None, None]).flatten()  # one bin per (frame, object)
-    weight = valid.flatten().float()
-    count = torch.zeros(B * M, device=instance.device).index_add_(0, flat, weight).clamp_min(1)
-    centres = [torch.zeros(B * M, device=instance.device).index_add_(0, flat, weight * c.expand(B, h, w).flatten().float()) / count for c in (u, v)]
-    offsets = torch.stack([c[flat].view(B, h, w) - g.float() for c, g in zip(centres, (u, v))], 1) / OFFSET_UNIT
+    target = centres.gather(1, labels.flatten(1)[..., None].expand(-1, -1, 2)).view(B, h, w, 2)  # each pixel's centroid
+    offsets = (target - torch.stack((u, v), -1).float()).permute(0, 3, 1, 2) / OFFSET_UNIT
     return offsets * valid[:, None], valid
+
+
+def centre_targets(instance: Tensor, sigma: float) -> Tensor:
+    """Centre-heatmap targets: a Gaussian of ``sigma`` pixels around the centroid of each object's visible pixels,
+    exactly 1 at the pixel nearest it (combined by maximum), for :func:`caret.losses.focal_loss`.
+
+    Args:
+        instance: (B, h, w) integer labels, the object visible at each pixel (-1: none), at the mask's resolution.
+        sigma: the Gaussian's standard deviation, pixels of that resolution.
+
+    Returns:
+        (B, 1, h, w) float32 in [0, 1].
+    """
+    B, h, w = instance.shape
+    centres, count, _ = _visible_centroids(instance)
+    peak = centres.round()  # (B, M, 2): the pixel holding each centroid (inside the image: a mean of its pixels)
+    grid_u = torch.arange(w, device=instance.device, dtype=torch.float32)
+    grid_v = torch.arange(h, device=instance.device, dtype=torch.float32)
+    gu = torch.exp(-((grid_u - peak[..., 0:1]) ** 2) / (2 * sigma**2))  # (B, M, w)
+    gv = torch.exp(-((grid_v - peak[..., 1:2]) ** 2) / (2 * sigma**2))  # (B, M, h)
+    blobs = gv[..., :, None] * gu[..., None, :] * (count > 0)[..., None, None]  # (B, M, h, w)
+    return blobs.amax(1, keepdim=True)
+
+
+def centre_peaks(centre_logits: Tensor, count: int, threshold: float = 0.1, window: int = 5) -> tuple[Tensor, Tensor]:
+    """The objects' centres from a centre heatmap: its local maxima over ``window x window`` pixels with a
+    probability of at least ``threshold``, the most probable first (Panoptic-DeepLab's reading).
+
+    Args:
+        centre_logits: (B, 1, h, w) logits.
+        count: M, the most centres per image.
+        threshold: the least probability (sigmoid) of a centre.
+        window: side (odd) of the window a centre must be the maximum of, pixels.
+
+    Returns:
+        ``centres`` (B, M, 2) ``(u, v)`` pixels and ``valid`` (B, M) bool (False where there are fewer).
+    """
+    B, _, h, w = centre_logits.shape
+    probability = torch.sigmoid(centre_logits.float())[:, 0]  # (B, h, w)
+    maximum = F.max_pool2d(probability[:, None], window, stride=1, padding=window // 2)[:, 0]
+    score = torch.where((probability == maximum) & (probability >= threshold), probability, torch.zeros_like(probability)).flatten(1)
+    top, where = score.topk(min(count, h * w), dim=1)  # (B, M')
+    centres = torch.stack(((where % w).float(), torch.div(where, w, rounding_mode="floor").float()), -1)
+    valid = top > 0
+    if top.shape[1] < count:
+        centres = torch.cat((centres, centres.new_zeros(B, count - top.shape[1], 2)), 1)
+        valid = torch.cat((valid, valid.new_zeros(B, count - top.shape[1])), 1)
+    return centres, valid
 
 
 def foreground_mask(seg_logits: Tensor, open_kernel: int = 3) -> Tensor:
@@ -72,14 +135,15 @@ def foreground_mask(seg_logits: Tensor, open_kernel: int = 3) -> Tensor:
 
 
 def group_instances(
-    foreground: Tensor, offsets: Tensor, count: int, cell: int = 4, min_votes: int = 12, max_distance: float | None = None
+    foreground: Tensor, offsets: Tensor, count: int, cell: int = 4, min_votes: int = 12, max_distance: float | None = None,
+    centres: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Split a foreground into at most ``count`` objects by their pixels' centre votes.
 
     Every foreground pixel votes for ``pixel + offset``; the votes are counted in ``cell x cell`` cells; the cells that are a
     local maximum (3 x 3) of the counts smoothed by a tent and have at least ``min_votes`` votes within 3 x 3 cells
-    are the candidate centres, most votes first. Each foreground pixel joins the centre nearest to its vote (when
-    that is within ``max_distance``).
+    are the candidate centres, most votes first (or the ``centres`` given, e.g. :func:`centre_peaks`). Each foreground
+    pixel joins the centre nearest to its vote (when that is within ``max_distance``).
 
     Args:
         foreground: (B, h, w) bool.
@@ -89,6 +153,8 @@ def group_instances(
         min_votes: fewest votes (pixels) a candidate needs.
         max_distance: pixels whose vote lies farther than this (pixels) from every centre join no candidate
             (stray foreground would otherwise swell a candidate's box); ``None``: no limit.
+        centres: ``(centres (B, M', 2) (u, v) pixels, valid (B, M') bool)``, the candidates' centres, most
+            confident first, instead of the densest cells of votes (``cell`` and ``min_votes`` then do nothing).
 
     Returns:
         ``masks`` (B, M, h, w) bool, one object per candidate (empty where there are fewer), and ``valid``
@@ -100,6 +166,24 @@ def group_instances(
     device = foreground.device
     v, u = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32), torch.arange(w, device=device, dtype=torch.float32), indexing="ij")
     votes = torch.stack((u, v), 0) + offsets.float() * OFFSET_UNIT  # (B, 2, h, w) pixels
+    if centres is None:
+        centres = _densest_votes(foreground, votes, count, cell, min_votes)
+    centres, valid = centres[0][:, :count], centres[1][:, :count]
+    distance = (votes.flatten(2).transpose(1, 2)[:, :, None] - centres[:, None]).norm(dim=-1)  # (B, h * w, M')
+    distance = torch.where(valid[:, None], distance, torch.full_like(distance, float("inf")))
+    closest, nearest = distance.min(-1)
+    near = foreground if max_distance is None else foreground & (closest.view(B, h, w) <= max_distance)
+    masks = (nearest.view(B, h, w)[:, None] == torch.arange(valid.shape[1], device=device)[None, :, None, None]) & near[:, None] & valid[..., None, None]
+    if masks.shape[1] < count:  # fewer cells than candidates asked for
+        masks = torch.cat((masks, masks.new_zeros(B, count - masks.shape[1], h, w)), 1)
+        valid = torch.cat((valid, valid.new_zeros(B, count - valid.shape[1])), 1)
+    return masks, valid & masks.flatten(2).any(-1)
+
+
+def _densest_votes(foreground: Tensor, votes: Tensor, count: int, cell: int, min_votes: int) -> tuple[Tensor, Tensor]:
+    """:func:`group_instances`'s centres from its votes (B, 2, h, w): ``centres`` (B, M', 2) pixels, ``valid`` (B, M')."""
+    B, h, w = foreground.shape
+    device = foreground.device
     gh, gw = h // cell + 1, w // cell + 1  # cells centred on multiples of ``cell``: the last one holds votes up to w - 0.5
     cu = (votes[:, 0] / cell).round().long().clamp(0, gw - 1)
     cv = (votes[:, 1] / cell).round().long().clamp(0, gh - 1)
@@ -115,15 +199,7 @@ def group_instances(
     top, where = score.topk(min(count, score.shape[1]), dim=1)  # (B, M')
     valid = top > 0
     centres = torch.stack(((where % gw).float(), torch.div(where, gw, rounding_mode="floor").float()), -1) * cell  # (B, M', 2)
-    distance = (votes.flatten(2).transpose(1, 2)[:, :, None] - centres[:, None]).norm(dim=-1)  # (B, h * w, M')
-    distance = torch.where(valid[:, None], distance, torch.full_like(distance, float("inf")))
-    closest, nearest = distance.min(-1)
-    near = foreground if max_distance is None else foreground & (closest.view(B, h, w) <= max_distance)
-    masks = (nearest.view(B, h, w)[:, None] == torch.arange(top.shape[1], device=device)[None, :, None, None]) & near[:, None] & valid[..., None, None]
-    if masks.shape[1] < count:  # fewer cells than candidates asked for
-        masks = torch.cat((masks, masks.new_zeros(B, count - masks.shape[1], h, w)), 1)
-        valid = torch.cat((valid, valid.new_zeros(B, count - valid.shape[1])), 1)
-    return masks, valid & masks.flatten(2).any(-1)
+    return centres, valid
 
 
 def heatmap_scores(heatmap_logits: Tensor, candidates: Tensor) -> Tensor:

@@ -28,7 +28,7 @@ from caret.crop_rotation import CropRotationConfig, CropRotationNet, CropTransla
 from caret.crops import crop_to_camera, decode_translation, object_extent
 from caret.decode import blend_depth, boxes_from_masks, category_masks, mean_depth, scale_boxes
 from caret.geometry import make_transform
-from caret.instances import assign_slots, foreground_mask, group_instances, heatmap_scores
+from caret.instances import assign_slots, centre_peaks, foreground_mask, group_instances, heatmap_scores
 from caret.losses import FOCAL_PRIOR_BIAS
 from caret.rotations import get_representation, rotation_medoid
 from caret.runtime import evaluating
@@ -81,6 +81,11 @@ class CaretConfig:
             with ``z_map`` the z-map averaged over the object's mask (the thesis's decoding,
             :func:`caret.decode.mean_depth`): the z-map does not rest on the mask's box, whose errors the crop's
             depth follows (0: the crop's alone; 0 to 1; docs/training.md, row B3).
+        centre_head: ``segmentation == "foreground"`` only: the first stage also predicts a class-agnostic centre
+            heatmap (``centre_logits``, trained towards Gaussians at the objects' visible centroids,
+            :func:`caret.instances.centre_targets`), and the candidates' centres are its peaks
+            (:func:`caret.instances.centre_peaks`) instead of the densest cells of the offsets' votes
+            (Panoptic-DeepLab's centres; docs/training.md, row M1). The thesis has neither.
     """
 
     num_categories: int = 4
@@ -103,6 +108,7 @@ class CaretConfig:
     test_rolls: int = 1
     foreground_opening: int = 3
     zmap_depth: float = 0.0
+    centre_head: bool = False
 
     def __post_init__(self):
         get_representation(self.rotation)  # raises with the valid names
@@ -133,6 +139,8 @@ class CaretConfig:
             raise ValueError("foreground_opening cleans the foreground's candidates: set segmentation='foreground' too")
         if self.crop.namer and self.segmentation != "foreground":
             raise ValueError("crop.namer names the foreground's candidates: set segmentation='foreground' too")
+        if self.centre_head and self.segmentation != "foreground":
+            raise ValueError("centre_head finds the foreground's candidates: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if isinstance(self.zmap_depth, bool) or not 0 <= self.zmap_depth <= 1:
@@ -368,6 +376,10 @@ class CaRET(nn.Module):
         self.offset_head = None
         if config.segmentation == "foreground":  # per pixel, (du, dv) to its object's centre
             self.offset_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, 2, 1))
+        self.centre_head = None
+        if config.centre_head:  # per pixel, the logit of an object's visible centroid being there
+            self.centre_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, 1, 1))
+            nn.init.constant_(self.centre_head[-1].bias, FOCAL_PRIOR_BIAS)
         self.z_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
         self.heat_head = nn.Sequential(nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
         nn.init.constant_(self.z_head[-1].bias, config.initial_depth)
@@ -386,20 +398,25 @@ class CaRET(nn.Module):
 
     def first_stage(self, images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Backbone features (B, C, H/4, W/4) and the segmentation, z-map and heatmap outputs (and ``offsets``
-        (B, 2, H/2, W/2) with ``segmentation == "foreground"``)."""
+        (B, 2, H/2, W/2) with ``segmentation == "foreground"``, ``centre_logits`` (B, 1, H/2, W/2) with
+        ``centre_head``)."""
         features = self.backbone(images)
         up = lambda x: F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
         out = {"seg_logits": up(self.seg_head(features)), "zmap": self.z_head(features), "heatmap_logits": self.heat_head(features)}
         if self.offset_head is not None:
             out["offsets"] = up(self.offset_head(features))
+        if self.centre_head is not None:
+            out["centre_logits"] = up(self.centre_head(features))
         return features, out
 
     def candidates(self, out: dict[str, Tensor], slots: int) -> tuple[Tensor, Tensor]:
         """The objects a foreground model finds: its foreground (opened by ``foreground_opening``) split by the
-        centre votes into at most ``slots + 2`` candidates (:func:`caret.instances.group_instances`), ``masks``
-        (B, slots + 2, H/2, W/2) bool and ``valid`` (B, slots + 2) bool, from the first stage's outputs ``out``."""
+        centre votes into at most ``slots + 2`` candidates (:func:`caret.instances.group_instances`; with
+        ``centre_head``, around the centre heatmap's peaks), ``masks`` (B, slots + 2, H/2, W/2) bool and ``valid``
+        (B, slots + 2) bool, from the first stage's outputs ``out``."""
         foreground = foreground_mask(out["seg_logits"].detach(), self.config.foreground_opening)
-        return group_instances(foreground, out["offsets"].detach(), slots + 2)
+        centres = centre_peaks(out["centre_logits"].detach(), slots + 2) if "centre_logits" in out else None
+        return group_instances(foreground, out["offsets"].detach(), slots + 2, centres=centres)
 
     def object_masks(self, images: Tensor, out: dict[str, Tensor], K: Tensor, slots: int) -> Tensor:
         """Each category slot's mask from the first stage's outputs, (B, N, H/2, W/2) bool (empty: not found).

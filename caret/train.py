@@ -43,7 +43,7 @@ from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
 from caret.dataset import PoseDataset, TargetSizes, dense_targets, resize_labels
-from caret.instances import candidate_labels, centroid_offsets, match_to_truth
+from caret.instances import candidate_labels, centre_targets, centroid_offsets, match_to_truth
 from caret.crop_rotation import CropRotationConfig, branch_loss
 from caret.crops import encode_translation, object_extent
 from caret.errors import CaretError
@@ -54,7 +54,11 @@ from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import autocast, check_precision, epoch_generator, evaluating, seeded, uses_bf16
 
-LOSS_TERMS = ("seg", "offset", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total")
+CENTRE_SIGMA = 3.0
+"""The centre heatmap's Gaussians (``CaretConfig.centre_head``), pixels of the segmentation's resolution (H/2): 6
+pixels of the image, as Panoptic-DeepLab's 8 at its scale."""
+
+LOSS_TERMS = ("seg", "offset", "centre", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total")
 
 
 @dataclass(frozen=True)
@@ -489,11 +493,14 @@ def training_step(
     T_cam_canon_true = T_cam_obj @ invert_transform(T_canon_noise.detach() @ T_noise_obj)  # (B, N, 4, 4)
     zero = (out["R_crop_canon"] if branches_only else out["zmap"]).sum() * 0
     terms = {"seg": zero, "z": zero, "heat": zero} if branches_only else _first_stage_terms(out, batch, T_cam_canon_true, index, present, N)
-    terms["offset"] = terms["category"] = terms["translation"] = zero  # the foreground's and the crop branch's
+    terms["offset"] = terms["centre"] = terms["category"] = terms["translation"] = zero  # the foreground's and the crop branch's
     if "offsets" in out:  # L1 on the offsets to the centre of each object's visible pixels
-        offsets, on_object = centroid_offsets(resize_labels(batch["instance_mask"].long(), batch["image"].shape[-2] // 2))  # the segmentation's size
+        instance = resize_labels(batch["instance_mask"].long(), batch["image"].shape[-2] // 2)  # the segmentation's size
+        offsets, on_object = centroid_offsets(instance)
         if bool(on_object.any()):
             terms["offset"] = (out["offsets"] - offsets).abs().sum(1)[on_object].mean()
+        if "centre_logits" in out:  # the centres themselves, as the origin heatmap's peaks are learned
+            terms["centre"] = focal_loss(out["centre_logits"], centre_targets(instance, CENTRE_SIGMA))
     if first_stage_only or not bool(present.any()):
         terms.update(scene=zero, canonical=zero, reg=zero)
     else:
@@ -540,7 +547,7 @@ def training_step(
     rotation = config.alpha * terms["scene"] + terms["translation"]
     if config.rotation_loss == "scene":
         metric, rotation = metric + rotation, 0.0  # SceneLoss is in m^2 too
-    loss = terms["seg"] + config.offset_weight * terms["offset"] + terms["category"] + terms["heat"] + rotation + config.metric_loss_scale * metric
+    loss = terms["seg"] + config.offset_weight * terms["offset"] + terms["centre"] + terms["category"] + terms["heat"] + rotation + config.metric_loss_scale * metric
     return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
 
 
@@ -922,13 +929,13 @@ def train(
 
 
 def _load_initial_weights(model: CaRET, path: str | Path) -> list[list[dict]]:
-    """``model`` takes the weights of the checkpoint at ``path``; only a namer (``model.crop.namer``) may be
-    missing from it (it starts as a copy in the naming epochs). Returns the logs of that checkpoint's training,
+    """``model`` takes the weights of the checkpoint at ``path``; only a namer (``model.crop.namer``; it starts as a
+    copy in the naming epochs) or a centre head (``model.centre_head``; it starts untrained) may be missing from it. Returns the logs of that checkpoint's training,
     oldest first (the earlier logs of a run started from it)."""
     state = load_checkpoint(Path(path))
     weights = state["model"]
     ours = model.state_dict()
-    differ = [k for k in ours if k not in weights and not k.startswith("crop_branch.namer")]
+    differ = [k for k in ours if k not in weights and not k.startswith(("crop_branch.namer", "centre_head."))]
     differ += [k for k, v in weights.items() if k not in ours or ours[k].shape != v.shape]
     if differ:
         names = ", ".join(differ[:4]) + (", ..." if len(differ) > 4 else "")

@@ -2,7 +2,9 @@
 
 import torch
 
-from caret.instances import OFFSET_UNIT, assign_slots, centroid_offsets, foreground_mask, group_instances, heatmap_scores, match_to_truth
+from caret.instances import (
+    OFFSET_UNIT, assign_slots, centre_peaks, centre_targets, centroid_offsets, foreground_mask, group_instances, heatmap_scores, match_to_truth,
+)
 
 
 def touching_blocks():
@@ -39,6 +41,44 @@ def test_touching_objects_come_apart_from_their_votes():
         iou = (masks[0] & truth).flatten(1).sum(1) / (masks[0] | truth).flatten(1).sum(1)
         assert iou.max() > 0.95, (j, iou)
     assert not (masks[0].sum(0) > 1).any()  # every pixel belongs to one object at most
+
+
+def test_centre_targets_peak_at_each_objects_visible_centroid():
+    target = centre_targets(touching_blocks(), sigma=2.0)
+    assert target.shape == (1, 1, 48, 48) and float(target.max()) == 1.0
+    peaks = (target[0, 0] == 1).nonzero().tolist()  # (v, u): the centroids (9.5, 14.5), (20.5, 14.5), (38.5, 38.5) rounded
+    assert sorted(peaks) == sorted([[14, 10], [14, 20], [38, 38]])  # round half to even
+    assert abs(float(target[0, 0, 14, 12]) - float(torch.exp(torch.tensor(-4.0 / 8.0)))) < 1e-6  # 2 pixels from a peak
+    assert float(centre_targets(torch.full((2, 8, 8), -1), 2.0).abs().sum()) == 0.0  # no objects, no centres
+
+
+def test_centres_from_the_centre_heatmap_split_objects_whose_votes_fuse():
+    labels = torch.full((1, 48, 48), -1)
+    labels[0, 10:20, 5:15] = 0
+    labels[0, 10:20, 15:25] = 1  # touching, centroids 10 pixels apart
+    offsets, valid = centroid_offsets(labels)
+    shrunk = offsets * 0.2  # votes that fall short of the centroids fuse into one dense cell between them
+    merged, found = group_instances(valid, shrunk, count=4, cell=8)
+    assert found.sum() == 1
+    logits = torch.logit(centre_targets(labels, sigma=2.0).clamp(1e-4, 1 - 1e-4))
+    centres = centre_peaks(logits, count=4)
+    assert centres[1].tolist() == [[True, True, False, False]]
+    masks, found = group_instances(valid, shrunk, count=4, centres=centres)
+    assert found.sum() == 2
+    for j in range(2):
+        iou = (masks[0] & (labels[0] == j)).flatten(1).sum(1) / (masks[0] | (labels[0] == j)).flatten(1).sum(1)
+        assert iou.max() > 0.95, (j, iou)
+    assert not (masks[0].sum(0) > 1).any()
+
+
+def test_centre_peaks_keep_local_maxima_above_the_threshold_most_probable_first():
+    probability = torch.full((1, 1, 20, 20), 0.01)
+    probability[0, 0, 5, 5], probability[0, 0, 5, 7] = 0.9, 0.5  # within one 5 x 5 window: only the first is a centre
+    probability[0, 0, 15, 12] = 0.6
+    probability[0, 0, 2, 17] = 0.05  # a maximum under the threshold
+    centres, valid = centre_peaks(torch.logit(probability), count=4)
+    assert valid.tolist() == [[True, True, False, False]]
+    assert centres[0, :2].tolist() == [[5.0, 5.0], [12.0, 15.0]]  # (u, v)
 
 
 def test_too_few_votes_make_no_object():
