@@ -56,9 +56,9 @@ def test_training_step_terms(data):
         torch.manual_seed(0)
         model = CaRET(SMOKE.model)
     result = training_step(model, batch, SMOKE, torch.Generator().manual_seed(0))
-    assert set(result.terms) == {"seg", "offset", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total"}
+    assert set(result.terms) == {"seg", "offset", "centre", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total"}
     assert result.terms["translation"] == 0  # only the crop branch predicts a translation
-    assert result.terms["offset"] == 0 and result.terms["category"] == 0  # only a foreground model has them
+    assert result.terms["offset"] == 0 and result.terms["centre"] == 0 and result.terms["category"] == 0  # only a foreground model has them
     assert all(torch.isfinite(torch.tensor(v)) for v in result.terms.values())
     assert result.terms["scene"] > 0 and result.terms["canonical"] > 0
     first = training_step(model, batch, SMOKE, torch.Generator().manual_seed(0), first_stage_only=True)
