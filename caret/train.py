@@ -930,8 +930,8 @@ def train(
 
 def _load_initial_weights(model: CaRET, path: str | Path) -> list[list[dict]]:
     """``model`` takes the weights of the checkpoint at ``path``; only a namer (``model.crop.namer``; it starts as a
-    copy in the naming epochs) or a centre head (``model.centre_head``; it starts untrained) may be missing from it. Returns the logs of that checkpoint's training,
-    oldest first (the earlier logs of a run started from it)."""
+    copy in the naming epochs) or a centre head (``model.centre_head``; it starts untrained) may be missing from it.
+    Returns the logs of that checkpoint's training, oldest first (the earlier logs of a run started from it)."""
     state = load_checkpoint(Path(path))
     weights = state["model"]
     ours = model.state_dict()
