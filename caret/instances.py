@@ -32,6 +32,10 @@ from torch import Tensor
 OFFSET_UNIT = 16.0
 """Offsets are predicted in units of this many pixels of the mask's resolution (so most lie in [-2, 2])."""
 
+CENTRE_SIGMA = 3.0
+"""The centre heatmap's Gaussians (``CaretConfig.centre_head``), pixels of the mask's resolution (H/2): 6 pixels of
+the image, as Panoptic-DeepLab's 8 at its scale."""
+
 
 def _visible_centroids(instance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """The centroid of each object's visible pixels: ``centres`` (B, M, 2) ``(u, v)`` pixels, ``count`` (B, M) its
@@ -68,7 +72,7 @@ def centroid_offsets(instance: Tensor) -> tuple[Tensor, Tensor]:
     return offsets * valid[:, None], valid
 
 
-def centre_targets(instance: Tensor, sigma: float) -> Tensor:
+def centre_targets(instance: Tensor, sigma: float = CENTRE_SIGMA) -> Tensor:
     """Centre-heatmap targets: a Gaussian of ``sigma`` pixels around the centroid of each object's visible pixels,
     exactly 1 at the pixel nearest it (combined by maximum), for :func:`caret.losses.focal_loss`.
 
@@ -101,19 +105,16 @@ def centre_peaks(centre_logits: Tensor, count: int, threshold: float = 0.1, wind
         window: side (odd) of the window a centre must be the maximum of, pixels.
 
     Returns:
-        ``centres`` (B, M, 2) ``(u, v)`` pixels and ``valid`` (B, M) bool (False where there are fewer).
+        ``centres`` (B, M', 2) ``(u, v)`` pixels and ``valid`` (B, M') bool (False where there are fewer), with
+        M' = min(M, h * w), as :func:`group_instances` takes them.
     """
-    B, _, h, w = centre_logits.shape
+    w = centre_logits.shape[-1]
     probability = torch.sigmoid(centre_logits.float())[:, 0]  # (B, h, w)
     maximum = F.max_pool2d(probability[:, None], window, stride=1, padding=window // 2)[:, 0]
     score = torch.where((probability == maximum) & (probability >= threshold), probability, torch.zeros_like(probability)).flatten(1)
-    top, where = score.topk(min(count, h * w), dim=1)  # (B, M')
+    top, where = score.topk(min(count, score.shape[1]), dim=1)  # (B, M')
     centres = torch.stack(((where % w).float(), torch.div(where, w, rounding_mode="floor").float()), -1)
-    valid = top > 0
-    if top.shape[1] < count:
-        centres = torch.cat((centres, centres.new_zeros(B, count - top.shape[1], 2)), 1)
-        valid = torch.cat((valid, valid.new_zeros(B, count - top.shape[1])), 1)
-    return centres, valid
+    return centres, top > 0
 
 
 def foreground_mask(seg_logits: Tensor, open_kernel: int = 3) -> Tensor:

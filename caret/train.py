@@ -54,10 +54,6 @@ from caret.models import CaRET, CaretConfig, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import autocast, check_precision, epoch_generator, evaluating, seeded, uses_bf16
 
-CENTRE_SIGMA = 3.0
-"""The centre heatmap's Gaussians (``CaretConfig.centre_head``), pixels of the segmentation's resolution (H/2): 6
-pixels of the image, as Panoptic-DeepLab's 8 at its scale."""
-
 LOSS_TERMS = ("seg", "offset", "centre", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total")
 
 
@@ -500,7 +496,7 @@ def training_step(
         if bool(on_object.any()):
             terms["offset"] = (out["offsets"] - offsets).abs().sum(1)[on_object].mean()
         if "centre_logits" in out:  # the centres themselves, as the origin heatmap's peaks are learned
-            terms["centre"] = focal_loss(out["centre_logits"], centre_targets(instance, CENTRE_SIGMA))
+            terms["centre"] = focal_loss(out["centre_logits"], centre_targets(instance))
     if first_stage_only or not bool(present.any()):
         terms.update(scene=zero, canonical=zero, reg=zero)
     else:
