@@ -545,7 +545,8 @@ class CaRET(nn.Module):
 
 
 def crop_inputs(
-    images: Tensor, masks: Tensor, K: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None, repeats: int = 1
+    images: Tensor, masks: Tensor, K: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None, repeats: int = 1,
+    boxes: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The crop branch's inputs from per-category masks: ``repeats`` crops per (image, category).
 
@@ -558,6 +559,9 @@ def crop_inputs(
         repeats: k, crops of each object (each with its own augmentation): more rotation samples per frame.
             Without a generator the k crops of an object are rolled by ``360 j / k`` degrees, j = 0..k-1 (for
             test-time augmentation: ``CaretConfig.test_rolls``).
+        boxes: (B, N, 4) inclusive ``[x0, y0, x1, y1]`` image-pixel boxes to cut at instead of the masks' (e.g.
+            the boxes of a first pose's projected mesh, docs/training.md row N4); the masks still give the mask
+            channel. ``None``: the masks' boxes.
 
     Returns:
         ``crops`` (B, N * k, C, S, S), ``R_crop_cam`` and ``K_crop`` (B, N * k, 3, 3), slot-major (the k crops
@@ -565,8 +569,8 @@ def crop_inputs(
     """
     B, N, h, w = masks.shape
     H, W = images.shape[-2:]
-    boxes, _ = boxes_from_masks(masks)
-    boxes = scale_boxes(boxes, W / w)  # (B, N, 4) image pixels
+    if boxes is None:
+        boxes = scale_boxes(boxes_from_masks(masks)[0], W / w)  # (B, N, 4) image pixels
     labels = (masks * torch.arange(1, N + 1, device=masks.device)[:, None, None]).amax(1)  # (B, h, w) 0 = none
     if (h, w) != (H, W):
         labels = F.interpolate(labels[:, None].float(), size=(H, W), mode="nearest")[:, 0].long()

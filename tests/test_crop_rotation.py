@@ -59,6 +59,17 @@ def test_caret_with_the_crop_branch_outputs_camera_rotations():
     assert torch.equal(again["R_crop_cam"], crops[1])
 
 
+def test_crop_inputs_cut_at_given_boxes_keep_the_masks_channel():
+    images, _, K = _random_inputs(2, CONFIG.num_categories)
+    masks = torch.zeros(2, CONFIG.num_categories, 64, 64, dtype=torch.bool)  # at half the image's resolution
+    masks[:, :, 20:40, 15:45] = True
+    own = crop_inputs(images, masks, K, SMALL_CROP, repeats=2)
+    given = crop_inputs(images, masks, K, SMALL_CROP, repeats=2, boxes=torch.tensor([30.0, 40.0, 89.0, 79.0]).expand(2, CONFIG.num_categories, 4))
+    assert all(torch.allclose(a, b) for a, b in zip(own, given))  # the masks' own boxes, in image pixels
+    away = crop_inputs(images, masks, K, SMALL_CROP, boxes=torch.tensor([0.0, 0.0, 19.0, 19.0]).expand(2, CONFIG.num_categories, 4))
+    assert not torch.allclose(away[1], own[1][:, ::2]) and away[0][:, :, 3].sum() == 0  # another place; the mask is not in it
+
+
 def test_crop_config_round_trips_through_json():
     config = TrainConfig(model=CONFIG, rotation_loss="diameter")
     assert TrainConfig.from_json(config.to_json()) == config
