@@ -127,7 +127,7 @@ def mean_depth(zmap: Tensor, masks: Tensor) -> Tensor:
     return torch.where(count > 0, masked, zmap.mean((-1, -2)))
 
 
-def blend_depth(t_cam: Tensor, depth: Tensor, weight: float, min_depth: float = 1e-3) -> Tensor:
+def blend_depth(t_cam: Tensor, depth: Tensor, weight: float | Tensor, min_depth: float = 1e-3) -> Tensor:
     """Move each translation along its own ray to a depth between its own and another estimate's.
 
     The new depth is ``exp((1 - weight) log t_z + weight log depth)`` (a weighted geometric mean: depth errors are
@@ -136,7 +136,8 @@ def blend_depth(t_cam: Tensor, depth: Tensor, weight: float, min_depth: float = 
     Args:
         t_cam: (..., 3) translations in the camera frame, metres.
         depth: (...) the other estimate of their depths (z), metres.
-        weight: the other estimate's weight, 0 (``t_cam`` as it is) to 1 (its depth alone).
+        weight: the other estimate's weight, 0 (``t_cam`` as it is) to 1 (its depth alone); a number, or a tensor
+            that broadcasts against ``depth`` (e.g. (N,), one weight per category slot).
         min_depth: depths are clamped to at least this, metres (the logarithm needs them positive; a translation
             at or behind the camera, which no crop of an object in view decodes to, does not keep its pixel).
 

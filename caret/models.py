@@ -80,7 +80,8 @@ class CaretConfig:
             canonical origin's depth, ``log z = (1 - w) log z_crop + w log z_map`` along the crop translation's ray,
             with ``z_map`` the z-map averaged over the object's mask (the thesis's decoding,
             :func:`caret.decode.mean_depth`): the z-map does not rest on the mask's box, whose errors the crop's
-            depth follows (0: the crop's alone; 0 to 1; docs/training.md, row B3).
+            depth follows (0: the crop's alone; 0 to 1; docs/training.md, row B3). A tuple gives one weight per
+            category slot, in class-id order (``num_categories`` of them; docs/training.md, row Q3).
         centre_head: ``segmentation == "foreground"`` only: the first stage also predicts a class-agnostic centre
             heatmap (``centre_logits``, trained towards Gaussians at the objects' visible centroids,
             :func:`caret.instances.centre_targets`), and the candidates' centres are its peaks
@@ -107,7 +108,7 @@ class CaretConfig:
     heat_naming: float = 0.0
     test_rolls: int = 1
     foreground_opening: int = 3
-    zmap_depth: float = 0.0
+    zmap_depth: float | tuple[float, ...] = 0.0
     centre_head: bool = False
 
     def __post_init__(self):
@@ -143,9 +144,14 @@ class CaretConfig:
             raise ValueError("centre_head finds the foreground's candidates: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
-        if isinstance(self.zmap_depth, bool) or not 0 <= self.zmap_depth <= 1:
-            raise ValueError(f"zmap_depth is the z-map's weight in the depth, 0 to 1; got {self.zmap_depth!r}")
-        if self.zmap_depth and self.translation_input != "crop":
+        if isinstance(self.zmap_depth, list):  # read back from JSON
+            object.__setattr__(self, "zmap_depth", tuple(self.zmap_depth))
+        weights = self.zmap_depth if isinstance(self.zmap_depth, tuple) else (self.zmap_depth,)
+        if any(isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w <= 1 for w in weights):
+            raise ValueError(f"zmap_depth is the z-map's weight in the depth, 0 to 1 (or one such weight per category); got {self.zmap_depth!r}")
+        if isinstance(self.zmap_depth, tuple) and len(self.zmap_depth) != self.num_categories:
+            raise ValueError(f"zmap_depth has one weight per category: {self.num_categories} of them, not {len(self.zmap_depth)}")
+        if any(weights) and self.translation_input != "crop":
             raise ValueError("zmap_depth blends the z-map into the crop translation's depth: set translation_input='crop' too")
         if self.rotation_input == "crop" and self.rotation != "6d":
             raise ValueError("the crop rotation branch predicts 6D rotations: use rotation='6d' with rotation_input='crop'")
@@ -528,8 +534,11 @@ class CaRET(nn.Module):
                     t = decode_translation(code.float(), R_crop_cam.float(), K_crop.float(), extent.repeat_interleave(k, 1), self.config.crop.crop_size)  # (B, N * k, 3)
                     t = t.unflatten(1, (N, k)).mean(2) if rolled else t[:, ::k]  # (B, N, 3) the looks' mean, or the first
                     masks = out.get("masks") if masks is None else masks
-                    if self.config.zmap_depth and masks is not None:  # the z-map over each object's mask (eq. 4.7) too
-                        t = blend_depth(t, mean_depth(out["zmap"].float(), masks), self.config.zmap_depth)
+                    weight = self.config.zmap_depth  # a number, or one per category slot
+                    if masks is not None and any(weight if isinstance(weight, tuple) else (weight,)):  # the z-map over each object's mask (eq. 4.7) too
+                        if isinstance(weight, tuple):
+                            weight = torch.tensor(weight, device=t.device)  # (N,), broadcast over the batch
+                        t = blend_depth(t, mean_depth(out["zmap"].float(), masks), weight)
                     extra["t_cam_canon"] = t
             if rois is None:
                 rois = torch.zeros(B, N, 4, device=images.device)  # unused by the crop branch

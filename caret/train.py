@@ -325,18 +325,24 @@ def _is_number(text: str) -> bool:
     return True
 
 
+def _is_number(value: Any) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def _of_type(value: Any, hint: Any, name: str) -> Any:
-    """``value`` as the declared type ``hint`` (``float``, ``int``, ``bool``, ``str``, or a union of them with
-    ``None``), or a :class:`CaretError`."""
+    """``value`` as the declared type ``hint`` (``float``, ``int``, ``bool``, ``str``, ``tuple[float, ...]`` from a
+    JSON list, or a union of them with ``None``), or a :class:`CaretError`."""
     kinds = typing.get_args(hint) if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union else (hint,)
     if value is None and type(None) in kinds:
         return None
     for kind in kinds:
-        if kind is float and isinstance(value, (int, float)) and not isinstance(value, bool):
+        if kind is float and _is_number(value):
             return float(value)
         if kind in (int, bool, str) and type(value) is kind:
             return value
-    wanted = " or ".join("null" if k is type(None) else k.__name__ for k in kinds)
+        if typing.get_origin(kind) is tuple and isinstance(value, list) and all(_is_number(v) for v in value):
+            return tuple(float(v) for v in value)
+    wanted = " or ".join("null" if k is type(None) else "a list of numbers" if typing.get_origin(k) is tuple else k.__name__ for k in kinds)
     raise CaretError(f"--set {name}: expected {wanted}, got {json.dumps(value)}")
 
 

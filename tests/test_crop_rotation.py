@@ -515,6 +515,33 @@ def test_rotation_medoid_ignores_a_flipped_estimate():
     assert torch.allclose(medoid, sets[..., 0, :, :], atol=1e-6)  # the near one with the least summed angle
 
 
+def test_zmap_depth_per_category_gives_each_slot_its_own_weight():
+    """model.zmap_depth as one weight per category slot: each slot's translation is what the model with that slot's
+    weight alone gives; the tuple has num_categories weights, reads back from JSON and from ``--set``."""
+    from caret.train import override
+
+    N = CONFIG.num_categories
+    weights = tuple(float(w) for w in torch.linspace(0, 1, N))
+    with pytest.raises(ValueError, match="one weight per category"):
+        replace(CONFIG, translation_input="crop", zmap_depth=weights[:-1])
+    with pytest.raises(ValueError, match="0 to 1"):
+        replace(CONFIG, translation_input="crop", zmap_depth=(0.5,) * (N - 1) + (1.5,))
+    assert CaretConfig(**{**replace(CONFIG, translation_input="crop").__dict__, "zmap_depth": list(weights)}).zmap_depth == weights
+    assert override(PRESETS["cpu"], "model.zmap_depth=[0.5, 0.25, 0.5, 0.25]").model.zmap_depth == (0.5, 0.25, 0.5, 0.25)
+    torch.manual_seed(0)
+    images, points, K = _random_inputs(2, N)
+    masks = torch.zeros(2, N, 64, 64, dtype=torch.bool)
+    masks[:, :, 10:40, 20:50] = True
+    crops = crop_inputs(images, masks, K, CONFIG.crop)
+    per_slot = CaRET(replace(CONFIG, translation_input="crop", zmap_depth=weights)).eval()
+    with torch.no_grad():
+        t = per_slot(images, points, crops=crops, masks=masks)["t_cam_canon"]
+        for n, w in enumerate(weights):
+            one = CaRET(replace(CONFIG, translation_input="crop", zmap_depth=w)).eval()
+            one.load_state_dict(per_slot.state_dict())
+            assert torch.allclose(t[:, n], one(images, points, crops=crops, masks=masks)["t_cam_canon"][:, n], atol=1e-6)
+
+
 def test_zmap_depth_puts_the_origin_at_the_zmaps_depth_over_the_mask():
     """model.zmap_depth = 1: the crop translation keeps its ray and takes the z-map's depth over each object's mask
     (the masks the crops were cut at); 0 or no masks: the crop's own depth."""
