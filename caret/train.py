@@ -325,7 +325,7 @@ def _is_number(text: str) -> bool:
     return True
 
 
-def _is_number(value: Any) -> bool:
+def _is_json_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
@@ -336,11 +336,11 @@ def _of_type(value: Any, hint: Any, name: str) -> Any:
     if value is None and type(None) in kinds:
         return None
     for kind in kinds:
-        if kind is float and _is_number(value):
+        if kind is float and _is_json_number(value):
             return float(value)
         if kind in (int, bool, str) and type(value) is kind:
             return value
-        if typing.get_origin(kind) is tuple and isinstance(value, list) and all(_is_number(v) for v in value):
+        if typing.get_origin(kind) is tuple and isinstance(value, list) and all(_is_json_number(v) for v in value):
             return tuple(float(v) for v in value)
     wanted = " or ".join("null" if k is type(None) else "a list of numbers" if typing.get_origin(k) is tuple else k.__name__ for k in kinds)
     raise CaretError(f"--set {name}: expected {wanted}, got {json.dumps(value)}")
