@@ -111,6 +111,11 @@ class CaretConfig:
     zmap_depth: float | tuple[float, ...] = 0.0
     centre_head: bool = False
 
+    @property
+    def zmap_weights(self) -> tuple[float, ...]:
+        """``zmap_depth`` as one weight per category slot (a single weight repeated)."""
+        return self.zmap_depth if isinstance(self.zmap_depth, tuple) else (self.zmap_depth,) * self.num_categories
+
     def __post_init__(self):
         get_representation(self.rotation)  # raises with the valid names
         if isinstance(self.crop, dict):  # read back from JSON
@@ -146,12 +151,11 @@ class CaretConfig:
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if isinstance(self.zmap_depth, list):  # read back from JSON
             object.__setattr__(self, "zmap_depth", tuple(self.zmap_depth))
-        weights = self.zmap_depth if isinstance(self.zmap_depth, tuple) else (self.zmap_depth,)
-        if any(isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w <= 1 for w in weights):
-            raise ValueError(f"zmap_depth is the z-map's weight in the depth, 0 to 1 (or one such weight per category); got {self.zmap_depth!r}")
         if isinstance(self.zmap_depth, tuple) and len(self.zmap_depth) != self.num_categories:
             raise ValueError(f"zmap_depth has one weight per category: {self.num_categories} of them, not {len(self.zmap_depth)}")
-        if any(weights) and self.translation_input != "crop":
+        if any(isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w <= 1 for w in self.zmap_weights):
+            raise ValueError(f"zmap_depth is the z-map's weight in the depth, 0 to 1 (or one such weight per category); got {self.zmap_depth!r}")
+        if any(self.zmap_weights) and self.translation_input != "crop":
             raise ValueError("zmap_depth blends the z-map into the crop translation's depth: set translation_input='crop' too")
         if self.rotation_input == "crop" and self.rotation != "6d":
             raise ValueError("the crop rotation branch predicts 6D rotations: use rotation='6d' with rotation_input='crop'")
@@ -534,10 +538,8 @@ class CaRET(nn.Module):
                     t = decode_translation(code.float(), R_crop_cam.float(), K_crop.float(), extent.repeat_interleave(k, 1), self.config.crop.crop_size)  # (B, N * k, 3)
                     t = t.unflatten(1, (N, k)).mean(2) if rolled else t[:, ::k]  # (B, N, 3) the looks' mean, or the first
                     masks = out.get("masks") if masks is None else masks
-                    weight = self.config.zmap_depth  # a number, or one per category slot
-                    if masks is not None and any(weight if isinstance(weight, tuple) else (weight,)):  # the z-map over each object's mask (eq. 4.7) too
-                        if isinstance(weight, tuple):
-                            weight = torch.tensor(weight, device=t.device)  # (N,), broadcast over the batch
+                    if masks is not None and any(self.config.zmap_weights):  # the z-map over each object's mask (eq. 4.7) too
+                        weight = torch.tensor(self.config.zmap_weights, device=t.device)  # (N,), broadcast over the batch
                         t = blend_depth(t, mean_depth(out["zmap"].float(), masks), weight)
                     extra["t_cam_canon"] = t
             if rois is None:
