@@ -87,6 +87,11 @@ class CaretConfig:
             :func:`caret.instances.centre_targets`), and the candidates' centres are its peaks
             (:func:`caret.instances.centre_peaks`) instead of the densest cells of the offsets' votes
             (Panoptic-DeepLab's centres; docs/training.md, row M1). The thesis has neither.
+        fine_head: ``segmentation == "foreground"`` only: the foreground's logits and centre offsets are refined at
+            H/2 (:class:`FineHead`): a head reads the backbone's features (H/4, upsampled) beside the encoder's stem
+            (H/2) and adds a correction to both upsampled outputs, so that the offsets can change sharply between
+            two touching objects. Its last layer starts at zero: a trained model given the head reads as before
+            (docs/training.md, row R3). The thesis has no candidates.
     """
 
     num_categories: int = 4
@@ -110,6 +115,7 @@ class CaretConfig:
     foreground_opening: int = 3
     zmap_depth: float | tuple[float, ...] = 0.0
     centre_head: bool = False
+    fine_head: bool = False
 
     @property
     def zmap_weights(self) -> tuple[float, ...]:
@@ -147,6 +153,8 @@ class CaretConfig:
             raise ValueError("crop.namer names the foreground's candidates: set segmentation='foreground' too")
         if self.centre_head and self.segmentation != "foreground":
             raise ValueError("centre_head finds the foreground's candidates: set segmentation='foreground' too")
+        if self.fine_head and self.segmentation != "foreground":
+            raise ValueError("fine_head refines the foreground and its offsets: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if isinstance(self.zmap_depth, list):  # read back from JSON
@@ -188,12 +196,16 @@ class Encoder(nn.Module):
         self.channels = (w, 2 * w, 4 * w, 8 * w)
 
     def forward(self, images: Tensor) -> list[Tensor]:
-        x = self.stem(images)
+        return self.features(images)[1]
+
+    def features(self, images: Tensor) -> tuple[Tensor, list[Tensor]]:
+        """The stem's output (B, w, H/2, W/2) and the four stages' features."""
+        x = stem = self.stem(images)
         features = []
         for stage in self.stages:
             x = stage(x)
             features.append(x)
-        return features
+        return stem, features
 
 
 class ResidualConvUnit(nn.Module):
@@ -259,11 +271,40 @@ class RefineNetBackbone(nn.Module):
         self.refine1 = RefineBlock((c1, channels), channels)
 
     def forward(self, images: Tensor) -> Tensor:
-        f1, f2, f3, f4 = self.encoder(images)
+        return self.features(images)[0]
+
+    def features(self, images: Tensor) -> tuple[Tensor, Tensor]:
+        """The refined features (B, C, H/4, W/4) and the encoder's stem output (B, w, H/2, W/2)."""
+        stem, (f1, f2, f3, f4) = self.encoder.features(images)
         x = self.refine4(f4)
         x = self.refine3(f3, x)
         x = self.refine2(f2, x)
-        return self.refine1(f1, x)
+        return self.refine1(f1, x), stem
+
+
+class FineHead(nn.Module):
+    """A correction at H/2 of the foreground's logits and offsets (``CaretConfig.fine_head``):
+    ``features (B, C, H/4, W/4)``, ``stem (B, w, H/2, W/2) -> (B, 4, H/2, W/2)``, 2 logits then 2 offsets.
+
+    The features are narrowed to ``w`` channels at H/4 (a 1 x 1 convolution commutes with the bilinear upsampling,
+    so it is done where it is cheap), upsampled, and read beside the stem by two 3 x 3 convolutions. The last layer
+    starts at zero, so the head adds nothing until it is trained.
+    """
+
+    def __init__(self, channels: int, stem_channels: int):
+        super().__init__()
+        w = stem_channels
+        self.narrow = nn.Conv2d(channels, w, 1)
+        self.refine = nn.Sequential(
+            nn.Conv2d(2 * w, 2 * w, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(2 * w, 2 * w, 3, padding=1),
+            nn.ReLU(inplace=True), nn.Conv2d(2 * w, 4, 1),
+        )  # fmt: skip
+        nn.init.zeros_(self.refine[-1].weight)
+        nn.init.zeros_(self.refine[-1].bias)
+
+    def forward(self, features: Tensor, stem: Tensor) -> Tensor:
+        narrow = F.interpolate(self.narrow(features), size=stem.shape[-2:], mode="bilinear", align_corners=False)
+        return self.refine(torch.cat((narrow, stem), 1))
 
 
 class PointNet(nn.Module):
@@ -390,6 +431,7 @@ class CaRET(nn.Module):
         if config.centre_head:  # per pixel, the logit of an object's visible centroid being there
             self.centre_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, 1, 1))
             nn.init.constant_(self.centre_head[-1].bias, FOCAL_PRIOR_BIAS)
+        self.fine_head = FineHead(c, config.width) if config.fine_head else None
         self.z_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
         self.heat_head = nn.Sequential(nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
         nn.init.constant_(self.z_head[-1].bias, config.initial_depth)
@@ -409,12 +451,16 @@ class CaRET(nn.Module):
     def first_stage(self, images: Tensor) -> tuple[Tensor, dict[str, Tensor]]:
         """Backbone features (B, C, H/4, W/4) and the segmentation, z-map and heatmap outputs (and ``offsets``
         (B, 2, H/2, W/2) with ``segmentation == "foreground"``, ``centre_logits`` (B, 1, H/2, W/2) with
-        ``centre_head``)."""
-        features = self.backbone(images)
+        ``centre_head``; with ``fine_head`` the foreground's logits and offsets carry its correction)."""
+        features, stem = self.backbone.features(images)
         up = lambda x: F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
         out = {"seg_logits": up(self.seg_head(features)), "zmap": self.z_head(features), "heatmap_logits": self.heat_head(features)}
         if self.offset_head is not None:
             out["offsets"] = up(self.offset_head(features))
+        if self.fine_head is not None:  # corrections at H/2 from the stem's detail
+            correction = self.fine_head(features, stem)
+            out["seg_logits"] = out["seg_logits"] + correction[:, :2]
+            out["offsets"] = out["offsets"] + correction[:, 2:]
         if self.centre_head is not None:
             out["centre_logits"] = up(self.centre_head(features))
         return features, out

@@ -932,12 +932,13 @@ def train(
 
 def _load_initial_weights(model: CaRET, path: str | Path) -> list[list[dict]]:
     """``model`` takes the weights of the checkpoint at ``path``; only a namer (``model.crop.namer``; it starts as a
-    copy in the naming epochs) or a centre head (``model.centre_head``; it starts untrained) may be missing from it.
+    copy in the naming epochs), a centre head (``model.centre_head``; it starts untrained) or a fine head (``model.fine_head``;
+    it starts at zero) may be missing from it.
     Returns the logs of that checkpoint's training, oldest first (the earlier logs of a run started from it)."""
     state = load_checkpoint(Path(path))
     weights = state["model"]
     ours = model.state_dict()
-    differ = [k for k in ours if k not in weights and not k.startswith(("crop_branch.namer", "centre_head."))]
+    differ = [k for k in ours if k not in weights and not k.startswith(("crop_branch.namer", "centre_head.", "fine_head."))]
     differ += [k for k, v in weights.items() if k not in ours or ours[k].shape != v.shape]
     if differ:
         names = ", ".join(differ[:4]) + (", ..." if len(differ) > 4 else "")
