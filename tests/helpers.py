@@ -35,15 +35,16 @@ def first_batch(root, split: str = "train", count: int = 2) -> dict:
     return torch.utils.data.default_collate([data[i] for i in range(count)])
 
 
-def fit(model, batch: dict, config, steps: int) -> list[dict]:
-    """``steps`` Adam steps of :func:`caret.train.training_step` on one batch (step k's noise seeded by k), at
-    ``config.lr``; returns each step's loss terms."""
+def fit(model, batch: dict, config, steps: int, first_stage_only: bool = False, same_noise: bool = False) -> list[dict]:
+    """``steps`` Adam steps of :func:`caret.train.training_step` on one batch (step k's noise seeded by k, or by 0 at
+    every step with ``same_noise``), at ``config.lr``; returns each step's loss terms."""
     from caret.train import training_step
 
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     terms = []
     for step in range(steps):
-        result = training_step(model, batch, config, torch.Generator().manual_seed(step))
+        generator = torch.Generator().manual_seed(0 if same_noise else step)
+        result = training_step(model, batch, config, generator, first_stage_only=first_stage_only)
         optimizer.zero_grad()
         result.loss.backward()
         optimizer.step()
