@@ -459,6 +459,8 @@ class CaRET(nn.Module):
             out["offsets"] = up(self.offset_head(features))
         if self.fine_head is not None:  # corrections at H/2 from the stem's detail
             correction = self.fine_head(features, stem)
+            if correction.shape[-2:] != out["offsets"].shape[-2:]:  # H not a multiple of 4: the stem's grid is not twice H/4's
+                correction = F.interpolate(correction, size=out["offsets"].shape[-2:], mode="bilinear", align_corners=False)
             out["seg_logits"] = out["seg_logits"] + correction[:, :2]
             out["offsets"] = out["offsets"] + correction[:, 2:]
         if self.centre_head is not None:

@@ -37,7 +37,8 @@ def first_batch(root, split: str = "train", count: int = 2) -> dict:
 
 def fit(model, batch: dict, config, steps: int, first_stage_only: bool = False, same_noise: bool = False) -> list[dict]:
     """``steps`` Adam steps of :func:`caret.train.training_step` on one batch (step k's noise seeded by k, or by 0 at
-    every step with ``same_noise``), at ``config.lr``; returns each step's loss terms."""
+    every step with ``same_noise``; the first stage's losses alone with ``first_stage_only``), at ``config.lr``, of the
+    parameters that require grad; returns each step's loss terms."""
     from caret.train import training_step
 
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)

@@ -50,23 +50,25 @@ def test_the_fine_head_needs_a_foreground_and_starts_as_no_change():
     fine = CaRET(FINE).eval()
     missing, unexpected = fine.load_state_dict(plain.state_dict(), strict=False)
     assert unexpected == [] and missing and all(k.startswith("fine_head.") for k in missing)
-    images = torch.rand(2, 3, 64, 64)
-    with torch.no_grad():
-        a, b = plain.first_stage(images)[1], fine.first_stage(images)[1]
-    assert b["seg_logits"].shape == (2, 2, 32, 32) and b["offsets"].shape == (2, 2, 32, 32)
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    for size in (64, 66):  # 66: the stem's grid (33) is not twice the features' (17)
+        images = torch.rand(2, 3, size, size)
+        with torch.no_grad():
+            a, b = plain.first_stage(images)[1], fine.first_stage(images)[1]
+        assert b["seg_logits"].shape[-2:] == b["offsets"].shape[-2:] == a["offsets"].shape[-2:]
+        assert all(torch.equal(a[k], b[k]) for k in a)
+    assert b["offsets"].shape == (2, 2, 34, 34) and a["seg_logits"].shape == (2, 2, 34, 34)
 
 
-def test_first_stage_steps_teach_the_fine_head_and_lower_the_offset_loss(tiny):
-    config = replace(PRESETS["smoke"], model=FINE, rotation_loss="diameter", lr=3e-3)
+def test_first_stage_steps_teach_the_fine_head_alone_to_lower_the_offset_loss(tiny):
+    config = replace(PRESETS["smoke"], model=FINE, rotation_loss="diameter", lr=1e-2)
     batch = first_batch(tiny, count=2)
     torch.manual_seed(0)
     model = CaRET(FINE)
-    start = model.fine_head.refine[-1].weight.detach().clone()
-    # one batch, the same augmentation at each step: the head must help fit it
-    losses = [terms["offset"] for terms in fit(model, batch, config, 30, first_stage_only=True, same_noise=True)]
-    assert not torch.equal(start, model.fine_head.refine[-1].weight)
-    assert losses[-1] < 0.8 * losses[0], losses  # about 0.70 -> 0.43
+    for name, parameter in model.named_parameters():  # only the head learns: what the loss loses, the head did
+        parameter.requires_grad_(name.startswith("fine_head."))
+    # one batch, the same augmentation at each step
+    losses = [terms["offset"] for terms in fit(model, batch, config, 60, first_stage_only=True, same_noise=True)]
+    assert losses[-1] < 0.85 * losses[0], losses  # about 0.61 -> 0.46
 
 
 @pytest.mark.parametrize("head", ["centre_head", "fine_head"])
@@ -79,5 +81,6 @@ def test_init_adds_a_new_head_to_a_trained_model_and_first_stage_epochs_leave_th
     after = load_checkpoint(tmp_path / "headed" / "last.pt")["model"]
     assert {k for k in after if k not in before} == {k for k in after if k.startswith(head + ".")} != set()
     assert all(torch.equal(v, after[k]) for k, v in before.items() if k.startswith(("crop_branch.", "crop_translation.")))
-    if head == "centre_head":
-        assert log[-1]["loss_centre"] > 0
+    assert log[-1]["loss_centre" if head == "centre_head" else "loss_offset"] > 0
+    if head == "fine_head":  # its last layer, zero at the start, has learned
+        assert after["fine_head.refine.4.weight"].abs().sum() > 0

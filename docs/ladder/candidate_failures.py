@@ -40,6 +40,7 @@ for batch in loader:
     candidates = candidates & valid[..., None, None]  # (B, M, h, w)
     truth = F.interpolate(slot_masks(batch["instance_mask"], index, present).float(), size=candidates.shape[-2:], mode="nearest-exact") > 0.5
     chosen, matched, _ = match_to_truth(candidates, truth, min_iou=1e-6)
+    chosen = chosen & matched[..., None, None]  # the best-overlapping candidate, or nothing (not the truth: fixed 2026-12-24)
     foreground = foreground_mask(out["seg_logits"], model.config.foreground_opening)
     for b in range(candidates.shape[0]):
         taken = {m: n for n in range(N) if present[b, n] and matched[b, n]

@@ -1,7 +1,8 @@
 """Probe: the foreground's centre votes lengthened by a factor before they are grouped (docs/training.md, row R2).
 
-The first stage's offsets fall short of the visible centroids they are trained towards (on val_known the least-squares
-slope of predicted on true offsets is 0.87, and 0.62 for pixels 32-80 image pixels from their centroid), so a large
+The first stage's offsets fall short of the visible centroids they are trained towards (on the first 64 val_known
+frames the least-squares slope of predicted on true offsets is 0.83, and 0.61 for pixels 64 image pixels or more
+from their centroid: 2 offset units of 16 pixels at H/2), so a large
 object's votes spread towards its pixels instead of meeting at one point, and two neighbours' spreads meet. This
 multiplies the offsets by each ``--scales`` factor inside ``caret.instances.group_instances`` (inference only), then
 reports, per factor, the candidates' fit to the true masks (``candidate_failures.py``'s figures) on the first
@@ -46,10 +47,10 @@ for batch in loader:
     predicted.append(out["offsets"].permute(0, 2, 3, 1)[on_object])
     true.append(target.permute(0, 2, 3, 1)[on_object])
 predicted, true = torch.cat(predicted), torch.cat(true)
-far = true.norm(dim=1) >= 2  # 32 image pixels and more from the centroid
+far = true.norm(dim=1) >= 2  # 2 units of OFFSET_UNIT (16 pixels at H/2): 64 image pixels and more from the centroid
 slope = lambda s: float((predicted[s] * true[s]).sum() / true[s].square().sum())  # noqa: E731
 print(f"{args.checkpoint} on {args.split}, first {len(loader.dataset)} frames: slope of predicted on true offsets "
-      f"{slope(slice(None)):.3f} over {len(true)} object pixels, {slope(far):.3f} over the {int(far.sum())} of them 32+ pixels from their centroid")
+      f"{slope(slice(None)):.3f} over {len(true)} object pixels, {slope(far):.3f} over the {int(far.sum())} of them 64+ image pixels from their centroid")
 
 print("scale  objects  IoU<0.5  mean best IoU  pixels kept  [ADD / ADD-S AUC on all frames, means over the categories]")
 for scale in args.scales:
@@ -61,7 +62,8 @@ for scale in args.scales:
         candidates, valid = model.candidates(out, N)
         candidates = candidates & valid[..., None, None]
         truth = F.interpolate(slot_masks(batch["instance_mask"], index, present).float(), size=candidates.shape[-2:], mode="nearest-exact") > 0.5
-        chosen, _, _ = match_to_truth(candidates, truth, min_iou=1e-6)
+        chosen, matched, _ = match_to_truth(candidates, truth, min_iou=1e-6)
+        chosen = chosen & matched[..., None, None]  # the best-overlapping candidate, or nothing (not the truth)
         sizes = truth.flatten(2).sum(-1)
         iou = (chosen & truth).flatten(2).sum(-1) / (chosen | truth).flatten(2).sum(-1).clamp_min(1)
         has = present & (sizes > 0)

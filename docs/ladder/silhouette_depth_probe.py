@@ -3,9 +3,10 @@ silhouette best fits the object's predicted mask (docs/training.md, row R0). Inf
 
 For each object the model found, the mesh (the method's input) is posed at the estimate with its translation scaled
 by ``s`` (the origin's projection stays where it is) for ``s`` on a grid; the silhouette ``S(s)`` is scored against
-the candidate's mask ``M`` and the frame's predicted foreground ``F`` (the union of the candidates):
-``|M \\ S| + mu |S \\ F|``: the mask's pixels the silhouette leaves uncovered, and the silhouette's pixels on the
-background (pixels on other objects may be occluded, so they cost nothing). The best ``s`` rescales the
+the object's predicted mask ``M`` and ``F``, the union of the masks the model gave its category slots (a candidate
+it named for no slot counts as background): ``|M \\ S| + mu |S \\ F|``: the mask's pixels the silhouette leaves
+uncovered, and the silhouette's pixels on the background (pixels on other objects may be occluded, so they cost
+nothing). The grid's ends clamp the fit (the script prints how often). The best ``s`` rescales the
 translation; ADD / ADD-S and the median translation error are printed before and after, per category. Research
 script, kept as it ran:
 
