@@ -35,6 +35,7 @@ import pybullet
 import pybullet_utils.bullet_client as bullet_client
 import trimesh
 
+from caret.errors import CaretError
 from caret.io import write_bytes
 from caret.shapes import CATEGORIES, Instance, MeshError, class_id
 
@@ -44,6 +45,10 @@ OPENCV_TO_OPENGL = np.diag([1.0, -1.0, -1.0, 1.0])
 TINYRENDERER_ROW_OFFSET = 1.0
 """TinyRenderer samples image rows one pixel off from OpenGL's convention (columns are exact): measured
 by rendering spheres at known camera-frame points, and checked by ``tests/test_scenes.py``."""
+
+
+class SceneError(CaretError, RuntimeError):
+    """A pile the physics could not settle into valid poses."""
 
 
 PHYSICS_HZ = (120, 240, 480, 960)
@@ -718,7 +723,11 @@ class SceneRenderer:
                     return
 
     def _fallen_off(self, body: int) -> bool:
-        position, _ = self.client.getBasePositionAndOrientation(body)
+        """Off the ground, through it, or with a non-finite pose (a body that tunnelled through the ground can
+        fall until the solver's state is no longer finite)."""
+        position, orientation = self.client.getBasePositionAndOrientation(body)
+        if not np.isfinite([*position, *orientation]).all():
+            return True
         limit = 0.18 if self.config.container == "bin" else 0.42
         return max(abs(position[0]), abs(position[1])) > limit or position[2] < -0.05
 
@@ -791,7 +800,13 @@ class SceneRenderer:
                     p.resetBaseVelocity(b, [0, 0, 0], [0, 0, 0])
                     top = self._lift_above(b, top)
                 self._settle(all_bodies)
+            for b in [b for b in distractor_bodies if self._fallen_off(b)]:  # still off after the redrops: taken away,
+                p.removeBody(b)  # so that it cannot pull the camera's aim (draw_camera) off the pile
+                all_bodies.remove(b)
         T_world_objs = [self._object_pose(b, c) for b, c in zip(bodies, coms)]
+        if not all(np.isfinite(T).all() for T in T_world_objs):
+            raise SceneError(f"the physics left an object with a non-finite pose after {self.config.redrops} redrops; "
+                             "raise SceneConfig.redrops or settle_steps, or report the frame")  # fmt: skip
         return Pile(list(instances), bodies, T_world_objs, all_bodies)
 
     def render_posed(

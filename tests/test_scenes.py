@@ -288,3 +288,48 @@ def test_distractors_that_roll_less_let_piles_settle_sooner(tmp_path):
     assert steps[0.02] < 0.95 * steps[0.005], steps  # 5540 against 6320 steps when written
     with pytest.raises(ValueError, match="distractor_rolling_friction"):
         SceneConfig(distractor_rolling_friction=-0.1)
+
+
+def _pile_with_a_broken_body(renderer, monkeypatch, broken: str, which: int):
+    """Build a settled pile in which body ``which`` of the pile (in drop order: the objects, then the distractors)
+    reads as having tunnelled through the ground (``broken="through"``: 5 m below it) or diverged (``"nan"``)
+    after every settling, as a thin distractor did in frame 11004 of a 20 000-frame split."""
+    pool = {c: [make_instance(c, 0, seed=0)] for c in ("drill", "bottle", "camera", "sprayer")}
+    from caret.shapes import distractor_paths
+
+    client, settle, get_pose = renderer.client, renderer._settle, renderer.client.getBasePositionAndOrientation
+    target = []  # the broken body, known at the first settling (which is given every body in drop order)
+
+    def broken_settle(bodies):
+        target[:] = target or [bodies[which]]
+        settle(bodies)
+        if broken == "through":
+            client.resetBasePositionAndOrientation(target[0], [0.0, 0.0, -5.0], [0.0, 0.0, 0.0, 1.0])
+
+    def broken_pose(body):
+        return ((math.nan,) * 3, (math.nan,) * 4) if target and body == target[0] and broken == "nan" else get_pose(body)
+
+    monkeypatch.setattr(renderer, "_settle", broken_settle)
+    monkeypatch.setattr(client, "getBasePositionAndOrientation", broken_pose)
+    rng = np.random.default_rng([17, 0])
+    return renderer.build_pile(*choose_scene(rng, pool, distractor_paths()[:2], renderer.config), rng), target[0], rng
+
+
+@pytest.mark.parametrize("broken", ["through", "nan"])
+def test_a_distractor_lost_through_the_ground_leaves_the_pile(renderer, monkeypatch, broken):
+    pile, lost, rng = _pile_with_a_broken_body(renderer, monkeypatch, broken, which=4)  # 4 objects, then 2 distractors
+    assert len(pile.bodies) == 4 and len(pile.all_bodies) == 5 and lost not in pile.all_bodies
+    T_cam_world, _ = renderer.draw_camera(pile, rng)
+    T_world_cam = np.linalg.inv(T_cam_world)
+    assert np.isfinite(T_cam_world).all()
+    centre = np.mean([T[:3, 3] for T in pile.T_world_objs], axis=0)
+    ray = T_world_cam[:3, 2]  # the optical axis in the world
+    miss = np.linalg.norm(np.cross(centre - T_world_cam[:3, 3], ray))
+    assert miss < 0.15  # the camera looks at the pile, not at a point pulled 5 m under it (or at NaN)
+
+
+def test_an_object_whose_physics_diverges_is_refused(renderer, monkeypatch):
+    from caret.scenes import SceneError
+
+    with pytest.raises(SceneError, match="non-finite pose"):
+        _pile_with_a_broken_body(renderer, monkeypatch, "nan", which=0)
