@@ -44,7 +44,7 @@ from tqdm.auto import tqdm
 from caret.errors import CaretError
 from caret.io import read_json, write_bytes, write_json
 from caret.shapes import CATEGORIES, Catalog, Instance, build_catalog, distractor_paths
-from caret.scenes import Frame, SceneConfig, SceneRenderer, choose_scene
+from caret.scenes import Frame, SceneConfig, SceneError, SceneRenderer, choose_scene
 
 FORMAT_VERSION = 2
 """2: BOP's gt_info definitions (whole silhouettes, also outside the image; ``w = x_max - x_min``), amodal
@@ -512,7 +512,10 @@ def render_frame_k(state: _WorkerState, k: int) -> Frame:
     """Frame ``k`` of a split: its contents and every random draw come from ``default_rng([seed, k])``."""
     rng = np.random.default_rng([state.spec.seed, int(k)])
     instances, distractors = choose_scene(rng, state.pool, state.distractors, state.spec.scene)
-    return state.renderer.render(instances, distractors, rng)
+    try:
+        return state.renderer.render(instances, distractors, rng)
+    except SceneError as err:
+        raise SceneError(f"{state.split_dir.name}, frame {k} (seed {state.spec.seed}): {err}") from err
 
 
 def _generate_one(k: int) -> tuple[int, int]:

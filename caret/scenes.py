@@ -196,7 +196,8 @@ class Pile:
         instances: the annotated objects.
         bodies: their pybullet body ids.
         T_world_objs: their poses (authoring frames) in the world, (4, 4) float64 each.
-        all_bodies: every dropped body, distractors included.
+        all_bodies: every dropped body, distractors included (but those lost through the ground: see
+            :meth:`SceneRenderer.build_pile`).
     """
 
     instances: list[Instance]
@@ -723,13 +724,18 @@ class SceneRenderer:
                     return
 
     def _fallen_off(self, body: int) -> bool:
-        """Off the ground, through it, or with a non-finite pose (a body that tunnelled through the ground can
-        fall until the solver's state is no longer finite)."""
+        """Off the ground's edge, through it, or with a non-finite pose (a body that tunnelled through the ground
+        can fall until the solver's state is no longer finite)."""
         position, orientation = self.client.getBasePositionAndOrientation(body)
         if not np.isfinite([*position, *orientation]).all():
             return True
         limit = 0.18 if self.config.container == "bin" else 0.42
         return max(abs(position[0]), abs(position[1])) > limit or position[2] < -0.05
+
+    def _lost(self, body: int) -> bool:
+        """Through the ground (or non-finite): unlike a body that rolled off the edge, not part of the scene."""
+        position, orientation = self.client.getBasePositionAndOrientation(body)
+        return not np.isfinite([*position, *orientation]).all() or position[2] < -0.05
 
     # -- frame ------------------------------------------------------------------------------------
 
@@ -800,13 +806,13 @@ class SceneRenderer:
                     p.resetBaseVelocity(b, [0, 0, 0], [0, 0, 0])
                     top = self._lift_above(b, top)
                 self._settle(all_bodies)
-            for b in [b for b in distractor_bodies if self._fallen_off(b)]:  # still off after the redrops: taken away,
-                p.removeBody(b)  # so that it cannot pull the camera's aim (draw_camera) off the pile
+            for b in [b for b in distractor_bodies if self._lost(b)]:  # through the ground after the redrops: taken
+                p.removeBody(b)  # away, so that it cannot pull the camera's aim (draw_camera) off the pile
                 all_bodies.remove(b)
         T_world_objs = [self._object_pose(b, c) for b, c in zip(bodies, coms)]
         if not all(np.isfinite(T).all() for T in T_world_objs):
             raise SceneError(f"the physics left an object with a non-finite pose after {self.config.redrops} redrops; "
-                             "raise SceneConfig.redrops or settle_steps, or report the frame")  # fmt: skip
+                             "the frame's seed and index reproduce it: please report them")  # fmt: skip
         return Pile(list(instances), bodies, T_world_objs, all_bodies)
 
     def render_posed(

@@ -419,3 +419,20 @@ def test_frames_that_always_stall_end_with_a_clear_error(tmp_path, monkeypatch):
         generate(tmp_path, SPEC, 2, catalog=CATALOG, workers=2, progress=False, frame_timeout=2)
     with pytest.raises(ValueError, match="frame_timeout"):
         generate(tmp_path, SPEC, 2, catalog=CATALOG, workers=2, progress=False, frame_timeout=0)
+
+
+def test_a_frame_whose_physics_diverges_is_named_in_the_error(tmp_path):
+    """A SceneError from the renderer reaches the generate run with the split, the frame and the seed in it."""
+    from types import SimpleNamespace
+
+    from caret.dataset import render_frame_k
+    from caret.scenes import SceneError
+
+    def diverge(instances, distractors, rng):
+        raise SceneError("the physics left an object with a non-finite pose")
+
+    state = SimpleNamespace(spec=SimpleNamespace(seed=7, scene=SceneConfig(per_category=1, distractors=1)),
+                            pool={"drill": ["d1"], "bottle": ["b1"]}, distractors=["x"],
+                            split_dir=tmp_path / "train", renderer=SimpleNamespace(render=diverge))  # fmt: skip
+    with pytest.raises(SceneError, match=r"train, frame 11004 \(seed 7\): the physics"):
+        render_frame_k(state, 11004)

@@ -292,7 +292,7 @@ def test_distractors_that_roll_less_let_piles_settle_sooner(tmp_path):
 
 def _pile_with_a_broken_body(renderer, monkeypatch, broken: str, which: int):
     """Build a settled pile in which body ``which`` of the pile (in drop order: the objects, then the distractors)
-    reads as having tunnelled through the ground (``broken="through"``: 5 m below it) or diverged (``"nan"``)
+    reads as having tunnelled through the ground (``broken="through"``: 5 m below it, 3 m to the side) or diverged (``"nan"``)
     after every settling, as a thin distractor did in frame 11004 of a 20 000-frame split."""
     pool = {c: [make_instance(c, 0, seed=0)] for c in ("drill", "bottle", "camera", "sprayer")}
     from caret.shapes import distractor_paths
@@ -304,7 +304,7 @@ def _pile_with_a_broken_body(renderer, monkeypatch, broken: str, which: int):
         target[:] = target or [bodies[which]]
         settle(bodies)
         if broken == "through":
-            client.resetBasePositionAndOrientation(target[0], [0.0, 0.0, -5.0], [0.0, 0.0, 0.0, 1.0])
+            client.resetBasePositionAndOrientation(target[0], [3.0, 0.0, -5.0], [0.0, 0.0, 0.0, 1.0])
 
     def broken_pose(body):
         return ((math.nan,) * 3, (math.nan,) * 4) if target and body == target[0] and broken == "nan" else get_pose(body)
@@ -325,7 +325,7 @@ def test_a_distractor_lost_through_the_ground_leaves_the_pile(renderer, monkeypa
     centre = np.mean([T[:3, 3] for T in pile.T_world_objs], axis=0)
     ray = T_world_cam[:3, 2]  # the optical axis in the world
     miss = np.linalg.norm(np.cross(centre - T_world_cam[:3, 3], ray))
-    assert miss < 0.15  # the camera looks at the pile, not at a point pulled 5 m under it (or at NaN)
+    assert miss < 0.15  # the camera looks at the pile, not at a point pulled 0.5 m aside (or at NaN)
 
 
 def test_an_object_whose_physics_diverges_is_refused(renderer, monkeypatch):
