@@ -37,7 +37,7 @@ from caret.errors import CaretError
 from caret.evaluate import load_model
 from caret.geometry import apply_transform, invert_transform, make_transform, rotation_of, translation_of
 from caret.instances import match_to_truth
-from caret.io import write_json
+from caret.io import atomic_path, write_json
 from caret.ladder import ObjectSet, load_objects
 from caret.models import CaRET
 from caret.runtime import autocast, check_precision, evaluating
@@ -131,6 +131,38 @@ def own_candidates(model: CaRET, objects: ObjectSet, batch_size: int = 16) -> tu
     boxes, matched = torch.cat(boxes), torch.cat(matched)  # (F, A, 4), (F, A)
     own = dataclasses.replace(objects, owners=owners, boxes=boxes[objects.frame, objects.gt])
     return own, matched[objects.frame, objects.gt]
+
+
+CANDIDATES = "candidates.pt"
+"""A run folder's own candidates (:func:`own_candidates` of its training and held-out objects), written before the
+first step, so that ``--resume`` reads them instead of running the first stage over every frame again (17 minutes
+for 20 000 frames here); about ``frames x H x W`` bytes (0.4 GB for 6000 frames of 256 x 256)."""
+
+
+def _write_candidates(path: Path, found: dict[str, tuple[ObjectSet, Tensor]]) -> None:
+    with atomic_path(path) as tmp:
+        torch.save({name: {"owners": own.owners, "boxes": own.boxes, "matched": matched} for name, (own, matched) in found.items()}, tmp)
+
+
+def _read_candidates(path: Path, sets: dict[str, ObjectSet]) -> dict[str, tuple[ObjectSet, Tensor]] | None:
+    """The candidates :func:`_write_candidates` kept for these object sets; None if the file is missing, unreadable or
+    written for other frames (they are then found again)."""
+    try:
+        saved = torch.load(path, weights_only=True)
+        if set(saved) != set(sets):
+            return None
+        found = {}
+        for name, objects in sets.items():
+            owners, boxes, matched = saved[name]["owners"], saved[name]["boxes"], saved[name]["matched"]
+            if owners.shape != objects.owners.shape or boxes.shape != objects.boxes.shape or matched.shape != (len(objects),):
+                return None
+            found[name] = dataclasses.replace(objects, owners=owners, boxes=boxes), matched
+        return found
+    except FileNotFoundError:
+        return None
+    except Exception as err:  # a truncated or foreign file costs the minutes of finding them again, nothing more
+        print(f"train-branches: {path} is unreadable ({type(err).__name__}); finding the candidates again", flush=True)
+        return None
 
 
 def batch_crops(objects: ObjectSet, own: ObjectSet | None, matched: Tensor | None, index: Tensor, own_masks: float,
@@ -345,7 +377,8 @@ def train_branches(
         resume: continue the run in ``out`` from its last checkpoint (every ``config.checkpoint_every`` steps),
             refused if it was written with another config, ``init`` or splits. With a crops budget the resumed run
             ends bit for bit as an uninterrupted one on the same machine; with a wall-clock budget it goes on from
-            the clock time saved in the checkpoint.
+            the clock time saved in the checkpoint. The first stage's candidates are read from ``out/candidates.pt``
+            (:data:`CANDIDATES`) instead of found again.
         device: default :func:`caret.runtime.device`.
         progress: print the measurements as they come.
         stop_after: stop once this many steps are done in all (the schedule still spans the budget), e.g. to split
@@ -396,11 +429,15 @@ def train_branches(
     held_out = load_objects(data, eval_split, 10**9, config.min_visib) if eval_split else None
     own = matched = own_eval = matched_eval = None
     if config.own_masks:
-        own, matched = own_candidates(model, objects)
-        if held_out is not None:
-            own_eval, matched_eval = own_candidates(model, held_out)
-        run["own_candidates"] = {"train_matched": round(float(matched.double().mean()), 4), "seconds": round(time.perf_counter() - started, 1),
-                                 **({"eval_matched": round(float(matched_eval.double().mean()), 4)} if held_out is not None else {})}  # fmt: skip
+        sets = {"train": objects, **({"eval": held_out} if held_out is not None else {})}
+        found = _read_candidates(out / CANDIDATES, sets) if resume else None
+        if found is None:
+            found = {name: own_candidates(model, s) for name, s in sets.items()}
+            _write_candidates(out / CANDIDATES, found)
+        own, matched = found["train"]
+        own_eval, matched_eval = found.get("eval", (None, None))
+        run.setdefault("own_candidates", {"train_matched": round(float(matched.double().mean()), 4), "seconds": round(time.perf_counter() - started, 1),
+                                 **({"eval_matched": round(float(matched_eval.double().mean()), 4)} if held_out is not None else {})})  # fmt: skip  (a resumed run keeps the first run's figures)
     if progress:
         share = f"; {run['own_candidates']['train_matched'] * 100:.1f}% have a matched candidate of their own" if config.own_masks else ""
         print(f"train-branches: {len(objects)} training objects{share} ({time.perf_counter() - started:.0f} s)", flush=True)

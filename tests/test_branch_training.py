@@ -96,6 +96,32 @@ def test_an_interrupted_run_resumes_to_the_same_weights_and_log(trained, tmp_pat
     assert train_branches(init, data, tmp_path / "split", config, resume=True, **go) == split_log  # finished: nothing to do
 
 
+def test_a_resumed_run_reads_its_candidates_and_finds_them_again_if_the_file_is_broken(trained, tmp_path, monkeypatch):
+    """`--resume` reads the candidates the run wrote before its first step instead of running the first stage over
+    every frame again; a truncated file is found again (and the run still ends as an uninterrupted one)."""
+    import caret.branch_training as branch_training
+
+    data, init = trained
+    config = BranchTrainingConfig(crops=8 * 6, batch_size=8, warmup_steps=1, own_masks=0.5, eval_every=8 * 3, checkpoint_every=2)
+    go = dict(eval_split="train", progress=False, device=CPU)
+    whole_log = train_branches(init, data, tmp_path / "whole", config, **go)
+    for name in ("kept", "truncated"):
+        train_branches(init, data, tmp_path / name, config, stop_after=2, **go)
+    cached = tmp_path / "kept" / branch_training.CANDIDATES
+    assert cached.exists() and set(torch.load(cached, weights_only=True)) == {"train", "eval"}
+    truncated = tmp_path / "truncated" / branch_training.CANDIDATES
+    truncated.write_bytes(truncated.read_bytes()[:100])
+    found_again, find = [], branch_training.own_candidates
+    monkeypatch.setattr(branch_training, "own_candidates", lambda *a, **k: found_again.append(1) or find(*a, **k))
+    strip = lambda log: [{k: v for k, v in row.items() if k != "seconds"} for row in log]  # noqa: E731
+    assert strip(train_branches(init, data, tmp_path / "kept", config, resume=True, **go)) == strip(whole_log)
+    assert found_again == []
+    assert strip(train_branches(init, data, tmp_path / "truncated", config, resume=True, **go)) == strip(whole_log)
+    assert len(found_again) == 2  # the training objects' and the held-out ones'
+    whole, kept = _weights(tmp_path / "whole" / "last.pt"), _weights(tmp_path / "kept" / "last.pt")
+    assert all(torch.equal(whole[k], kept[k]) for k in whole)
+
+
 def test_only_the_named_parts_learn(trained, tmp_path):
     """parts=("translation",): the rotation branch and its statistics stay as they were."""
     data, init = trained
