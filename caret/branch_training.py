@@ -18,8 +18,10 @@ crop encoders then read the image unmasked beside the mask, :func:`with_unmasked
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 import math
+import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -136,33 +138,51 @@ def own_candidates(model: CaRET, objects: ObjectSet, batch_size: int = 16) -> tu
 CANDIDATES = "candidates.pt"
 """A run folder's own candidates (:func:`own_candidates` of its training and held-out objects), written before the
 first step, so that ``--resume`` reads them instead of running the first stage over every frame again (17 minutes
-for 20 000 frames here); about ``frames x H x W`` bytes (0.4 GB for 6000 frames of 256 x 256)."""
+for 20 000 frames here); about ``frames x H x W`` bytes of both sets (1.3 GB for 20 000 frames of 256 x 256)."""
 
 
-def _write_candidates(path: Path, found: dict[str, tuple[ObjectSet, Tensor]]) -> None:
-    with atomic_path(path) as tmp:
-        torch.save({name: {"owners": own.owners, "boxes": own.boxes, "matched": matched} for name, (own, matched) in found.items()}, tmp)
+def _fingerprint(objects: ObjectSet) -> str:
+    """sha1 of which annotations the set holds and where they are: another dataset under the same split name (its
+    frames generated again) gives another one."""
+    digest = hashlib.sha1()
+    for t in (objects.frame, objects.gt, objects.t_cam_obj, torch.tensor(objects.owners.shape)):
+        digest.update(t.contiguous().numpy().tobytes())
+    return digest.hexdigest()
+
+
+def _write_candidates(path: Path, found: dict[str, tuple[ObjectSet, Tensor]], sets: dict[str, ObjectSet]) -> None:
+    """Keep :func:`own_candidates`' result per set (``owners`` (F, H, W) int8, ``boxes`` (O, 4), ``matched`` (O,) bool)
+    with its set's :func:`_fingerprint`; a failed write (a full disk) is reported and the run goes on without it."""
+    record = {name: {"owners": own.owners, "boxes": own.boxes, "matched": matched, "fingerprint": _fingerprint(sets[name])}
+              for name, (own, matched) in found.items()}  # fmt: skip
+    try:
+        with atomic_path(path) as tmp:
+            torch.save(record, tmp)
+    except OSError as err:
+        print(f"train-branches: could not keep the candidates in {path} ({err}); a --resume will find them again", flush=True)
 
 
 def _read_candidates(path: Path, sets: dict[str, ObjectSet]) -> dict[str, tuple[ObjectSet, Tensor]] | None:
-    """The candidates :func:`_write_candidates` kept for these object sets; None if the file is missing, unreadable or
-    written for other frames (they are then found again)."""
+    """The candidates :func:`_write_candidates` kept for these object sets, as :func:`own_candidates` returns them;
+    None if the file is missing, unreadable or written for other objects (they are then found again)."""
     try:
         saved = torch.load(path, weights_only=True)
-        if set(saved) != set(sets):
-            return None
-        found = {}
-        for name, objects in sets.items():
-            owners, boxes, matched = saved[name]["owners"], saved[name]["boxes"], saved[name]["matched"]
-            if owners.shape != objects.owners.shape or boxes.shape != objects.boxes.shape or matched.shape != (len(objects),):
-                return None
-            found[name] = dataclasses.replace(objects, owners=owners, boxes=boxes), matched
-        return found
     except FileNotFoundError:
         return None
-    except Exception as err:  # a truncated or foreign file costs the minutes of finding them again, nothing more
+    except (RuntimeError, EOFError, pickle.UnpicklingError) as err:  # truncated or not a torch file
         print(f"train-branches: {path} is unreadable ({type(err).__name__}); finding the candidates again", flush=True)
         return None
+    if not isinstance(saved, dict) or set(saved) != set(sets):
+        return None
+    found = {}
+    for name, objects in sets.items():
+        entry = saved[name]
+        owners, boxes, matched = entry["owners"], entry["boxes"], entry["matched"]
+        if entry["fingerprint"] != _fingerprint(objects) or owners.dtype != objects.owners.dtype or matched.dtype != torch.bool:
+            print(f"train-branches: {path} was written for other objects; finding the candidates again", flush=True)
+            return None
+        found[name] = dataclasses.replace(objects, owners=owners, boxes=boxes), matched
+    return found
 
 
 def batch_crops(objects: ObjectSet, own: ObjectSet | None, matched: Tensor | None, index: Tensor, own_masks: float,
@@ -433,11 +453,12 @@ def train_branches(
         found = _read_candidates(out / CANDIDATES, sets) if resume else None
         if found is None:
             found = {name: own_candidates(model, s) for name, s in sets.items()}
-            _write_candidates(out / CANDIDATES, found)
+            _write_candidates(out / CANDIDATES, found, sets)
         own, matched = found["train"]
         own_eval, matched_eval = found.get("eval", (None, None))
+        # a resumed run keeps the first run's figures
         run.setdefault("own_candidates", {"train_matched": round(float(matched.double().mean()), 4), "seconds": round(time.perf_counter() - started, 1),
-                                 **({"eval_matched": round(float(matched_eval.double().mean()), 4)} if held_out is not None else {})})  # fmt: skip  (a resumed run keeps the first run's figures)
+                                          **({"eval_matched": round(float(matched_eval.double().mean()), 4)} if held_out is not None else {})})  # fmt: skip
     if progress:
         share = f"; {run['own_candidates']['train_matched'] * 100:.1f}% have a matched candidate of their own" if config.own_masks else ""
         print(f"train-branches: {len(objects)} training objects{share} ({time.perf_counter() - started:.0f} s)", flush=True)

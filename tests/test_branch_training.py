@@ -98,19 +98,24 @@ def test_an_interrupted_run_resumes_to_the_same_weights_and_log(trained, tmp_pat
 
 def test_a_resumed_run_reads_its_candidates_and_finds_them_again_if_the_file_is_broken(trained, tmp_path, monkeypatch):
     """`--resume` reads the candidates the run wrote before its first step instead of running the first stage over
-    every frame again; a truncated file is found again (and the run still ends as an uninterrupted one)."""
+    every frame again; a truncated file, or one written for other objects, is found again (and the run still ends as
+    an uninterrupted one)."""
     import caret.branch_training as branch_training
 
     data, init = trained
     config = BranchTrainingConfig(crops=8 * 6, batch_size=8, warmup_steps=1, own_masks=0.5, eval_every=8 * 3, checkpoint_every=2)
     go = dict(eval_split="train", progress=False, device=CPU)
     whole_log = train_branches(init, data, tmp_path / "whole", config, **go)
-    for name in ("kept", "truncated"):
+    for name in ("kept", "truncated", "foreign"):
         train_branches(init, data, tmp_path / name, config, stop_after=2, **go)
     cached = tmp_path / "kept" / branch_training.CANDIDATES
     assert cached.exists() and set(torch.load(cached, weights_only=True)) == {"train", "eval"}
     truncated = tmp_path / "truncated" / branch_training.CANDIDATES
     truncated.write_bytes(truncated.read_bytes()[:100])
+    foreign = tmp_path / "foreign" / branch_training.CANDIDATES  # as if the split's frames were generated again
+    record = torch.load(foreign, weights_only=True)
+    record["train"]["fingerprint"] = "0" * 40
+    torch.save(record, foreign)
     found_again, find = [], branch_training.own_candidates
     monkeypatch.setattr(branch_training, "own_candidates", lambda *a, **k: found_again.append(1) or find(*a, **k))
     strip = lambda log: [{k: v for k, v in row.items() if k != "seconds"} for row in log]  # noqa: E731
@@ -118,6 +123,9 @@ def test_a_resumed_run_reads_its_candidates_and_finds_them_again_if_the_file_is_
     assert found_again == []
     assert strip(train_branches(init, data, tmp_path / "truncated", config, resume=True, **go)) == strip(whole_log)
     assert len(found_again) == 2  # the training objects' and the held-out ones'
+    assert set(torch.load(truncated, weights_only=True)) == {"train", "eval"}  # written whole again
+    assert strip(train_branches(init, data, tmp_path / "foreign", config, resume=True, **go)) == strip(whole_log)
+    assert len(found_again) == 4
     whole, kept = _weights(tmp_path / "whole" / "last.pt"), _weights(tmp_path / "kept" / "last.pt")
     assert all(torch.equal(whole[k], kept[k]) for k in whole)
 
