@@ -723,19 +723,19 @@ class SceneRenderer:
                 if max(speeds, default=0.0) < 0.01:
                     return
 
-    def _fallen_off(self, body: int) -> bool:
-        """Off the ground's edge, through it, or with a non-finite pose (a body that tunnelled through the ground
-        can fall until the solver's state is no longer finite)."""
-        position, orientation = self.client.getBasePositionAndOrientation(body)
-        if not np.isfinite([*position, *orientation]).all():
-            return True
-        limit = 0.18 if self.config.container == "bin" else 0.42
-        return max(abs(position[0]), abs(position[1])) > limit or position[2] < -0.05
-
     def _lost(self, body: int) -> bool:
-        """Through the ground (or non-finite): unlike a body that rolled off the edge, not part of the scene."""
+        """Through the ground, or with a non-finite pose (a body that tunnelled through the ground can fall until the
+        solver's state is no longer finite): unlike a body that rolled off the edge, not part of the scene."""
         position, orientation = self.client.getBasePositionAndOrientation(body)
         return not np.isfinite([*position, *orientation]).all() or position[2] < -0.05
+
+    def _fallen_off(self, body: int) -> bool:
+        """Lost (:meth:`_lost`) or off the ground's edge."""
+        if self._lost(body):
+            return True
+        position, _ = self.client.getBasePositionAndOrientation(body)
+        limit = 0.18 if self.config.container == "bin" else 0.42
+        return max(abs(position[0]), abs(position[1])) > limit
 
     # -- frame ------------------------------------------------------------------------------------
 
