@@ -413,7 +413,9 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=_evaluate)
 
 
-_INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls", "model.foreground_opening", "model.zmap_depth")  # caret.train.INFERENCE_FIELDS, without importing torch here (a test keeps them equal)
+_INFERENCE_FIELDS = (  # caret.train.INFERENCE_FIELDS, without importing torch here (a test keeps them equal)
+    "model.heat_naming", "model.test_rolls", "model.foreground_opening", "model.zmap_depth", "model.split_merged",
+)
 
 
 def _add_inference_settings(p: argparse.ArgumentParser) -> None:

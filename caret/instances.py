@@ -135,6 +135,20 @@ def foreground_mask(seg_logits: Tensor, open_kernel: int = 3) -> Tensor:
     return mask[:, 0] > 0.5
 
 
+def centre_votes(offsets: Tensor) -> Tensor:
+    """Each pixel's vote for its object's centre, ``pixel + offset``.
+
+    Args:
+        offsets: (B, 2, h, w) predicted offsets in units of :data:`OFFSET_UNIT` pixels.
+
+    Returns:
+        (B, 2, h, w) float32 ``(u, v)`` pixels of the same resolution.
+    """
+    h, w = offsets.shape[-2:]
+    v, u = torch.meshgrid(torch.arange(h, device=offsets.device, dtype=torch.float32), torch.arange(w, device=offsets.device, dtype=torch.float32), indexing="ij")
+    return torch.stack((u, v), 0) + offsets.float() * OFFSET_UNIT
+
+
 def group_instances(
     foreground: Tensor, offsets: Tensor, count: int, cell: int = 4, min_votes: int = 12, max_distance: float | None = None,
     centres: tuple[Tensor, Tensor] | None = None,
@@ -165,8 +179,7 @@ def group_instances(
         raise ValueError(f"max_distance must be > 0 pixels (or None), not {max_distance}")
     B, h, w = foreground.shape
     device = foreground.device
-    v, u = torch.meshgrid(torch.arange(h, device=device, dtype=torch.float32), torch.arange(w, device=device, dtype=torch.float32), indexing="ij")
-    votes = torch.stack((u, v), 0) + offsets.float() * OFFSET_UNIT  # (B, 2, h, w) pixels
+    votes = centre_votes(offsets)
     if centres is None:
         centres = _densest_votes(foreground, votes, count, cell, min_votes)
     centres, valid = centres[0][:, :count], centres[1][:, :count]
@@ -201,6 +214,69 @@ def _densest_votes(foreground: Tensor, votes: Tensor, count: int, cell: int, min
     valid = top > 0
     centres = torch.stack(((where % gw).float(), torch.div(where, gw, rounding_mode="floor").float()), -1) * cell  # (B, M', 2)
     return centres, valid
+
+
+def split_in_two(votes: Tensor, mask: Tensor, iterations: int = 10) -> Tensor:
+    """Split one candidate in two by its pixels' centre votes: 2-means over the votes (Lloyd's steps from the vote
+    farthest from their mean and the vote farthest from that one), for two objects whose votes fused into one centre.
+
+    Args:
+        votes: (2, h, w) ``(u, v)`` centre votes, pixels (:func:`centre_votes`).
+        mask: (h, w) bool, the candidate.
+        iterations: Lloyd's steps at most.
+
+    Returns:
+        (h, w) bool, the pixels of ``mask`` in the second cluster (the one around the farther start); empty where the
+        votes do not part (fewer than two distinct votes).
+    """
+    points = votes.permute(1, 2, 0)[mask]  # (P, 2)
+    part = torch.zeros_like(mask)
+    if len(points) < 2:
+        return part
+    a = points[(points - points.mean(0)).norm(dim=1).argmax()]
+    b = points[(points - a).norm(dim=1).argmax()]
+    second = torch.zeros(len(points), dtype=torch.bool, device=mask.device)
+    for _ in range(iterations):
+        second = (points - b).norm(dim=1) < (points - a).norm(dim=1)
+        if second.all() or not second.any():
+            return part
+        a, b = points[~second].mean(0), points[second].mean(0)
+    part[mask] = second
+    return part
+
+
+def split_alternatives(candidates: Tensor, valid: Tensor, votes: Tensor, images: Tensor, min_part: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Every way of splitting one candidate of an image in two (:func:`split_in_two`), for images whose objects
+    outnumber their candidates (two touching objects' votes fused into one centre).
+
+    The split candidate keeps its first part, the second part takes the image's first empty candidate row.
+
+    Args:
+        candidates: (B, M, h, w) bool and ``valid`` (B, M) bool, from :func:`group_instances`.
+        votes: (B, 2, h, w) centre votes, pixels (:func:`centre_votes`).
+        images: (B,) bool, the images to split candidates of (each needs an empty row: ``valid`` not all True).
+        min_part: fewest pixels each part of a split must have.
+
+    Returns:
+        ``alternatives`` (A, M, h, w) bool, their ``valid`` (A, M) bool and ``image`` (A,) int64, the image each
+        alternative is one of (A = 0 where none splits).
+    """
+    alternatives, alternative_valid, image = [], [], []
+    for b in (images & ~valid.all(1)).nonzero()[:, 0].tolist():
+        free = int((~valid[b]).nonzero()[0, 0])
+        for m in valid[b].nonzero()[:, 0].tolist():
+            part = split_in_two(votes[b], candidates[b, m])
+            if min(int(part.sum()), int((candidates[b, m] & ~part).sum())) < min_part:
+                continue
+            alternative, alternative_ok = candidates[b].clone(), valid[b].clone()
+            alternative[m] &= ~part
+            alternative[free], alternative_ok[free] = part, True
+            alternatives.append(alternative)
+            alternative_valid.append(alternative_ok)
+            image.append(b)
+    if not image:
+        return candidates[:0], valid[:0], torch.zeros(0, dtype=torch.long, device=valid.device)
+    return torch.stack(alternatives), torch.stack(alternative_valid), torch.tensor(image, device=valid.device)
 
 
 def heatmap_scores(heatmap_logits: Tensor, candidates: Tensor) -> Tensor:
@@ -243,9 +319,7 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int, extra: Tens
         ``index`` (B, N) the candidate of each slot (0 where none) and ``found`` (B, N) bool.
     """
     B = category_logits.shape[0]
-    log_p = category_logits.float().log_softmax(-1)[..., :slots]
-    if extra is not None:
-        log_p = log_p + extra.float()
+    log_p = _naming_log_p(category_logits, slots, extra)
     log_p = np.nan_to_num(log_p.detach().cpu().numpy(), nan=-1e9, neginf=-1e9)  # a diverged model
     keep = valid.cpu().numpy()
     index, found = np.zeros((B, slots), dtype=np.int64), np.zeros((B, slots), dtype=bool)
@@ -256,6 +330,20 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int, extra: Tens
         rows, cols = linear_sum_assignment(-log_p[b, candidates])
         index[b, cols], found[b, cols] = candidates[rows], True
     return torch.from_numpy(index).to(category_logits.device), torch.from_numpy(found).to(category_logits.device)
+
+
+def _naming_log_p(category_logits: Tensor, slots: int, extra: Tensor | None) -> Tensor:
+    """:func:`assign_slots`'s scores of each (candidate, slot) pair: (B, M, N [+ 1]) logits -> (B, M, slots)."""
+    log_p = category_logits.float().log_softmax(-1)[..., :slots]
+    return log_p if extra is None else log_p + extra.float()
+
+
+def assignment_score(category_logits: Tensor, index: Tensor, found: Tensor, extra: Tensor | None = None) -> Tensor:
+    """The summed score of an assignment of :func:`assign_slots` (the same arguments, its ``index`` and ``found``
+    (B, N)): (B,) float32, the log-probability of the slots' names (found slots only)."""
+    log_p = _naming_log_p(category_logits, index.shape[1], extra)  # (B, M, N)
+    chosen = log_p.gather(1, index[:, None]).squeeze(1)  # (B, N): slot n's score of its candidate
+    return torch.where(found, chosen, torch.zeros_like(chosen)).sum(1)
 
 
 def _match_by_iou(candidates: Tensor, truth: Tensor, min_iou: float) -> tuple[Tensor, Tensor, Tensor]:

@@ -28,10 +28,16 @@ from caret.crop_rotation import CropRotationConfig, CropRotationNet, CropTransla
 from caret.crops import crop_to_camera, decode_translation, object_extent
 from caret.decode import blend_depth, boxes_from_masks, category_masks, mean_depth, scale_boxes
 from caret.geometry import make_transform
-from caret.instances import assign_slots, centre_peaks, foreground_mask, group_instances, heatmap_scores
+from caret.instances import (
+    assign_slots, assignment_score, centre_peaks, centre_votes, foreground_mask, group_instances, heatmap_scores, split_alternatives,
+)
 from caret.losses import FOCAL_PRIOR_BIAS
 from caret.rotations import get_representation, rotation_medoid
 from caret.runtime import evaluating
+
+SPLIT_MIN_PART = 24
+"""``CaretConfig.split_merged``: the fewest pixels (H/2; 96 of the image) in each part of a split candidate, about the
+smallest object a candidate stands for."""
 
 
 @dataclass(frozen=True)
@@ -92,6 +98,11 @@ class CaretConfig:
             (H/2) and adds a correction to both upsampled outputs, so that the offsets can change sharply between
             two touching objects. Its last layer starts at zero: a trained model given the head reads as before
             (docs/training.md, row R3). The thesis has no candidates.
+        split_merged: ``segmentation == "foreground"`` only: an image with fewer candidates than category slots (each
+            image holds one object per category; two touching objects' votes fused into one centre) has one of its
+            candidates split in two by 2-means over the pixels' centre votes (:func:`caret.instances.split_in_two`),
+            each candidate in turn, and keeps the split whose naming scores highest, until the slots are filled or no
+            candidate splits into parts of :data:`SPLIT_MIN_PART` pixels (docs/training.md, row R6). Inference only.
     """
 
     num_categories: int = 4
@@ -116,6 +127,7 @@ class CaretConfig:
     zmap_depth: float | tuple[float, ...] = 0.0
     centre_head: bool = False
     fine_head: bool = False
+    split_merged: bool = False
 
     @property
     def zmap_weights(self) -> tuple[float, ...]:
@@ -155,6 +167,8 @@ class CaretConfig:
             raise ValueError("centre_head finds the foreground's candidates: set segmentation='foreground' too")
         if self.fine_head and self.segmentation != "foreground":
             raise ValueError("fine_head refines the foreground and its offsets: set segmentation='foreground' too")
+        if self.split_merged and self.segmentation != "foreground":
+            raise ValueError("split_merged splits the foreground's candidates: set segmentation='foreground' too")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if isinstance(self.zmap_depth, list):  # read back from JSON
@@ -487,13 +501,31 @@ class CaRET(nn.Module):
         if self.config.segmentation == "category":
             return category_masks(out["seg_logits"].detach())
         candidates, valid = self.candidates(out, slots)
+        heat = out["heatmap_logits"].detach()
+        index, found, score = self._name_candidates(images, heat, K, candidates, valid, slots)
+        if self.config.split_merged:
+            votes = centre_votes(out["offsets"].detach())
+            for _ in range(slots):  # one candidate more per round, in the images whose objects outnumber them
+                alternatives, alternative_valid, image = split_alternatives(candidates, valid, votes, valid.sum(1) < slots, SPLIT_MIN_PART)
+                if len(image) == 0:
+                    break
+                a_index, a_found, a_score = self._name_candidates(images[image], heat[image], K[image], alternatives, alternative_valid, slots)
+                for b in image.unique().tolist():  # each image keeps the split whose names score highest
+                    a = int(torch.where(image == b, a_score, torch.full_like(a_score, -math.inf)).argmax())
+                    candidates[b], valid[b], index[b], found[b] = alternatives[a], alternative_valid[a], a_index[a], a_found[a]
+        masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
+        return masks & found[..., None, None]
+
+    def _name_candidates(self, images: Tensor, heat: Tensor, K: Tensor, candidates: Tensor, valid: Tensor, slots: int) -> tuple[Tensor, Tensor, Tensor]:
+        """Each slot's candidate (:func:`caret.instances.assign_slots` over the crop classifier's names of the
+        candidates (B, M, H/2, W/2), with ``heat_naming`` the heatmap ``heat``'s vote added): ``index``, ``found``
+        (B, N) and the assignment's summed log-probability ``score`` (B,)."""
         patches = crop_inputs(images, candidates, K, self.config.crop)[0]  # (B, M, C, S, S)
         with evaluating(self.crop_branch):  # as at test time, also inside a training step (crop_masks="predicted")
             logits = self.crop_branch.classify(patches.flatten(0, 1)).unflatten(0, patches.shape[:2])  # (B, M, N [+ 1])
-        extra = self.config.heat_naming * heatmap_scores(out["heatmap_logits"].detach(), candidates) if self.config.heat_naming else None
+        extra = self.config.heat_naming * heatmap_scores(heat, candidates) if self.config.heat_naming else None
         index, found = assign_slots(logits, valid, slots, extra)
-        masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
-        return masks & found[..., None, None]
+        return index, found, assignment_score(logits, index, found, extra)
 
     def forward(
         self,

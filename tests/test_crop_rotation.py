@@ -330,6 +330,38 @@ def test_heat_naming_lets_the_heatmap_name_the_candidates(tiny, monkeypatch):
     assert slots[0.0] == [far, corner] and slots[2.0] == [corner, far]
 
 
+def test_split_merged_parts_two_objects_whose_votes_fused_into_one_candidate(tiny, monkeypatch):
+    """split_merged: an image with fewer candidates than slots has a candidate split by its votes, so the two
+    touching objects of one candidate get a slot each; the other objects' candidates stay as they were."""
+    with pytest.raises(ValueError, match="segmentation='foreground'"):
+        replace(CONFIG, split_merged=True)
+    batch = first_batch(tiny)
+    B, N = batch["image"].shape[0], CONFIG.num_categories
+    h = w = batch["image"].shape[-1] // 2
+    labels = torch.full((B, h, w), -1)
+    labels[:, 4:14, 4:14], labels[:, 4:14, 14:26] = 0, 1  # two touching objects
+    for n in range(2, N):  # and N - 2 lone squares: N objects
+        labels[:, 36:44, 8 * n : 8 * n + 6] = n
+    offsets, _ = centroid_offsets(labels)
+    offsets = offsets * torch.where(labels <= 1, 0.3, 1.0)[:, None]  # the pair's votes fall short of their centroids
+    pair = (labels == 0) | (labels == 1)
+    rows = [pair] + [labels == n for n in range(2, N)] + [torch.zeros_like(pair)] * 3  # N - 1 candidates of N + 2
+    candidates = torch.stack(rows, 1)
+    out = {"offsets": offsets, "heatmap_logits": torch.zeros(B, N, h // 4, w // 4)}
+    masks = {}
+    for split in (False, True):
+        model = CaRET(replace(CONFIG, segmentation="foreground", split_merged=split)).eval()
+        monkeypatch.setattr(model, "candidates", lambda out, slots: (candidates.clone(), candidates.flatten(2).any(-1)))
+        with torch.no_grad():
+            masks[split] = model.object_masks(batch["image"], out, batch["K"], N)
+    assert masks[False].flatten(2).any(-1).sum(1).tolist() == [N - 1] * B  # the pair is one slot's mask, a slot is empty
+    for b in range(B):
+        for j in range(N):  # with the split every object is one slot's mask, the pair's two parted
+            truth = labels[b] == j
+            iou = (masks[True][b] & truth).flatten(1).sum(1) / (masks[True][b] | truth).flatten(1).sum(1)
+            assert iou.max() > (0.9 if j <= 1 else 0.999), (b, j, iou)
+
+
 def test_object_masks_classify_as_at_test_time_inside_a_training_step(tiny):
     """crop_masks='predicted' finds the objects inside a training step: the classifier runs with BatchNorm's running
     statistics (eval mode), leaves them untouched, and the model stays in training mode."""

@@ -1,9 +1,11 @@
 """caret.instances: centre-offset targets, splitting a foreground into touching objects, slot assignment."""
 
+import pytest
 import torch
 
 from caret.instances import (
-    OFFSET_UNIT, assign_slots, centre_peaks, centre_targets, centroid_offsets, foreground_mask, group_instances, heatmap_scores, match_to_truth,
+    OFFSET_UNIT, assign_slots, assignment_score, centre_peaks, centre_targets, centre_votes, centroid_offsets, foreground_mask, group_instances,
+    heatmap_scores, match_to_truth, split_alternatives, split_in_two,
 )
 
 
@@ -203,3 +205,49 @@ def test_a_border_cell_needs_as_many_votes_as_any_other():
     foreground[0, 0:2, 0:3] = True  # 6 pixels voting into the corner cell
     masks, found = group_instances(foreground, torch.zeros(1, 2, 32, 32), count=2, cell=2, min_votes=12)
     assert not found.any()
+
+
+def fused_pair():
+    """Two touching rectangles whose votes fall short and fuse into one candidate (as two touching objects' votes
+    do when their centres lie close), and a lone square: ``labels``, ``valid`` (1, 48, 48), the shrunken offsets."""
+    labels = touching_blocks()
+    offsets, valid = centroid_offsets(labels)
+    return labels, valid, offsets * 0.3
+
+
+def test_split_in_two_parts_two_objects_whose_votes_fused():
+    labels, valid, shrunk = fused_pair()
+    candidates, found = group_instances(valid, shrunk, count=4, cell=8)
+    assert found.sum() == 2  # the pair is one candidate
+    pair = candidates[0][(candidates[0] & (labels[0] == 0)).flatten(1).any(1)][0]
+    part = split_in_two(centre_votes(shrunk)[0], pair)
+    assert (part <= pair).all() and part.any() and (pair & ~part).any()
+    ious = [float((p & (labels[0] == j)).sum() / (p | (labels[0] == j)).sum()) for p in (part, pair & ~part) for j in (0, 1)]
+    assert max(ious[0], ious[1]) > 0.95 and max(ious[2], ious[3]) > 0.95  # each part is one object
+    exact, _ = centroid_offsets(labels)
+    assert not split_in_two(centre_votes(exact)[0], labels[0] == 0).any()  # one object's votes agree: no split
+
+
+def test_split_alternatives_split_each_candidate_of_an_image_short_of_objects():
+    labels, valid, shrunk = fused_pair()
+    candidates, found = group_instances(valid, shrunk, count=4, cell=8)
+    votes = centre_votes(shrunk)
+    alternatives, ok, image = split_alternatives(candidates, found, votes, torch.tensor([True]), min_part=10)
+    assert image.tolist() == [0, 0] and ok.sum(1).tolist() == [3, 3]  # both candidates split, each gives 3 candidates
+    for alternative in alternatives:
+        assert torch.equal(alternative.any(0), candidates[0].any(0)) and not (alternative.sum(0) > 1).any()  # the same pixels, parted
+    assert len(split_alternatives(candidates, found, votes, torch.tensor([True]), min_part=70)[2]) == 1  # the square's halves are too small
+    assert len(split_alternatives(candidates, found, votes, torch.tensor([False]), min_part=10)[2]) == 0  # an image not asked for
+    full = torch.ones_like(found)
+    assert len(split_alternatives(candidates, full, votes, torch.tensor([True]), min_part=10)[2]) == 0  # no empty row to put a part in
+
+
+def test_assignment_score_sums_the_chosen_pairs_log_probabilities():
+    logits = torch.tensor([[[0.0, 0.0, 5.0], [9.0, 0.0, 0.0], [3.0, 0.0, 2.0]]])
+    valid = torch.tensor([[True, False, True]])
+    extra = torch.tensor([[[0.5, 0.0, 0.0], [0.0, 0.0, 0.0], [0.0, 0.0, -1.0]]])
+    index, found = assign_slots(logits, valid, slots=3, extra=extra)
+    log_p = logits.log_softmax(-1) + extra
+    expected = sum(float(log_p[0, index[0, n], n]) for n in range(3) if found[0, n])
+    assert float(assignment_score(logits, index, found, extra)[0]) == pytest.approx(expected)
+    assert float(assignment_score(logits, index, torch.zeros_like(found))[0]) == 0.0
