@@ -356,14 +356,14 @@ PRESETS: dict[str, TrainConfig] = {
     # units of the diameter from ground-truth masks, with a warm-up and AdamW; objects found by a class-agnostic
     # foreground and centre votes, named by the crop branch (rows S); 46 epochs on crops at the true masks, then
     # 20 on the objects it finds itself (row F4), named by the crop classifier and the origin heatmap together (row F5),
-    # each pose read from 4 rolled crops (row F7), its depth blended with the z-map's (row B3), a candidate split where
+    # each pose read from 8 rolled crops (rows F7, R7), its depth blended with the z-map's (row B3), a candidate split where
     # two objects' votes fused (row R6);
     # 66 epochs take about 53 minutes on 2 cores with AMX (bf16), an estimated 2.8 hours on 2 AVX2 cores (fp32:
     # precision="auto"; docs/training.md)
     "cpu": TrainConfig(
         model=CaretConfig(width=16, refine_channels=48, roi_size=16, branch_channels=32, point_features=128, hidden=128,
                           rotation_input="crop", translation_input="crop", crop=CropRotationConfig(bins=512), segmentation="foreground",
-                          heat_naming=4.0, test_rolls=4, zmap_depth=0.75, split_merged=True),
+                          heat_naming=4.0, test_rolls=8, zmap_depth=0.75, split_merged=True),
         epochs=66, frames_per_epoch=500, batch_size=16, lr=1e-3, first_stage_epochs=0, workers=2, num_points=256,
         canonical_points=96, precision="auto", channels_last=True, rotation_loss="diameter", crop_repeats=2,
         crop_masks="matched", true_crop_epochs=46, warmup_steps=200, weight_decay=1e-4,
