@@ -216,36 +216,43 @@ def _densest_votes(foreground: Tensor, votes: Tensor, count: int, cell: int, min
     return centres, valid
 
 
-def split_in_two(votes: Tensor, mask: Tensor, iterations: int = 10) -> Tensor:
+def split_in_two(votes: Tensor, mask: Tensor, min_separation: float = 0.0, iterations: int = 10) -> Tensor:
     """Split one candidate in two by its pixels' centre votes: 2-means over the votes (Lloyd's steps from the vote
     farthest from their mean and the vote farthest from that one), for two objects whose votes fused into one centre.
 
     Args:
         votes: (2, h, w) ``(u, v)`` centre votes, pixels (:func:`centre_votes`).
         mask: (h, w) bool, the candidate.
+        min_separation: the least distance (pixels) between the two clusters' mean votes: one object's votes,
+            which spread where they fall short of its centre, part less than two objects' do.
         iterations: Lloyd's steps at most.
 
     Returns:
         (h, w) bool, the pixels of ``mask`` in the second cluster (the one around the farther start); empty where the
-        votes do not part (fewer than two distinct votes).
+        votes do not part (fewer than two distinct votes, or means closer than ``min_separation``).
     """
+    if iterations < 1:
+        raise ValueError(f"iterations must be at least 1, not {iterations}")
     points = votes.permute(1, 2, 0)[mask]  # (P, 2)
     part = torch.zeros_like(mask)
     if len(points) < 2:
         return part
     a = points[(points - points.mean(0)).norm(dim=1).argmax()]
     b = points[(points - a).norm(dim=1).argmax()]
-    second = torch.zeros(len(points), dtype=torch.bool, device=mask.device)
     for _ in range(iterations):
         second = (points - b).norm(dim=1) < (points - a).norm(dim=1)
         if second.all() or not second.any():
             return part
         a, b = points[~second].mean(0), points[second].mean(0)
+    if (a - b).norm() < min_separation:
+        return part
     part[mask] = second
     return part
 
 
-def split_alternatives(candidates: Tensor, valid: Tensor, votes: Tensor, images: Tensor, min_part: int) -> tuple[Tensor, Tensor, Tensor]:
+def split_alternatives(
+    candidates: Tensor, valid: Tensor, votes: Tensor, images: Tensor, min_part: int, min_separation: float = 0.0
+) -> tuple[Tensor, Tensor, Tensor]:
     """Every way of splitting one candidate of an image in two (:func:`split_in_two`), for images whose objects
     outnumber their candidates (two touching objects' votes fused into one centre).
 
@@ -256,6 +263,7 @@ def split_alternatives(candidates: Tensor, valid: Tensor, votes: Tensor, images:
         votes: (B, 2, h, w) centre votes, pixels (:func:`centre_votes`).
         images: (B,) bool, the images to split candidates of (each needs an empty row: ``valid`` not all True).
         min_part: fewest pixels each part of a split must have.
+        min_separation: :func:`split_in_two`'s, pixels.
 
     Returns:
         ``alternatives`` (A, M, h, w) bool, their ``valid`` (A, M) bool and ``image`` (A,) int64, the image each
@@ -265,7 +273,7 @@ def split_alternatives(candidates: Tensor, valid: Tensor, votes: Tensor, images:
     for b in (images & ~valid.all(1)).nonzero()[:, 0].tolist():
         free = int((~valid[b]).nonzero()[0, 0])
         for m in valid[b].nonzero()[:, 0].tolist():
-            part = split_in_two(votes[b], candidates[b, m])
+            part = split_in_two(votes[b], candidates[b, m], min_separation)
             if min(int(part.sum()), int((candidates[b, m] & ~part).sum())) < min_part:
                 continue
             alternative, alternative_ok = candidates[b].clone(), valid[b].clone()
@@ -319,8 +327,7 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int, extra: Tens
         ``index`` (B, N) the candidate of each slot (0 where none) and ``found`` (B, N) bool.
     """
     B = category_logits.shape[0]
-    log_p = _naming_log_p(category_logits, slots, extra)
-    log_p = np.nan_to_num(log_p.detach().cpu().numpy(), nan=-1e9, neginf=-1e9)  # a diverged model
+    log_p = _naming_log_p(category_logits, slots, extra).detach().cpu().numpy()
     keep = valid.cpu().numpy()
     index, found = np.zeros((B, slots), dtype=np.int64), np.zeros((B, slots), dtype=bool)
     for b in range(B):
@@ -335,12 +342,22 @@ def assign_slots(category_logits: Tensor, valid: Tensor, slots: int, extra: Tens
 def _naming_log_p(category_logits: Tensor, slots: int, extra: Tensor | None) -> Tensor:
     """:func:`assign_slots`'s scores of each (candidate, slot) pair: (B, M, N [+ 1]) logits -> (B, M, slots)."""
     log_p = category_logits.float().log_softmax(-1)[..., :slots]
-    return log_p if extra is None else log_p + extra.float()
+    log_p = log_p if extra is None else log_p + extra.float()
+    return torch.nan_to_num(log_p, nan=-1e9, neginf=-1e9)  # a diverged model: no pair preferred, none NaN
 
 
 def assignment_score(category_logits: Tensor, index: Tensor, found: Tensor, extra: Tensor | None = None) -> Tensor:
-    """The summed score of an assignment of :func:`assign_slots` (the same arguments, its ``index`` and ``found``
-    (B, N)): (B,) float32, the log-probability of the slots' names (found slots only)."""
+    """The summed score of an assignment of :func:`assign_slots`: how likely the slots' names are.
+
+    Args:
+        category_logits: (B, M, N) or (B, M, N + 1) logits, as :func:`assign_slots` takes them.
+        index: (B, N) the candidate of each slot and ``found`` (B, N) bool, as :func:`assign_slots` returns them.
+        extra: (B, M, N) the other cues' scores :func:`assign_slots` added, if any.
+
+    Returns:
+        (B,) float32: the summed log-probabilities (plus ``extra``) of the found slots' pairs (0 where none is found;
+        -1e9 a pair for a diverged model's NaN logits).
+    """
     log_p = _naming_log_p(category_logits, index.shape[1], extra)  # (B, M, N)
     chosen = log_p.gather(1, index[:, None]).squeeze(1)  # (B, N): slot n's score of its candidate
     return torch.where(found, chosen, torch.zeros_like(chosen)).sum(1)

@@ -39,6 +39,10 @@ SPLIT_MIN_PART = 24
 """``CaretConfig.split_merged``: the fewest pixels (H/2; 96 of the image) in each part of a split candidate, about the
 smallest object a candidate stands for."""
 
+SPLIT_MIN_SEPARATION = 2.5
+"""``CaretConfig.split_merged``: the least distance (pixels at H/2) between the mean votes of a split's two parts. On
+val_known the 5 of 39 splits under it parted one object, none two (docs/training.md, row R6)."""
+
 
 @dataclass(frozen=True)
 class CaretConfig:
@@ -102,7 +106,8 @@ class CaretConfig:
             image holds one object per category; two touching objects' votes fused into one centre) has one of its
             candidates split in two by 2-means over the pixels' centre votes (:func:`caret.instances.split_in_two`),
             each candidate in turn, and keeps the split whose naming scores highest, until the slots are filled or no
-            candidate splits into parts of :data:`SPLIT_MIN_PART` pixels (docs/training.md, row R6). Inference only.
+            candidate splits into parts of :data:`SPLIT_MIN_PART` pixels whose votes lie :data:`SPLIT_MIN_SEPARATION`
+            apart (docs/training.md, row R6). Inference only.
     """
 
     num_categories: int = 4
@@ -496,23 +501,28 @@ class CaRET(nn.Module):
         ``"category"``: the category's pixels (:func:`caret.decode.category_masks`). ``"foreground"``: the
         foreground split into objects by their centre votes (:func:`caret.instances.group_instances`, up to
         ``N + 2`` candidates), each candidate's crop classified, and each slot given its most likely candidate
-        (:func:`caret.instances.assign_slots`; with ``heat_naming``, the heatmap's vote added).
+        (:func:`caret.instances.assign_slots`; with ``heat_naming``, the heatmap's vote added). With ``split_merged``,
+        an image with fewer candidates than slots has its candidates split (:func:`caret.instances.split_alternatives`)
+        and named again, keeping the split whose names score highest, one round per missing candidate.
         """
         if self.config.segmentation == "category":
             return category_masks(out["seg_logits"].detach())
         candidates, valid = self.candidates(out, slots)
         heat = out["heatmap_logits"].detach()
-        index, found, score = self._name_candidates(images, heat, K, candidates, valid, slots)
+        index, found, _ = self._name_candidates(images, heat, K, candidates, valid, slots)
         if self.config.split_merged:
+            candidates, valid = candidates.clone(), valid.clone()  # changed in place below
             votes = centre_votes(out["offsets"].detach())
             for _ in range(slots):  # one candidate more per round, in the images whose objects outnumber them
-                alternatives, alternative_valid, image = split_alternatives(candidates, valid, votes, valid.sum(1) < slots, SPLIT_MIN_PART)
+                short = valid.sum(1) < slots
+                alternatives, alternative_valid, image = split_alternatives(candidates, valid, votes, short, SPLIT_MIN_PART, SPLIT_MIN_SEPARATION)
                 if len(image) == 0:
                     break
-                a_index, a_found, a_score = self._name_candidates(images[image], heat[image], K[image], alternatives, alternative_valid, slots)
-                for b in image.unique().tolist():  # each image keeps the split whose names score highest
-                    a = int(torch.where(image == b, a_score, torch.full_like(a_score, -math.inf)).argmax())
-                    candidates[b], valid[b], index[b], found[b] = alternatives[a], alternative_valid[a], a_index[a], a_found[a]
+                named = self._name_candidates(images[image], heat[image], K[image], alternatives, alternative_valid, slots)
+                for b in image.unique().tolist():  # each image keeps its split whose names score highest
+                    own = (image == b).nonzero()[:, 0]
+                    a = int(own[named[2][own].argmax()])
+                    candidates[b], valid[b], index[b], found[b] = alternatives[a], alternative_valid[a], named[0][a], named[1][a]
         masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
         return masks & found[..., None, None]
 

@@ -261,8 +261,8 @@ def inference_override(config: TrainConfig, *settings: str) -> TrainConfig:
 
     Raises:
         CaretError: for an unknown field or a bad value (as :func:`override`), any other field (its value is fixed
-            by the weights: retrain instead), or ``model.heat_naming`` / ``model.foreground_opening`` on a model
-            without a foreground.
+            by the weights: retrain instead), or ``model.heat_naming`` / ``model.foreground_opening`` /
+            ``model.split_merged`` on a model without a foreground.
     """
     for setting in settings:
         name = setting.partition("=")[0]

@@ -332,34 +332,51 @@ def test_heat_naming_lets_the_heatmap_name_the_candidates(tiny, monkeypatch):
 
 def test_split_merged_parts_two_objects_whose_votes_fused_into_one_candidate(tiny, monkeypatch):
     """split_merged: an image with fewer candidates than slots has a candidate split by its votes, so the two
-    touching objects of one candidate get a slot each; the other objects' candidates stay as they were."""
+    touching objects of one candidate get a slot each (two rounds for two such pairs); the other candidates, and the
+    images with candidates enough, stay as they were."""
     with pytest.raises(ValueError, match="segmentation='foreground'"):
         replace(CONFIG, split_merged=True)
-    batch = first_batch(tiny)
-    B, N = batch["image"].shape[0], CONFIG.num_categories
+    batch = first_batch(tiny, count=3)
+    N = CONFIG.num_categories
+    assert N == 4
     h = w = batch["image"].shape[-1] // 2
-    labels = torch.full((B, h, w), -1)
-    labels[:, 4:14, 4:14], labels[:, 4:14, 14:26] = 0, 1  # two touching objects
-    for n in range(2, N):  # and N - 2 lone squares: N objects
-        labels[:, 36:44, 8 * n : 8 * n + 6] = n
+    labels = torch.full((3, h, w), -1)
+    pairs = {0: [(0, 1)], 1: [(0, 1), (2, 3)], 2: []}  # image 0: one pair and two squares; 1: two pairs; 2: four squares
+    for b, fused in pairs.items():
+        for n in range(N):
+            if any(n in pair for pair in fused):
+                row, left = (4, 4 + 10 * (n % 2)) if n < 2 else (30, 4 + 10 * (n % 2))
+                labels[b, row : row + 10, left : left + 10 + 2 * (n % 2)] = n  # touching its pair's other half
+            else:
+                labels[b, 50:58, 8 * n + 2 : 8 * n + 8] = n
     offsets, _ = centroid_offsets(labels)
-    offsets = offsets * torch.where(labels <= 1, 0.3, 1.0)[:, None]  # the pair's votes fall short of their centroids
-    pair = (labels == 0) | (labels == 1)
-    rows = [pair] + [labels == n for n in range(2, N)] + [torch.zeros_like(pair)] * 3  # N - 1 candidates of N + 2
-    candidates = torch.stack(rows, 1)
-    out = {"offsets": offsets, "heatmap_logits": torch.zeros(B, N, h // 4, w // 4)}
+    fused_pixels = torch.zeros_like(labels, dtype=torch.bool)
+    rows = []
+    for b, fused in pairs.items():
+        masks = [(labels[b] == i) | (labels[b] == j) for i, j in fused]
+        masks += [labels[b] == n for n in range(N) if not any(n in pair for pair in fused)]
+        for i, j in fused:
+            fused_pixels[b] |= (labels[b] == i) | (labels[b] == j)
+        rows.append(torch.stack(masks + [torch.zeros(h, w, dtype=torch.bool)] * (N + 2 - len(masks))))
+    candidates = torch.stack(rows)  # (3, N + 2, h, w)
+    offsets = offsets * torch.where(fused_pixels, 0.8, 1.0)[:, None]  # the pairs' votes fall short of their centroids
+    out = {"offsets": offsets, "heatmap_logits": torch.zeros(3, N, h // 4, w // 4)}
     masks = {}
     for split in (False, True):
+        torch.manual_seed(0)  # the same (untrained) classifier for both readings
         model = CaRET(replace(CONFIG, segmentation="foreground", split_merged=split)).eval()
-        monkeypatch.setattr(model, "candidates", lambda out, slots: (candidates.clone(), candidates.flatten(2).any(-1)))
+        monkeypatch.setattr(model, "candidates", lambda out, slots: (candidates, candidates.flatten(2).any(-1)))
+        before = candidates.clone()
         with torch.no_grad():
             masks[split] = model.object_masks(batch["image"], out, batch["K"], N)
-    assert masks[False].flatten(2).any(-1).sum(1).tolist() == [N - 1] * B  # the pair is one slot's mask, a slot is empty
-    for b in range(B):
-        for j in range(N):  # with the split every object is one slot's mask, the pair's two parted
-            truth = labels[b] == j
+        assert torch.equal(candidates, before)  # the first stage's candidates are left as they were
+    assert masks[False].flatten(2).any(-1).sum(1).tolist() == [3, 2, 4]  # a pair is one slot's mask, slots stay empty
+    assert torch.equal(masks[True][2], masks[False][2])  # candidates enough: no split
+    for b in range(3):
+        for n in range(N):  # with the split every object is one slot's mask, each pair's two parted
+            truth = labels[b] == n
             iou = (masks[True][b] & truth).flatten(1).sum(1) / (masks[True][b] | truth).flatten(1).sum(1)
-            assert iou.max() > (0.9 if j <= 1 else 0.999), (b, j, iou)
+            assert iou.max() > (0.9 if fused_pixels[b][truth].any() else 0.999), (b, n, iou)
 
 
 def test_object_masks_classify_as_at_test_time_inside_a_training_step(tiny):

@@ -196,7 +196,7 @@ def test_comparison_table_places_ours_beside_the_thesis():
 
 def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path, capsys):
     """``evaluate --set`` and ``export --set`` take the fields that do not change the weights (heat_naming,
-    foreground_opening), and
+    foreground_opening, split_merged), and
     refuse the others; a checkpoint of another caret version is a clear error."""
     from caret.cli import _INFERENCE_FIELDS
     from caret.crop_rotation import CropRotationConfig
@@ -232,7 +232,13 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     with pytest.raises(CheckpointError, match=r"differs in \['model.foreground_opening'\]"):
         load_checkpoint(tmp_path / "named.pt", inference_override(named, "model.foreground_opening=5"))
     assert load_model(checkpoint, torch.device("cpu"), ["model.foreground_opening=5"])[0].config.foreground_opening == 5
-    for setting in ("model.heat_naming=2", "model.foreground_opening=5"):
+    load_checkpoint(tmp_path / "matched.pt", inference_override(matched, "model.split_merged=true"))  # it names no objects
+    with pytest.raises(CheckpointError, match=r"differs in \['model.split_merged'\]"):
+        load_checkpoint(tmp_path / "predicted.pt", inference_override(predicted, "model.split_merged=true"))
+    assert load_model(checkpoint, torch.device("cpu"), ["model.split_merged=true"])[0].config.split_merged
+    with pytest.raises(CaretError, match="expected bool"):
+        inference_override(config, "model.split_merged=1")
+    for setting in ("model.heat_naming=2", "model.foreground_opening=5", "model.split_merged=true"):
         with pytest.raises(CaretError, match="foreground models only"):
             inference_override(PRESETS["smoke"], setting)
     assert inference_override(config, "model.foreground_opening=5").model.foreground_opening == 5

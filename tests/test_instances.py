@@ -226,6 +226,10 @@ def test_split_in_two_parts_two_objects_whose_votes_fused():
     assert max(ious[0], ious[1]) > 0.95 and max(ious[2], ious[3]) > 0.95  # each part is one object
     exact, _ = centroid_offsets(labels)
     assert not split_in_two(centre_votes(exact)[0], labels[0] == 0).any()  # one object's votes agree: no split
+    short = centre_votes(exact * 0.8)[0]  # one object's votes a little short: they spread over 2 pixels
+    assert split_in_two(short, labels[0] == 0).any()  # 2-means parts any spread...
+    assert not split_in_two(short, labels[0] == 0, min_separation=2.5).any()  # ...into means under 2.5 pixels apart
+    assert torch.equal(split_in_two(centre_votes(shrunk)[0], pair, min_separation=2.5), part)  # two objects' are farther
 
 
 def test_split_alternatives_split_each_candidate_of_an_image_short_of_objects():
