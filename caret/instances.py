@@ -145,7 +145,8 @@ def centre_votes(offsets: Tensor) -> Tensor:
         (B, 2, h, w) float32 ``(u, v)`` pixels of the same resolution.
     """
     h, w = offsets.shape[-2:]
-    v, u = torch.meshgrid(torch.arange(h, device=offsets.device, dtype=torch.float32), torch.arange(w, device=offsets.device, dtype=torch.float32), indexing="ij")
+    grid = dict(device=offsets.device, dtype=torch.float32)
+    v, u = torch.meshgrid(torch.arange(h, **grid), torch.arange(w, **grid), indexing="ij")
     return torch.stack((u, v), 0) + offsets.float() * OFFSET_UNIT
 
 

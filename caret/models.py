@@ -526,7 +526,9 @@ class CaRET(nn.Module):
         masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
         return masks & found[..., None, None]
 
-    def _name_candidates(self, images: Tensor, heat: Tensor, K: Tensor, candidates: Tensor, valid: Tensor, slots: int) -> tuple[Tensor, Tensor, Tensor]:
+    def _name_candidates(
+        self, images: Tensor, heat: Tensor, K: Tensor, candidates: Tensor, valid: Tensor, slots: int
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """Each slot's candidate (:func:`caret.instances.assign_slots` over the crop classifier's names of the
         candidates (B, M, H/2, W/2), with ``heat_naming`` the heatmap ``heat``'s vote added): ``index``, ``found``
         (B, N) and the assignment's summed log-probability ``score`` (B,)."""
