@@ -511,20 +511,31 @@ class CaRET(nn.Module):
         heat = out["heatmap_logits"].detach()
         index, found, _ = self._name_candidates(images, heat, K, candidates, valid, slots)
         if self.config.split_merged:
-            candidates, valid = candidates.clone(), valid.clone()  # changed in place below
-            votes = centre_votes(out["offsets"].detach())
-            for _ in range(slots):  # one candidate more per round, in the images whose objects outnumber them
-                short = valid.sum(1) < slots
-                alternatives, alternative_valid, image = split_alternatives(candidates, valid, votes, short, SPLIT_MIN_PART, SPLIT_MIN_SEPARATION)
-                if len(image) == 0:
-                    break
-                named = self._name_candidates(images[image], heat[image], K[image], alternatives, alternative_valid, slots)
-                for b in image.unique().tolist():  # each image keeps its split whose names score highest
-                    own = (image == b).nonzero()[:, 0]
-                    a = int(own[named[2][own].argmax()])
-                    candidates[b], valid[b], index[b], found[b] = alternatives[a], alternative_valid[a], named[0][a], named[1][a]
+            candidates, index, found = self._split_short_images(images, heat, K, out["offsets"].detach(), candidates, valid, index, found)
         masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
         return masks & found[..., None, None]
+
+    def _split_short_images(
+        self, images: Tensor, heat: Tensor, K: Tensor, offsets: Tensor, candidates: Tensor, valid: Tensor, index: Tensor, found: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """``split_merged``: in the images with fewer ``valid`` candidates (B, M) than slots, one candidate more per
+        round, the split (:func:`caret.instances.split_alternatives`) whose names score highest; returns new
+        ``candidates`` (B, M, H/2, W/2), ``index`` and ``found`` (B, N) (the arguments are left as they were)."""
+        slots = index.shape[1]
+        candidates, valid, index, found = candidates.clone(), valid.clone(), index.clone(), found.clone()
+        votes = centre_votes(offsets)
+        for _ in range(slots):
+            alternatives, alternative_valid, image = split_alternatives(
+                candidates, valid, votes, valid.sum(1) < slots, SPLIT_MIN_PART, SPLIT_MIN_SEPARATION
+            )
+            if len(image) == 0:
+                break
+            a_index, a_found, a_score = self._name_candidates(images[image], heat[image], K[image], alternatives, alternative_valid, slots)
+            for b in image.unique().tolist():
+                own = (image == b).nonzero()[:, 0]  # image b's alternatives
+                a = int(own[a_score[own].argmax()])
+                candidates[b], valid[b], index[b], found[b] = alternatives[a], alternative_valid[a], a_index[a], a_found[a]
+        return candidates, index, found
 
     def _name_candidates(
         self, images: Tensor, heat: Tensor, K: Tensor, candidates: Tensor, valid: Tensor, slots: int

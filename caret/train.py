@@ -246,7 +246,8 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
         raise CaretError(f"--set {' '.join(settings)}: {error}") from None
 
 
-INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls", "model.foreground_opening", "model.zmap_depth", "model.split_merged")
+INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls", "model.foreground_opening", "model.zmap_depth",
+                    "model.split_merged")
 """Config fields that change how a trained network's outputs are read, not what its weights are: ``evaluate`` and
 ``export`` take them in ``--set`` (:func:`inference_override`). Where training reads them too, a run does not
 resume across them (:data:`_RESUMABLE_ACROSS`)."""
