@@ -11,8 +11,9 @@ as in training (:func:`caret.crop_rotation.make_crops`).
 
 ``python -m caret train-branches --init CHECKPOINT`` runs :func:`train_branches`. It writes a training checkpoint
 (``out/last.pt``) that ``evaluate`` and ``export`` read and ``--resume`` continues; the model's config, epoch and
-training logs stay those of the checkpoint it started from (with ``unmasked``, only its crop config changes: the
-crop encoders then read the image unmasked beside the mask, :func:`with_unmasked_crops`).
+training logs stay those of the checkpoint it started from (with ``unmasked`` or ``mask_head``, only its crop config
+changes: the crop encoders then read the image unmasked beside the mask, :func:`with_unmasked_crops`, or the crop
+translation grows a mask head, :func:`with_mask_head`).
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from caret.crop_rotation import CropRotationConfig, CropRotationNet, branch_loss, rotation_errors_deg, widen_stem
+from caret.crop_rotation import CropRotationConfig, CropRotationNet, branch_loss, crop_mask_target, mask_loss, rotation_errors_deg, widen_stem
 from caret.crops import camera_to_crop, crop_to_camera, decode_translation, encode_translation, object_extent
 from caret.dataset import resize_labels
 from caret.decode import boxes_from_masks, scale_boxes
@@ -67,6 +68,7 @@ class BranchTrainingConfig:
     seed: int = 1  # of the batches, their jitter and rolls
     precision: str = "fp32"  # caret.runtime.PRECISIONS; rows B ran in fp32 (the 2-core AMD machine has no native bf16)
     unmasked: bool = False  # widen the crop encoders to read the crop's image unmasked beside the mask (CropRotationConfig.unmasked; row B10)
+    mask_head: bool = False  # give the crop translation a mask head, trained with it (CropRotationConfig.mask_head; row R10)
 
     def __post_init__(self):
         if self.batch_size < 1:
@@ -260,7 +262,8 @@ def branch_terms(model: CaRET, objects: ObjectSet, index: Tensor, crops: Tensor,
     Returns:
         Scalars: ``rotation`` (the branch's own loss, :func:`branch_loss`) and ``category`` (cross entropy) where
         ``"rotation"`` is in ``parts``; ``translation`` (L1 of the crop translation's code, over the objects whose
-        origin lies in their crop) where ``"translation"`` is.
+        origin lies in their crop) where ``"translation"`` is, and with a mask head ``mask`` (:func:`mask_loss` against
+        the object's true visible mask in the crop, :func:`caret.crop_rotation.crop_mask_target`).
     """
     device = crops.device
     g = branch_targets(model, objects, index, R_crop_cam, K_crop)
@@ -273,8 +276,17 @@ def branch_terms(model: CaRET, objects: ObjectSet, index: Tensor, crops: Tensor,
                                         objects.symmetric[index].to(device), g["axis"])  # fmt: skip
         terms["category"] = F.cross_entropy(out["category_logits"].float(), category)
     if "translation" in parts:
+        mask_head = model.crop_translation.mask_head is not None
         with autocast(device, precision):
-            code = model.crop_translation(crops, category, g["signature"]).float()
+            if mask_head:
+                code, mask_logits = model.crop_translation.code_and_mask(crops, category, g["signature"])
+            else:
+                code = model.crop_translation(crops, category, g["signature"])
+        code = code.float()
+        if mask_head:
+            target = crop_mask_target(objects.owners, objects.frame[index], objects.gt[index], R_crop_cam.cpu(), K_crop.cpu(), objects.K[index],
+                                      model.config.crop.crop_size)  # fmt: skip
+            terms["mask"] = mask_loss(mask_logits, target.to(device))
         usable = torch.isfinite(g["code"]).all(-1) & (g["code"][..., :2].abs() <= 1).all(-1)
         terms["translation"] = (code[usable] - g["code"][usable]).abs().sum(-1).mean() if bool(usable.any()) else code.sum() * 0
     return terms
@@ -287,13 +299,15 @@ def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = N
     Returns:
         Empty for an empty subset; else per category: ``rotation`` the median rotation error (degrees; bottle: its symmetry axis),
         ``translation_cm`` the median error of the object's origin, ``named`` the % of crops the category head
-        names right.
+        names right; with a mask head ``mask_iou``, the median IoU of its mask (probability > 0.5) with the true one
+        in the crop (cells more than half covered).
     """
     device = next(model.parameters()).device
     every = torch.arange(len(objects)) if subset is None else subset
     if not len(every):
         return {}
-    R_err, t_err, right = [], [], []
+    R_err, t_err, right, iou = [], [], [], []
+    mask_head = model.crop_translation.mask_head is not None
     for start in range(0, len(every), batch_size):
         index = every[start : start + batch_size]
         crops, R_crop_cam, K_crop = (x.to(device) for x in objects.crops(index, model.config.crop))
@@ -302,7 +316,15 @@ def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = N
         category = objects.category[index].to(device)
         with evaluating(model.crop_branch), evaluating(model.crop_translation), autocast(device, precision):
             out = model.crop_branch(crops, category, g["signature"])
-            code = model.crop_translation(crops, category, g["signature"]).float()
+            if mask_head:
+                code, mask_logits = model.crop_translation.code_and_mask(crops, category, g["signature"])
+                truth = crop_mask_target(objects.owners, objects.frame[index], objects.gt[index], R_crop_cam.cpu(), K_crop.cpu(), objects.K[index],
+                                         model.config.crop.crop_size) > 0.5  # fmt: skip
+                predicted = (mask_logits > 0).cpu()
+                iou.append((predicted & truth).sum((1, 2)) / (predicted | truth).sum((1, 2)).clamp_min(1))
+            else:
+                code = model.crop_translation(crops, category, g["signature"])
+            code = code.float()
         R_cam_canon = crop_to_camera(CropRotationNet.best(out).float(), R_crop_cam)
         t_cam_canon = decode_translation(code, R_crop_cam, K_crop, g["extent"], model.config.crop.crop_size)
         T_cam_obj = make_transform(R_cam_canon, t_cam_canon) @ g["T_canon_obj"]
@@ -316,6 +338,8 @@ def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = N
         if bool(sel.any()):
             row[name] = {"rotation": round(float(R_err[sel].median()), 1), "translation_cm": round(float(t_err[sel].median()), 2),
                          "named": round(float(right[sel].double().mean()) * 100, 1)}  # fmt: skip
+            if iou:
+                row[name]["mask_iou"] = round(float(torch.cat(iou)[sel].median()), 3)
     return row
 
 
@@ -360,6 +384,19 @@ def with_unmasked_crops(model: CaRET, train_config: TrainConfig) -> tuple[CaRET,
     wide.load_state_dict(state)
     device = next(model.parameters()).device
     return wide.to(device).eval(), dataclasses.replace(train_config, model=model_config)
+
+
+def with_mask_head(model: CaRET, train_config: TrainConfig) -> tuple[CaRET, TrainConfig]:
+    """The same model with a mask head on the crop translation's encoder (``CropRotationConfig.mask_head``), freshly
+    initialised; every other weight and buffer is ``model``'s, so it reads poses exactly as ``model`` did. Returns the
+    model (on ``model``'s device, in eval mode) and ``train_config`` with the changed model config."""
+    model_config = dataclasses.replace(model.config, crop=dataclasses.replace(model.config.crop, mask_head=True))
+    grown = CaRET(model_config)
+    missing, unexpected = grown.load_state_dict(model.state_dict(), strict=False)
+    if unexpected or not all(".mask_head." in key for key in missing):
+        raise CaretError(f"could not add a mask head: the model's weights do not fit (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    device = next(model.parameters()).device
+    return grown.to(device).eval(), dataclasses.replace(train_config, model=model_config)
 
 
 def _check_model(model: CaRET, config: BranchTrainingConfig, init: str | Path) -> None:
@@ -438,6 +475,8 @@ def train_branches(
         model, train_config, state = load_model(init, device)
         if config.unmasked and not model.config.crop.unmasked:
             model, train_config = with_unmasked_crops(model, train_config)
+        if config.mask_head and not model.config.crop.mask_head:
+            model, train_config = with_mask_head(model, train_config)
         run = {**record, "step": 0, "crops_seen": 0, "seconds": 0.0, "finished": False, "sums": {}, "steps_summed": 0, "log": []}
     _check_model(model, config, init)
     out.mkdir(parents=True, exist_ok=True)  # before the minutes of reading and candidates, so a bad --out shows at once

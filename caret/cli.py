@@ -333,7 +333,7 @@ def _train_branches(args: argparse.Namespace) -> int:
 
     config = BranchTrainingConfig(crops=args.crops, seconds=args.seconds, batch_size=args.batch_size, lr=args.lr, own_masks=args.own_masks,
                                   eval_every=args.eval_every, parts=tuple(args.parts.split(",")), seed=args.seed, precision=args.precision,
-                                  unmasked=args.unmasked)  # fmt: skip
+                                  unmasked=args.unmasked, mask_head=args.mask_head)  # fmt: skip
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out)
     if out.exists() and not out.is_dir():
@@ -364,6 +364,8 @@ def _add_train_branches(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=SEED, default=1)
     p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="the forward passes' autocast (rows B ran in fp32)")
     p.add_argument("--unmasked", action="store_true", help="widen the crop encoders to read the image unmasked beside the mask (row B10)")
+    p.add_argument("--mask-head", action="store_true",
+                   help="give the crop translation a head that predicts the object's mask in the crop, trained with it (row R10)")
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many steps in all (resume later)")
     p.add_argument("--quiet", action="store_true")
@@ -415,6 +417,7 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
 
 _INFERENCE_FIELDS = (  # caret.train.INFERENCE_FIELDS, without importing torch here (a test keeps them equal)
     "model.heat_naming", "model.test_rolls", "model.foreground_opening", "model.zmap_depth", "model.split_merged",
+    "model.refine_masks",
 )
 
 

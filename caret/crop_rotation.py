@@ -58,6 +58,11 @@ class CropRotationConfig:
             that stand in for no object (distractors, fragments, duplicates; :func:`caret.instances.match_to_truth`
             with ``TrainConfig.crop_masks == "matched"``), so that a slot prefers a real object (with ``classify``; CaRET
             sets ``classify`` with ``segmentation == "foreground"``).
+        mask_head: the crop translation's encoder also predicts the object's visible mask in the crop, at ``S / 4``
+            (:class:`CropMaskHead`; trained by ``train-branches --mask-head`` against the true mask in the crop, whatever
+            mask the crop was cut at; ``train``'s steps leave it as it is), from which CaRET's ``refine_masks`` takes
+            the objects' masks again (docs/training.md, row R10; ``False`` in every preset, so the thesis's method is
+            unchanged).
         namer: a second encoder and classifier, with a "no object" class, that name the candidates once it is
             started (:meth:`CropRotationNet.start_namer`: a copy of the crop branch's encoder and classifier),
             trained alone on the model's own candidates (``TrainConfig.naming_epochs``) while the rotation's
@@ -83,6 +88,7 @@ class CropRotationConfig:
     classify: bool = False
     reject: bool = False
     namer: bool = False
+    mask_head: bool = False
 
     def __post_init__(self):
         if self.crop_size < 16 or self.crop_size % 16:
@@ -128,6 +134,30 @@ class CropEncoder(nn.Module):
 
     def forward(self, crops: Tensor) -> Tensor:
         return self.mlp(self.stages(self.stem(crops)))
+
+    def features_and_maps(self, crops: Tensor) -> tuple[Tensor, list[Tensor]]:
+        """``(features (B, hidden), maps)``: the features and every stage's output, ``(B, w * 2^i, S / 2^(i+1), ...)``."""
+        maps, x = [], self.stem(crops)
+        for stage in self.stages:
+            x = stage(x)
+            maps.append(x)
+        return self.mlp(x), maps
+
+
+class CropMaskHead(nn.Module):
+    """``maps`` of :meth:`CropEncoder.features_and_maps` -> ``logits (B, S/4, S/4)``: which crop cells show the
+    object (its visible pixels), from the ``S/4`` stage and the ``S/8`` one upsampled beside it."""
+
+    def __init__(self, config: CropRotationConfig):
+        super().__init__()
+        w = config.width
+        self.layers = nn.Sequential(nn.Conv2d(2 * w + 4 * w, 2 * w, 3, padding=1, bias=False), nn.BatchNorm2d(2 * w), nn.ReLU(inplace=True),
+                                    nn.Conv2d(2 * w, 1, 1))  # fmt: skip
+
+    def forward(self, maps: list[Tensor]) -> Tensor:
+        quarter, eighth = maps[1], maps[2]  # (B, 2w, S/4, S/4), (B, 4w, S/8, S/8)
+        up = F.interpolate(eighth, size=quarter.shape[-2:], mode="bilinear", align_corners=False)
+        return self.layers(torch.cat((quarter, up), 1))[:, 0]
 
 
 def _with_signature(features: Tensor, signature: Tensor | None, config: CropRotationConfig) -> Tensor:
@@ -229,11 +259,52 @@ class CropTranslationNet(nn.Module):
         self.encoder = CropEncoder(config)
         features, N = config.hidden + config.signature_features, config.num_categories
         self.head = nn.Sequential(nn.Linear(features, config.hidden), nn.ReLU(inplace=True), nn.Linear(config.hidden, N * 3))
+        self.mask_head = CropMaskHead(config) if config.mask_head else None
 
     def forward(self, crops: Tensor, category: Tensor, signature: Tensor | None = None) -> Tensor:
-        features = _with_signature(self.encoder(crops), signature, self.config)
-        code = self.head(features).float().reshape(crops.shape[0], self.config.num_categories, 3)
-        return code[torch.arange(crops.shape[0], device=crops.device), category]
+        return self._code(self.encoder(crops), category, signature)
+
+    def code_and_mask(self, crops: Tensor, category: Tensor, signature: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """``(t_code (B, 3), mask_logits (B, S/4, S/4))`` from one pass of the encoder (needs ``config.mask_head``)."""
+        if self.mask_head is None:
+            raise ValueError("this crop translation has no mask head (CropRotationConfig.mask_head=False)")
+        features, maps = self.encoder.features_and_maps(crops)
+        return self._code(features, category, signature), self.mask_head(maps).float()
+
+    def _code(self, features: Tensor, category: Tensor, signature: Tensor | None) -> Tensor:
+        features = _with_signature(features, signature, self.config)
+        code = self.head(features).float().reshape(features.shape[0], self.config.num_categories, 3)
+        return code[torch.arange(features.shape[0], device=features.device), category]
+
+
+def crop_mask_target(owners: Tensor, frame: Tensor, gt: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor, crop_size: int) -> Tensor:
+    """The share of each ``4 x 4``-pixel cell of a crop that shows its object: :class:`CropMaskHead`'s target.
+
+    Args:
+        owners: ``(F, H, W)`` integer masks, the annotation visible at each pixel (-1: none); the truth, whatever
+            mask the crop was cut at.
+        frame, gt: ``(B,)`` each crop's frame and its object's index in ``owners``.
+        R_crop_cam, K_crop, K: ``(B, 3, 3)`` the crops' cameras (:func:`make_crops`) and the real one.
+        crop_size: S.
+
+    Returns:
+        ``(B, S/4, S/4)`` float in [0, 1].
+    """
+    visible = _object_mask(owners, frame, gt, crop_pixels(R_crop_cam, K_crop, K, crop_size))  # (B, S, S)
+    return F.avg_pool2d(visible.float()[:, None], 4)[:, 0]
+
+
+def _object_mask(owners: Tensor, frame: Tensor, gt: Tensor, pixels: Tensor) -> Tensor:
+    """``(B, h, w)`` bool: whether object ``gt`` (B,) of ``frame`` (B,) is visible at image pixels ``(B, h, w, 2)`` (nearest
+    pixel; outside the image nothing is, though :func:`caret.crops.sample_frames` reads 0 there, annotation 0's index)."""
+    nearest = pixels.round()
+    inside = ((nearest >= 0) & (nearest <= nearest.new_tensor(owners.shape[:0:-1]) - 1)).all(-1)  # owners (F, H, W): (W, H)
+    return (sample_frames(owners[..., None], frame, pixels, mode="nearest")[:, 0] == gt[:, None, None]) & inside
+
+
+def mask_loss(logits: Tensor, target: Tensor) -> Tensor:
+    """Binary cross-entropy of :class:`CropMaskHead`'s logits ``(B, s, s)`` against soft targets of the same shape (mean)."""
+    return F.binary_cross_entropy_with_logits(logits.float(), target.float())
 
 
 def anchor_rotations(count: int, candidates: int = 8192, seed: int = 0) -> Tensor:
@@ -327,7 +398,7 @@ def make_crops(
     if not images.is_floating_point():
         crops = crops / 255
     if config.masked:
-        mask = (sample_frames(owners[..., None], frame, pixels, mode="nearest")[:, 0] == gt[:, None, None]).to(crops.dtype)
+        mask = _object_mask(owners, frame, gt, pixels).to(crops.dtype)
         crops = torch.cat((crops * mask[:, None], mask[:, None], *((crops,) if config.unmasked else ())), 1)
     return crops, R_crop_cam, K_crop
 

@@ -136,12 +136,55 @@ def crop_pixels(R_crop_cam: Tensor, K_crop: Tensor, K: Tensor, size: int) -> Ten
     return (image[..., :2] / image[..., 2:]).reshape(B, size, size, 2)
 
 
+def image_to_crop(pixels: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
+    """Where image pixels fall in crops: the inverse of :func:`crop_pixels`.
+
+    Args:
+        pixels: ``(B, P, 2)`` image pixel coordinates ``(u, v)``, pixel centres at integers.
+        R_crop_cam, K_crop, K: ``(B, 3, 3)`` each crop's virtual camera and the real one.
+
+    Returns:
+        ``(B, P, 2)`` crop pixel coordinates (centres at integers) and ``(B, P)`` bool, whether the pixel's ray
+        points in front of the crop's camera (behind it the coordinates mean nothing).
+    """
+    rays_cam = backproject(pixels, torch.ones_like(pixels[..., 0]), K)  # (B, P, 3)
+    rays_crop = rays_cam @ R_crop_cam.transpose(-1, -2)  # row form of R_crop_cam @ r
+    image = rays_crop @ K_crop.transpose(-1, -2)
+    return image[..., :2] / image[..., 2:].clamp_min(1e-9), image[..., 2] > 0
+
+
 def sample_at(images: Tensor, pixels: Tensor, mode: str = "bilinear") -> Tensor:
     """Sample ``(B, C, H, W)`` maps at image pixel coordinates ``(B, h, w, 2)`` -> ``(B, C, h, w)`` (zeros outside)."""
     H, W = images.shape[-2:]
     scale = pixels.new_tensor([W, H])
     grid = (pixels + 0.5) / scale * 2 - 1  # grid_sample's [-1, 1] with align_corners=False: edges at +-1
     return F.grid_sample(images, grid.to(images.dtype), mode=mode, padding_mode="zeros", align_corners=False)
+
+
+def paste_crop_maps(maps: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor, crop_size: int, image_size: tuple[int, int],
+                    size: tuple[int, int]) -> tuple[Tensor, Tensor]:  # fmt: skip
+    """Maps predicted over crops, read back at the pixels of the image they were cut from.
+
+    Args:
+        maps: ``(B, s, s)`` a value per cell of each crop (``crop_size / s`` crop pixels a side), e.g. a mask's
+            probability.
+        R_crop_cam, K_crop, K: ``(B, 3, 3)`` the crops' cameras (:func:`crop_camera`) and the real one.
+        crop_size: the crops' side in pixels. image_size: ``(H, W)`` of the image ``K`` belongs to.
+        size: ``(h, w)`` the output's resolution (dividing ``(H, W)``), e.g. the object masks' ``H/2``.
+
+    Returns:
+        ``values`` ``(B, h, w)``, each crop's map bilinearly read at the output pixels' centres (0 outside it), and
+        ``inside`` ``(B, h, w)`` bool, whether the crop sees that pixel.
+    """
+    (H, W), (h, w), s = image_size, size, maps.shape[-1]
+    v, u = torch.meshgrid(torch.arange(h, dtype=K.dtype, device=K.device), torch.arange(w, dtype=K.dtype, device=K.device), indexing="ij")
+    fy, fx = H / h, W / w
+    pixels = torch.stack((u * fx + (fx - 1) / 2, v * fy + (fy - 1) / 2), -1).reshape(1, -1, 2).expand(len(maps), -1, -1)  # centres, H x W pixels
+    xy, ahead = image_to_crop(pixels, R_crop_cam, K_crop, K)  # (B, h * w, 2) crop pixels
+    inside = ahead & (xy >= -0.5).all(-1) & (xy <= crop_size - 0.5).all(-1)
+    cell = crop_size / s
+    values = sample_at(maps[:, None], ((xy - (cell - 1) / 2) / cell)[:, None])[:, 0, 0]  # (B, h * w); cells' centres at integers
+    return (values * inside).reshape(-1, h, w), inside.reshape(-1, h, w)
 
 
 def sample_frames(bank: Tensor, frame: Tensor, pixels: Tensor, mode: str = "bilinear") -> Tensor:

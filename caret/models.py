@@ -25,7 +25,7 @@ from torch import Tensor, nn
 
 from caret.blocks import BasicBlock, conv3x3
 from caret.crop_rotation import CropRotationConfig, CropRotationNet, CropTranslationNet, make_crops
-from caret.crops import crop_to_camera, decode_translation, object_extent
+from caret.crops import crop_to_camera, decode_translation, object_extent, paste_crop_maps
 from caret.decode import blend_depth, boxes_from_masks, category_masks, mean_depth, scale_boxes
 from caret.geometry import make_transform
 from caret.instances import (
@@ -108,6 +108,11 @@ class CaretConfig:
             each candidate in turn, and keeps the split whose naming scores highest, until the slots are filled or no
             candidate splits into parts of :data:`SPLIT_MIN_PART` pixels whose votes lie :data:`SPLIT_MIN_SEPARATION`
             apart (docs/training.md, row R6). Inference only.
+        refine_masks: with ``crop.mask_head``: each object's mask is taken again from the crop translation's mask
+            head, read on the crops cut at the mask found first (its ``test_rolls`` looks averaged where they see a
+            pixel; more than half likely, each pixel to one slot), and the crops are cut again at it before the
+            branches read them and the z-map is averaged over it (:meth:`CaRET.refined_masks`; docs/training.md, row
+            R10). A slot the head sees nothing of keeps its first mask. Inference only.
     """
 
     num_categories: int = 4
@@ -133,6 +138,7 @@ class CaretConfig:
     centre_head: bool = False
     fine_head: bool = False
     split_merged: bool = False
+    refine_masks: bool = False
 
     @property
     def zmap_weights(self) -> tuple[float, ...]:
@@ -174,6 +180,11 @@ class CaretConfig:
             raise ValueError("fine_head refines the foreground and its offsets: set segmentation='foreground' too")
         if self.split_merged and self.segmentation != "foreground":
             raise ValueError("split_merged splits the foreground's candidates: set segmentation='foreground' too")
+        if not isinstance(self.refine_masks, bool):
+            raise ValueError(f"refine_masks is true or false, not {self.refine_masks!r}")
+        if self.refine_masks and not (self.crop.mask_head and self.translation_input == "crop"):
+            raise ValueError("refine_masks reads the crop translation's mask head: set translation_input='crop' and crop.mask_head=true "
+                             "(train-branches --mask-head trains one)")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if isinstance(self.zmap_depth, list):  # read back from JSON
@@ -515,6 +526,30 @@ class CaRET(nn.Module):
         masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
         return masks & found[..., None, None]
 
+    def refined_masks(self, images: Tensor, masks: Tensor, K: Tensor, signature: Tensor) -> Tensor:
+        """``refine_masks``: each slot's mask (B, N, h, w) bool taken again from the crop translation's mask head.
+
+        The slot's ``test_rolls`` crops are cut at ``masks`` as the branches' would be; the head's probabilities are
+        read back at the mask's pixels (:func:`caret.crops.paste_crop_maps`) and averaged over the looks that see each
+        pixel; the new mask is where that exceeds one half, each pixel going to the slot most likely to hold it (the
+        masks stay disjoint, as visible masks are). Empty slots, and slots whose new mask is empty, keep ``masks``.
+        ``signature`` (B, N, F) is the slots' PointNet signature.
+        """
+        B, N, h, w = masks.shape
+        k = self.config.test_rolls
+        patches, R_crop_cam, K_crop = crop_inputs(images, masks, K, self.config.crop, repeats=k)  # (B, N * k, ...)
+        category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
+        _, logits = self.crop_translation.code_and_mask(patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1))
+        with torch.autocast(images.device.type, enabled=False):
+            probability, inside = paste_crop_maps(torch.sigmoid(logits.float()), R_crop_cam.flatten(0, 1).float(), K_crop.flatten(0, 1).float(),
+                                                  K.float().repeat_interleave(N * k, 0), self.config.crop.crop_size, images.shape[-2:], (h, w))  # fmt: skip
+        found = masks.flatten(2).any(-1)  # (B, N); an empty slot's crop is the whole image: it claims nothing
+        looks = inside.unflatten(0, (B, N, k)).sum(2)  # (B, N, h, w)
+        probability = probability.unflatten(0, (B, N, k)).sum(2) / looks.clamp_min(1) * found[..., None, None]
+        refined = (probability > 0.5) & (probability >= probability.amax(1, keepdim=True))  # a pixel to its likeliest slot
+        keep = found & refined.flatten(2).any(-1)
+        return torch.where(keep[..., None, None], refined, masks)
+
     def _split_short_images(
         self, images: Tensor, heat: Tensor, K: Tensor, offsets: Tensor, candidates: Tensor, valid: Tensor, index: Tensor, found: Tensor
     ) -> tuple[Tensor, Tensor, Tensor]:
@@ -617,6 +652,8 @@ class CaRET(nn.Module):
                 if K is None:
                     raise ValueError("CaRET with rotation_input='crop' needs K (or crops) in forward")
                 out["masks"] = self.object_masks(images, out, K, N)
+                if self.config.refine_masks:
+                    out["masks"] = self.refined_masks(images, out["masks"], K, signature)
                 crops = crop_inputs(images, out["masks"], K, self.config.crop, repeats=self.config.test_rolls)  # rolled evenly
             patches, R_crop_cam, K_crop = crops  # (B, N * k, ...): k crops of each category slot, slot-major
             k = patches.shape[1] // N

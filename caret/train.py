@@ -247,7 +247,7 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
 
 
 INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls", "model.foreground_opening", "model.zmap_depth",
-                    "model.split_merged")
+                    "model.split_merged", "model.refine_masks")
 """Config fields that change how a trained network's outputs are read, not what its weights are: ``evaluate`` and
 ``export`` take them in ``--set`` (:func:`inference_override`). Where training reads them too, a run does not
 resume across them (:data:`_RESUMABLE_ACROSS`)."""

@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from caret.branch_training import BranchTrainingConfig, own_candidates, train_branches, with_unmasked_crops
+from caret.branch_training import BranchTrainingConfig, own_candidates, train_branches, with_mask_head, with_unmasked_crops
 from caret.crop_rotation import CropRotationConfig, make_crops
 from caret.dataset import PoseDataset
 from caret.evaluate import load_model, predict
@@ -183,3 +183,50 @@ def test_bad_settings_are_refused():
         BranchTrainingConfig(parts=("rotation", "zmap"))
     with pytest.raises(ValueError, match="one batch"):
         BranchTrainingConfig(crops=10, batch_size=64)
+
+
+def test_a_mask_head_starts_where_the_model_was_and_learns_the_true_masks(trained, tmp_path):
+    """Grown a mask head, the model predicts what it did; a run trains the head with the translation (its loss,
+    against the true mask in each crop, falls) and its checkpoint loads with the head; refine_masks needs it."""
+    data, init = trained
+    model, train_config, _ = load_model(init, CPU)
+    grown, grown_config = with_mask_head(model, train_config)
+    assert grown_config.model.crop.mask_head and grown.crop_translation.mask_head is not None and grown_config.model == grown.config
+    split = PoseDataset(data, "train", sizes=None)
+    before, after = (predict(m, split, num_points=train_config.num_points, limit=2) for m in (model, grown))
+    torch.testing.assert_close(after["T_est"], before["T_est"])
+    with pytest.raises(ValueError, match="mask_head"):
+        replace(model.config, refine_masks=True)
+
+    config = BranchTrainingConfig(crops=8 * 30, batch_size=8, lr=3e-3, warmup_steps=2, own_masks=0.5, eval_every=8 * 15, mask_head=True)
+    log = train_branches(init, data, tmp_path / "m", config, progress=False, device=CPU, eval_split="train")
+    assert 0 < log[-1]["mask"] < log[1]["mask"]  # log[0]: the measurement before the first step
+    assert all("mask_iou" in row for row in log[-1]["eval"].values())
+    trained_model, trained_config, _ = load_model(tmp_path / "m" / "last.pt", CPU, ["model.refine_masks=true"])
+    assert trained_config.model.crop.mask_head and trained_config.model.refine_masks
+
+
+def test_refined_masks_follow_the_mask_head(trained):
+    """A head sure of every crop pixel gives each found slot its crops' whole footprint (a superset of its mask);
+    a head that sees nothing leaves every mask as it was; an empty slot stays empty."""
+    data, init = trained
+    model, train_config, _ = load_model(init, CPU)
+    grown, _ = with_mask_head(model, train_config)
+    grown.config = replace(grown.config, refine_masks=True, test_rolls=2)
+    batch = next(iter(torch.utils.data.DataLoader(PoseDataset(data, "train", sizes=None), batch_size=2)))
+    N = grown.config.num_categories
+    masks = torch.zeros(2, N, 32, 32, dtype=torch.bool)
+    masks[0, 0, 10:20, 12:18] = True
+    masks[1, 2, 4:9, 20:30] = True
+    signature = torch.zeros(2, N, grown.config.point_features)
+    last = grown.crop_translation.mask_head.layers[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.fill_(10.0)
+        sure = grown.refined_masks(batch["image"], masks, batch["K"], signature)
+        last.bias.fill_(-10.0)
+        blind = grown.refined_masks(batch["image"], masks, batch["K"], signature)
+    assert torch.equal(blind, masks)
+    found = masks.flatten(2).any(-1)
+    assert bool((sure >= masks).all()) and bool((sure.flatten(2).sum(-1)[found] > masks.flatten(2).sum(-1)[found]).all())
+    assert not bool(sure[~found].any())

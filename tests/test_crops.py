@@ -17,14 +17,17 @@ from caret.crops import (
     crop_to_camera,
     decode_translation,
     encode_translation,
+    image_to_crop,
     jitter_boxes,
     object_coordinates,
     object_extent,
+    paste_crop_maps,
     ray_to_axis,
     roll,
     sample_at,
     sample_frames,
 )
+from caret.crop_rotation import crop_mask_target
 from caret.dataset import FrameStore
 from caret.geometry import apply_transform, intrinsics_matrix, project
 from caret.rotations import random_rotations
@@ -194,3 +197,35 @@ def test_make_crops_centre_on_the_box_in_both_modes():
             looked = crops[:, :2, 7:9, 7:9].mean((-1, -2))  # the four pixels around the crop's centre
             assert torch.allclose(looked, centre, atol=0.05), (allocentric, generator, looked - centre)
             assert torch.allclose(R_crop_cam @ R_crop_cam.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(n, 3, 3), atol=1e-12)
+
+
+def test_a_crop_mask_pasted_back_lies_on_the_object_it_was_cut_from():
+    """The true mask cut into a rolled, off-centre crop (:func:`crop_mask_target`) and read back into the image
+    (:func:`paste_crop_maps`) covers the object's pixels the crop sees and nothing else; where the crop runs past
+    the image the target is empty, though annotation 0 is the one cut (sample_frames reads 0 outside a frame)."""
+    H = W = 96
+    owners = torch.full((1, H, W), -1, dtype=torch.int8)
+    owners[0, 10:40, 4:30] = 0  # annotation 0 near the left edge
+    owners[0, 50:80, 40:90] = 1
+    K = intrinsics_matrix(120.0, 120.0, (W - 1) / 2, (H - 1) / 2, dtype=torch.float64)[None].expand(2, 3, 3)
+    centre = torch.tensor([[16.5, 24.5], [64.5, 64.5]], dtype=torch.float64)
+    R_crop_cam, K_crop = crop_camera(centre, torch.tensor([56.0, 64.0], dtype=torch.float64), K, 32, torch.tensor([0.7, -2.0], dtype=torch.float64))
+
+    pixels = crop_pixels(R_crop_cam, K_crop, K, 32).reshape(2, -1, 2)
+    back, ahead = image_to_crop(pixels, R_crop_cam, K_crop, K)  # the inverse of crop_pixels
+    v, u = torch.meshgrid(torch.arange(32.0), torch.arange(32.0), indexing="ij")
+    torch.testing.assert_close(back, torch.stack((u, v), -1).reshape(1, -1, 2).double().expand(2, -1, -1))
+    assert bool(ahead.all())
+
+    target = crop_mask_target(owners, torch.tensor([0, 0]), torch.tensor([0, 1]), R_crop_cam, K_crop, K, 32)  # (2, 8, 8)
+    outside = (crop_pixels(R_crop_cam, K_crop, K, 32)[0, ..., 0] < -0.5).reshape(8, 4, 8, 4).all(3).all(1)  # cells wholly left of the image
+    assert bool(outside.any()) and float(target[0][outside].abs().max()) == 0.0
+    assert 0.1 < float(target[0].mean()) < 0.9 and 0.1 < float(target[1].mean()) < 0.9
+
+    pasted, inside = paste_crop_maps(target.double(), R_crop_cam, K_crop, K, 32, (H, W), (H // 2, W // 2))
+    truth = torch.stack([(owners[0] == a) for a in (0, 1)]).reshape(2, H // 2, 2, W // 2, 2).float().mean((2, 4)) > 0.5
+    for a in (0, 1):
+        seen = inside[a]
+        agree = ((pasted[a] > 0.5) == truth[a])[seen].double().mean()
+        assert float(agree) > 0.93, (a, float(agree))
+        assert not bool((pasted[a] > 0)[~seen].any())

@@ -196,7 +196,7 @@ def test_comparison_table_places_ours_beside_the_thesis():
 
 def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path, capsys):
     """``evaluate --set`` and ``export --set`` take the fields that do not change the weights (heat_naming,
-    foreground_opening, split_merged), and
+    foreground_opening, split_merged, refine_masks where the network has a mask head), and
     refuse the others; a checkpoint of another caret version is a clear error."""
     from caret.cli import _INFERENCE_FIELDS
     from caret.crop_rotation import CropRotationConfig
@@ -238,6 +238,10 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     assert load_model(checkpoint, torch.device("cpu"), ["model.split_merged=true"])[0].config.split_merged
     with pytest.raises(CaretError, match="expected bool"):
         inference_override(config, "model.split_merged=1")
+    with pytest.raises(CaretError, match="train-branches --mask-head"):  # refine_masks reads a head this network lacks
+        inference_override(config, "model.refine_masks=true")
+    with pytest.raises(CaretError, match="expected bool"):
+        inference_override(config, "model.refine_masks=1")
     for setting in ("model.heat_naming=2", "model.foreground_opening=5", "model.split_merged=true"):
         with pytest.raises(CaretError, match="foreground models only"):
             inference_override(PRESETS["smoke"], setting)
