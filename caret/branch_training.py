@@ -81,6 +81,8 @@ class BranchTrainingConfig:
             raise ValueError(f"own_masks is a share of the crops, in [0, 1], not {self.own_masks}")
         if not self.parts or set(self.parts) - set(PARTS):
             raise ValueError(f"parts must be some of {PARTS}, not {self.parts}")
+        if self.mask_head and "translation" not in self.parts:
+            raise ValueError("mask_head trains the mask head with the crop translation: put 'translation' in parts")
         if self.warmup_steps < 1 or self.checkpoint_every < 1 or self.eval_every < 0:
             raise ValueError("warmup_steps and checkpoint_every must be positive, eval_every at least 0")
         check_precision(self.precision)
@@ -293,21 +295,27 @@ def branch_terms(model: CaRET, objects: ObjectSet, index: Tensor, crops: Tensor,
 
 
 @torch.no_grad()
-def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = None, batch_size: int = 256, precision: str = "fp32") -> dict[str, dict[str, float]]:
+def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = None, batch_size: int = 256, precision: str = "fp32",
+                     true_owners: Tensor | None = None) -> dict[str, dict[str, float]]:  # fmt: skip
     """The crop branches on un-augmented crops of ``objects`` (``subset`` (K,) of them; default all), in eval mode.
+
+    ``true_owners`` (F, H, W): the frames' true annotation masks where ``objects.owners`` are not (the model's own
+    candidates, :func:`own_candidates`); by default ``objects.owners``.
 
     Returns:
         Empty for an empty subset; else per category: ``rotation`` the median rotation error (degrees; bottle: its symmetry axis),
         ``translation_cm`` the median error of the object's origin, ``named`` the % of crops the category head
         names right; with a mask head ``mask_iou``, the median IoU of its mask (probability > 0.5) with the true one
-        in the crop (cells more than half covered).
+        in the crop (cells more than half covered), and ``cut_mask_iou`` the same of the mask the crop was cut at
+        (its mask channel): what the head has to beat.
     """
     device = next(model.parameters()).device
     every = torch.arange(len(objects)) if subset is None else subset
     if not len(every):
         return {}
-    R_err, t_err, right, iou = [], [], [], []
+    R_err, t_err, right, iou, cut_iou = [], [], [], [], []
     mask_head = model.crop_translation.mask_head is not None
+    true_owners = objects.owners if true_owners is None else true_owners
     for start in range(0, len(every), batch_size):
         index = every[start : start + batch_size]
         crops, R_crop_cam, K_crop = (x.to(device) for x in objects.crops(index, model.config.crop))
@@ -318,13 +326,16 @@ def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = N
             out = model.crop_branch(crops, category, g["signature"])
             if mask_head:
                 code, mask_logits = model.crop_translation.code_and_mask(crops, category, g["signature"])
-                truth = crop_mask_target(objects.owners, objects.frame[index], objects.gt[index], R_crop_cam.cpu(), K_crop.cpu(), objects.K[index],
-                                         model.config.crop.crop_size) > 0.5  # fmt: skip
-                predicted = (mask_logits > 0).cpu()
-                iou.append((predicted & truth).sum((1, 2)) / (predicted | truth).sum((1, 2)).clamp_min(1))
             else:
                 code = model.crop_translation(crops, category, g["signature"])
             code = code.float()
+        if mask_head:  # the target outside autocast: its pixel coordinates in float32
+            truth = crop_mask_target(true_owners, objects.frame[index], objects.gt[index], R_crop_cam.cpu(), K_crop.cpu(), objects.K[index],
+                                     model.config.crop.crop_size) > 0.5  # fmt: skip
+            iou.append(_iou(mask_logits.cpu() > 0, truth))
+            if model.config.crop.masked:
+                cut = F.avg_pool2d(crops[:, 3:4].float(), 4)[:, 0].cpu() > 0.5  # the mask channel, at the head's cells
+                cut_iou.append(_iou(cut, truth))
         R_cam_canon = crop_to_camera(CropRotationNet.best(out).float(), R_crop_cam)
         t_cam_canon = decode_translation(code, R_crop_cam, K_crop, g["extent"], model.config.crop.crop_size)
         T_cam_obj = make_transform(R_cam_canon, t_cam_canon) @ g["T_canon_obj"]
@@ -340,7 +351,14 @@ def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = N
                          "named": round(float(right[sel].double().mean()) * 100, 1)}  # fmt: skip
             if iou:
                 row[name]["mask_iou"] = round(float(torch.cat(iou)[sel].median()), 3)
+            if cut_iou:
+                row[name]["cut_mask_iou"] = round(float(torch.cat(cut_iou)[sel].median()), 3)
     return row
+
+
+def _iou(a: Tensor, b: Tensor) -> Tensor:
+    """``(B,)`` IoU of two ``(B, h, w)`` bool masks (0 where both are empty)."""
+    return (a & b).sum((1, 2)) / (a | b).sum((1, 2)).clamp_min(1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -461,6 +479,7 @@ def train_branches(
         if "branch_training" not in state:
             raise CheckpointError(f"{checkpoint} was not written by train-branches: resume it with the command that wrote it")
         run = json.loads(state["branch_training"])
+        run["config"] = {**dataclasses.asdict(BranchTrainingConfig()), **run["config"]}  # a run of before a field has its default
         if comparable({k: run[k] for k in record}) != comparable(json.loads(json.dumps(record))):
             raise CheckpointError(f"{checkpoint} was written for another run (config, init or splits differ): use the same settings "
                                   "to resume, or another --out")  # fmt: skip
@@ -473,6 +492,7 @@ def train_branches(
         raise CheckpointError(f"{checkpoint} exists: pass --resume to continue it, or choose another --out")
     else:
         model, train_config, state = load_model(init, device)
+        _check_model(model, config, init)  # before the model grows inputs or a head it could not use
         if config.unmasked and not model.config.crop.unmasked:
             model, train_config = with_unmasked_crops(model, train_config)
         if config.mask_head and not model.config.crop.mask_head:
@@ -515,7 +535,7 @@ def train_branches(
         row = {"crops": seen, "steps": step, "seconds": round(elapsed, 1), **{k: round(v / max(summed, 1), 4) for k, v in sums.items()}}
         row["eval"] = measure_branches(model, held_out, precision=config.precision)
         if own_eval is not None:
-            row["eval_own"] = measure_branches(model, own_eval, matched_eval.nonzero()[:, 0], precision=config.precision)
+            row["eval_own"] = measure_branches(model, own_eval, matched_eval.nonzero()[:, 0], precision=config.precision, true_owners=held_out.owners)
         if progress:
             print(json.dumps(row), flush=True)
         return row

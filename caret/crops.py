@@ -173,7 +173,8 @@ def paste_crop_maps(maps: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor,
         size: ``(h, w)`` the output's resolution (dividing ``(H, W)``), e.g. the object masks' ``H/2``.
 
     Returns:
-        ``values`` ``(B, h, w)``, each crop's map bilinearly read at the output pixels' centres (0 outside it), and
+        ``values`` ``(B, h, w)``, each crop's map bilinearly read at the output pixels' centres (the edge cells' values
+        out to the crop's border; 0 outside it), and
         ``inside`` ``(B, h, w)`` bool, whether the crop sees that pixel.
     """
     (H, W), (h, w), s = image_size, size, maps.shape[-1]
@@ -183,7 +184,8 @@ def paste_crop_maps(maps: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor,
     xy, ahead = image_to_crop(pixels, R_crop_cam, K_crop, K)  # (B, h * w, 2) crop pixels
     inside = ahead & (xy >= -0.5).all(-1) & (xy <= crop_size - 0.5).all(-1)
     cell = crop_size / s
-    values = sample_at(maps[:, None], ((xy - (cell - 1) / 2) / cell)[:, None])[:, 0, 0]  # (B, h * w); cells' centres at integers
+    at = ((xy - (cell - 1) / 2) / cell).clamp(0, s - 1)  # cells' centres at integers; the outer half-cells read the edge cells
+    values = sample_at(maps[:, None], at[:, None])[:, 0, 0]  # (B, h * w)
     return (values * inside).reshape(-1, h, w), inside.reshape(-1, h, w)
 
 

@@ -182,9 +182,11 @@ class CaretConfig:
             raise ValueError("split_merged splits the foreground's candidates: set segmentation='foreground' too")
         if not isinstance(self.refine_masks, bool):
             raise ValueError(f"refine_masks is true or false, not {self.refine_masks!r}")
-        if self.refine_masks and not (self.crop.mask_head and self.translation_input == "crop"):
-            raise ValueError("refine_masks reads the crop translation's mask head: set translation_input='crop' and crop.mask_head=true "
-                             "(train-branches --mask-head trains one)")
+        if self.crop.mask_head and self.translation_input != "crop":
+            raise ValueError("crop.mask_head sits on the crop translation: set translation_input='crop' too")
+        if self.refine_masks and not self.crop.mask_head:
+            raise ValueError("refine_masks reads the crop translation's mask head, which this network has not got: "
+                             "`python -m caret train-branches --mask-head` trains one")
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if isinstance(self.zmap_depth, list):  # read back from JSON
@@ -531,9 +533,10 @@ class CaRET(nn.Module):
 
         The slot's ``test_rolls`` crops are cut at ``masks`` as the branches' would be; the head's probabilities are
         read back at the mask's pixels (:func:`caret.crops.paste_crop_maps`) and averaged over the looks that see each
-        pixel; the new mask is where that exceeds one half, each pixel going to the slot most likely to hold it (the
-        masks stay disjoint, as visible masks are). Empty slots, and slots whose new mask is empty, keep ``masks``.
-        ``signature`` (B, N, F) is the slots' PointNet signature.
+        pixel; the new mask is where that exceeds one half, each pixel going to the slot most likely to hold it (so
+        the new masks are disjoint, as visible masks are, but for exact ties). Empty slots, and slots whose new mask
+        is empty, keep ``masks`` (which may then overlap another slot's new one). ``signature`` (B, N, F) is the
+        slots' PointNet signature.
         """
         B, N, h, w = masks.shape
         k = self.config.test_rolls

@@ -6,7 +6,7 @@ from dataclasses import replace
 import pytest
 import torch
 
-from caret.branch_training import BranchTrainingConfig, own_candidates, train_branches, with_mask_head, with_unmasked_crops
+from caret.branch_training import BranchTrainingConfig, measure_branches, own_candidates, train_branches, with_mask_head, with_unmasked_crops
 from caret.crop_rotation import CropRotationConfig, make_crops
 from caret.dataset import PoseDataset
 from caret.evaluate import load_model, predict
@@ -195,7 +195,7 @@ def test_a_mask_head_starts_where_the_model_was_and_learns_the_true_masks(traine
     split = PoseDataset(data, "train", sizes=None)
     before, after = (predict(m, split, num_points=train_config.num_points, limit=2) for m in (model, grown))
     torch.testing.assert_close(after["T_est"], before["T_est"])
-    with pytest.raises(ValueError, match="mask_head"):
+    with pytest.raises(ValueError, match="mask head"):
         replace(model.config, refine_masks=True)
 
     config = BranchTrainingConfig(crops=8 * 30, batch_size=8, lr=3e-3, warmup_steps=2, own_masks=0.5, eval_every=8 * 15, mask_head=True)
@@ -204,6 +204,18 @@ def test_a_mask_head_starts_where_the_model_was_and_learns_the_true_masks(traine
     assert all("mask_iou" in row for row in log[-1]["eval"].values())
     trained_model, trained_config, _ = load_model(tmp_path / "m" / "last.pt", CPU, ["model.refine_masks=true"])
     assert trained_config.model.crop.mask_head and trained_config.model.refine_masks
+    refined = predict(trained_model, split, num_points=train_config.num_points, limit=2)  # the whole reading, masks taken again
+    assert refined["T_est"].shape == before["T_est"].shape and bool(torch.isfinite(refined["T_est"]).all())
+
+    objects = load_objects(data, "train", 10**9, 0.1)  # the head is scored against the truth, also at the own candidates
+    own, matched = own_candidates(trained_model, objects)
+    at_own = matched.nonzero()[:, 0]
+    against_own = measure_branches(trained_model, own, at_own)
+    against_truth = measure_branches(trained_model, own, at_own, true_owners=objects.owners)
+    assert all(row["cut_mask_iou"] == 1.0 for row in against_own.values())  # its own mask channel, scored against itself
+    assert any(row["cut_mask_iou"] < 1.0 for row in against_truth.values())
+    with pytest.raises(ValueError, match="translation"):
+        BranchTrainingConfig(mask_head=True, parts=("rotation",))
 
 
 def test_refined_masks_follow_the_mask_head(trained):
@@ -230,3 +242,27 @@ def test_refined_masks_follow_the_mask_head(trained):
     found = masks.flatten(2).any(-1)
     assert bool((sure >= masks).all()) and bool((sure.flatten(2).sum(-1)[found] > masks.flatten(2).sum(-1)[found]).all())
     assert not bool(sure[~found].any())
+
+
+def test_a_pixel_two_refined_masks_claim_goes_to_the_likelier_slot(trained, monkeypatch):
+    """Two found slots of one image whose crops overlap: where both heads are sure of the object, the pixel goes to
+    the slot whose head is surer; each slot keeps the rest of its footprint."""
+    data, init = trained
+    model, train_config, _ = load_model(init, CPU)
+    grown, _ = with_mask_head(model, train_config)
+    grown.config = replace(grown.config, refine_masks=True, test_rolls=1)
+    batch = next(iter(torch.utils.data.DataLoader(PoseDataset(data, "train", sizes=None), batch_size=1)))
+    N, s = grown.config.num_categories, grown.config.crop.crop_size // 4
+    masks = torch.zeros(1, N, 32, 32, dtype=torch.bool)
+    masks[0, 0, 8:18, 8:18] = True
+    masks[0, 1, 12:22, 12:22] = True  # crops of the two overlap
+    sureness = torch.tensor([8.0, 4.0, 0.0, 0.0])  # slot 0's head surer than slot 1's
+
+    def code_and_mask(crops, category, signature=None):
+        return torch.zeros(len(crops), 3), sureness[category][:, None, None].expand(-1, s, s).clone()
+
+    monkeypatch.setattr(grown.crop_translation, "code_and_mask", code_and_mask)
+    refined = grown.refined_masks(batch["image"], masks, batch["K"], torch.zeros(1, N, grown.config.point_features))
+    assert not bool((refined[0, 0] & refined[0, 1]).any())
+    assert bool(refined[0, 0, 12:18, 12:18].all()) and bool(refined[0, 1].any()) and not bool(refined[0, 1, 12:18, 12:18].any())
+    assert not bool(refined[0, 2:].any())

@@ -228,4 +228,6 @@ def test_a_crop_mask_pasted_back_lies_on_the_object_it_was_cut_from():
         seen = inside[a]
         agree = ((pasted[a] > 0.5) == truth[a])[seen].double().mean()
         assert float(agree) > 0.93, (a, float(agree))
-        assert not bool((pasted[a] > 0)[~seen].any())
+    ones, inside = paste_crop_maps(torch.ones(2, 8, 8, dtype=torch.float64), R_crop_cam, K_crop, K, 32, (H, W), (H // 2, W // 2))
+    assert bool(inside.any())
+    torch.testing.assert_close(ones, inside.double(), atol=1e-6, rtol=0)  # a crop's edge cells reach its border undiluted
