@@ -52,6 +52,10 @@ FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
 DEPTH_SCALE = 0.1
 """BOP depth scale: millimetres per depth-PNG unit (0.1 mm steps, up to 6.5 m)."""
+MAX_OBJECT_DISTANCE = 100.0
+"""Metres: an annotated object farther than this from the camera is not part of a scene (a physics blow-up the
+generator of 2026-12-24 on drops again, :data:`caret.scenes.LOST_DISTANCE`); reading refuses its frame."""
+
 SPLITS_OF_INSTANCES = ("train", "val", "test")
 
 
@@ -845,13 +849,17 @@ def _check_camera(record: dict) -> None:
 
 
 def _annotation(gt: dict, info: dict, models: dict) -> FrameAnnotation:
-    """One object's annotation, checked: a known ``obj_id``, a finite rigid pose, a finite visible fraction."""
+    """One object's annotation, checked: a known ``obj_id``, a finite rigid pose within :data:`MAX_OBJECT_DISTANCE` of
+    the camera, a finite visible fraction."""
     if gt["obj_id"] not in models:
         raise ValueError(f"obj_id {gt['obj_id']} is not among the dataset's models")
     T = _pose_from_record(gt)
     R = T[:3, :3]
     if not np.isfinite(T).all() or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
         raise ValueError(f"the pose of obj_id {gt['obj_id']} is not a finite rotation and translation")
+    if np.linalg.norm(T[:3, 3]) > MAX_OBJECT_DISTANCE:
+        raise ValueError(f"obj_id {gt['obj_id']} lies {np.linalg.norm(T[:3, 3]):.3g} m from the camera: the physics flung it away "
+                         "when the frame was made (generate drops such bodies again since 2026-12-24)")
     visib, box = float(info["visib_fract"]), [float(x) for x in info["bbox_visib"]]
     if not (0 <= visib <= 1) or len(box) != 4 or not np.isfinite(box).all():
         raise ValueError(f"visib_fract {info['visib_fract']} or bbox_visib {info['bbox_visib']} of obj_id {gt['obj_id']} is not valid")

@@ -78,6 +78,7 @@ def _negative_focal(root):
 
 CORRUPTIONS = {
     "nan_pose": _nan_pose,
+    "flung_pose": lambda root: _edit_json(_scene_json(root, "scene_gt.json"), lambda r: r["0"][0].__setitem__("cam_t_m2c", [4.7e94, 2.9e95, -3.0e96])),
     "negative_focal": _negative_focal,
     "zero_depth_scale": lambda root: _edit_json(_scene_json(root, "scene_camera.json"), lambda r: r["1"].__setitem__("depth_scale", 0)),
     "gt_wrong_shape": lambda root: _scene_json(root, "scene_gt.json").write_text(json.dumps([1, 2, 3])),

@@ -292,8 +292,9 @@ def test_distractors_that_roll_less_let_piles_settle_sooner(tmp_path):
 
 def _pile_with_a_broken_body(renderer, monkeypatch, broken: str, which: int):
     """Build a settled pile in which body ``which`` of the pile (in drop order: the objects, then the distractors)
-    reads as having tunnelled through the ground (``broken="through"``: 5 m below it, 3 m to the side) or diverged (``"nan"``)
-    after every settling, as a thin distractor did in frame 11004 of a 20 000-frame split."""
+    reads as having tunnelled through the ground (``broken="through"``: 5 m below it, 3 m to the side), diverged (``"nan"``)
+    or been flung away (``"flung"``: 1e90 m up and aside, finite) after every settling, as a thin distractor did in frame
+    11004 of a 20 000-frame split and two objects in frames 8516 and 17996."""
     pool = {c: [make_instance(c, 0, seed=0)] for c in ("drill", "bottle", "camera", "sprayer")}
     from caret.shapes import distractor_paths
 
@@ -303,8 +304,9 @@ def _pile_with_a_broken_body(renderer, monkeypatch, broken: str, which: int):
     def broken_settle(bodies):
         target[:] = target or [bodies[which]]
         settle(bodies)
-        if broken == "through":
-            client.resetBasePositionAndOrientation(target[0], [3.0, 0.0, -5.0], [0.0, 0.0, 0.0, 1.0])
+        if broken in ("through", "flung"):
+            position = [3.0, 0.0, -5.0] if broken == "through" else [1e90, -1e90, 1e90]
+            client.resetBasePositionAndOrientation(target[0], position, [0.0, 0.0, 0.0, 1.0])
 
     def broken_pose(body):
         return ((math.nan,) * 3, (math.nan,) * 4) if target and body == target[0] and broken == "nan" else get_pose(body)
@@ -315,7 +317,7 @@ def _pile_with_a_broken_body(renderer, monkeypatch, broken: str, which: int):
     return renderer.build_pile(*choose_scene(rng, pool, distractor_paths()[:2], renderer.config), rng), target[0], rng
 
 
-@pytest.mark.parametrize("broken", ["through", "nan"])
+@pytest.mark.parametrize("broken", ["through", "nan", "flung"])
 def test_a_distractor_lost_through_the_ground_leaves_the_pile(renderer, monkeypatch, broken):
     pile, lost, rng = _pile_with_a_broken_body(renderer, monkeypatch, broken, which=4)  # 4 objects, then 2 distractors
     assert len(pile.bodies) == 4 and len(pile.all_bodies) == 5 and lost not in pile.all_bodies
@@ -333,3 +335,11 @@ def test_an_object_whose_physics_diverges_is_refused(renderer, monkeypatch):
 
     with pytest.raises(SceneError, match="non-finite pose"):
         _pile_with_a_broken_body(renderer, monkeypatch, "nan", which=0)
+
+
+def test_an_object_flung_away_by_the_physics_is_refused(renderer, monkeypatch):
+    """A finite pose 1e90 m away (frames 8516 and 17996 of a 20 000-frame split) is lost too, not an annotation."""
+    from caret.scenes import SceneError
+
+    with pytest.raises(SceneError, match="10 m away"):
+        _pile_with_a_broken_body(renderer, monkeypatch, "flung", which=0)
