@@ -53,8 +53,9 @@ READABLE_VERSIONS = (1, 2)
 DEPTH_SCALE = 0.1
 """BOP depth scale: millimetres per depth-PNG unit (0.1 mm steps, up to 6.5 m)."""
 MAX_OBJECT_DISTANCE = 100.0
-"""Metres: an annotated object farther than this from the camera is not part of a scene (a physics blow-up the
-generator of 2026-12-24 on drops again, :data:`caret.scenes.LOST_DISTANCE`); reading refuses its frame."""
+"""Metres: an annotated object farther than this from the camera is not part of a scene but a physics blow-up
+(generators from b085573, 2026-12-24, on drop such bodies again: :data:`caret.scenes.LOST_DISTANCE`); reading refuses
+its frame."""
 
 SPLITS_OF_INSTANCES = ("train", "val", "test")
 
@@ -859,7 +860,8 @@ def _annotation(gt: dict, info: dict, models: dict) -> FrameAnnotation:
         raise ValueError(f"the pose of obj_id {gt['obj_id']} is not a finite rotation and translation")
     if np.linalg.norm(T[:3, 3]) > MAX_OBJECT_DISTANCE:
         raise ValueError(f"obj_id {gt['obj_id']} lies {np.linalg.norm(T[:3, 3]):.3g} m from the camera: the physics flung it away "
-                         "when the frame was made (generate drops such bodies again since 2026-12-24)")
+                         "when the frame was made; delete this frame's frame_gt/ record and run generate again to render it anew "
+                         "(generate drops such bodies again since 2026-12-24)")
     visib, box = float(info["visib_fract"]), [float(x) for x in info["bbox_visib"]]
     if not (0 <= visib <= 1) or len(box) != 4 or not np.isfinite(box).all():
         raise ValueError(f"visib_fract {info['visib_fract']} or bbox_visib {info['bbox_visib']} of obj_id {gt['obj_id']} is not valid")

@@ -56,7 +56,7 @@ PHYSICS_HZ = (120, 240, 480, 960)
 (12 a simulated second) and of steps in ``settle_steps / 240`` seconds."""
 
 LOST_DISTANCE = 10.0
-"""Metres from the ground's centre beyond which a body counts as lost (:meth:`SceneRenderer._lost`): the solver
+"""Metres (Euclidean) from the ground's centre beyond which a body counts as lost (:meth:`SceneRenderer._lost`): the solver
 blew up. Objects of frames 8516 and 17996 of a 20 000-frame split came to rest 3e93 and 4e34 m away, finite, and a
 first-stage training on the split met them as a NaN loss (docs/dataset.md)."""
 
@@ -735,7 +735,7 @@ class SceneRenderer:
         position, orientation = self.client.getBasePositionAndOrientation(body)
         if not np.isfinite([*position, *orientation]).all():
             return True
-        return position[2] < -0.05 or max(abs(x) for x in position) > LOST_DISTANCE
+        return position[2] < -0.05 or float(np.linalg.norm(position)) > LOST_DISTANCE
 
     def _fallen_off(self, body: int) -> bool:
         """Lost (:meth:`_lost`) or off the ground's edge."""
@@ -818,9 +818,14 @@ class SceneRenderer:
                 p.removeBody(b)  # away, so that it cannot pull the camera's aim (draw_camera) off the pile
                 all_bodies.remove(b)
         T_world_objs = [self._object_pose(b, c) for b, c in zip(bodies, coms)]
-        if not all(np.isfinite(T).all() and np.abs(T[:3, 3]).max() <= LOST_DISTANCE for T in T_world_objs):
-            raise SceneError(f"the physics left an object with a non-finite pose (or {LOST_DISTANCE:g} m away) after {self.config.redrops} redrops; "
+        if not all(np.isfinite(T).all() for T in T_world_objs):
+            raise SceneError(f"the physics left an object with a non-finite pose after {self.config.redrops} redrops; "
                              "the frame's seed and index reproduce it: please report them")  # fmt: skip
+        farthest = max((float(np.linalg.norm(T[:3, 3])) for T in T_world_objs), default=0.0)
+        if farthest > LOST_DISTANCE:
+            raise SceneError(f"the physics flung an object {farthest:.3g} m from the ground's centre (over LOST_DISTANCE, "
+                             f"{LOST_DISTANCE:g} m) after {self.config.redrops} redrops; the frame's seed and index reproduce it: "
+                             "please report them")  # fmt: skip
         return Pile(list(instances), bodies, T_world_objs, all_bodies)
 
     def render_posed(

@@ -242,6 +242,21 @@ def test_wrong_folder_and_missing_split(reference, tmp_path):
         FrameStore(reference, "val")
 
 
+def test_an_object_the_physics_flung_away_is_refused_on_reading(reference, tmp_path):
+    """A finite pose 3e93 m from the camera (frames 8516 and 17996 of a 20 000-frame split, written before the
+    generator dropped such bodies) names its frame and the way to render it again, instead of training on it."""
+    import shutil
+
+    root = tmp_path / "flung"
+    shutil.copytree(reference, root)
+    path = root / "train" / "000000" / "scene_gt.json"
+    gt = json.loads(path.read_text())
+    gt["0"][0]["cam_t_m2c"] = [4.7e94, 2.9e95, -3.0e96]  # millimetres, as BOP writes them
+    path.write_text(json.dumps(gt))
+    with pytest.raises(DatasetError, match=r"000000, frame 0: .*lies 3\.01e\+93 m from the camera.*delete this frame's frame_gt"):
+        FrameStore(root, "train")
+
+
 def test_missing_truncated_files_are_named_and_repaired(reference, tmp_path):
     import shutil
 

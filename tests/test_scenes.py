@@ -341,5 +341,5 @@ def test_an_object_flung_away_by_the_physics_is_refused(renderer, monkeypatch):
     """A finite pose 1e90 m away (frames 8516 and 17996 of a 20 000-frame split) is lost too, not an annotation."""
     from caret.scenes import SceneError
 
-    with pytest.raises(SceneError, match="10 m away"):
+    with pytest.raises(SceneError, match=r"flung an object 1\.73e\+90 m from the ground's centre"):
         _pile_with_a_broken_body(renderer, monkeypatch, "flung", which=0)

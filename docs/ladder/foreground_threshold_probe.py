@@ -1,4 +1,4 @@
-"""Probe: each slot's mask against its object when the foreground is read at another threshold (rows S, 2026-12-24).
+"""Probe: each slot's mask against its object when the foreground is read at another threshold (rows T, 2026-12-24).
 
 The foreground is where the two-class head's object logit exceeds the background's; here the object logit is
 shifted by each ``--bias`` before the opening (a negative bias keeps less foreground, a positive one more), the model
@@ -6,7 +6,7 @@ reads its candidates and names them as it runs (``split_merged`` included), and 
 with its object's true mask at the candidates' resolution. Prints the mean IoU and the share of slots over IoU 0.5.
 Research script, kept as it ran:
 
-    python docs/ladder/foreground_threshold_probe.py --checkpoint data/checkpoints/caret_cpu.pt --data data/caret --split val_known --frames 64 --bias -1 0 1 2
+    python docs/ladder/foreground_threshold_probe.py --checkpoint runs/R10_export.pt --data data/caret --split val_known --frames 64 --bias -1 0 1 2
 """
 
 import argparse

@@ -1,4 +1,4 @@
-"""Probe: how much splitting a candidate could give in frames that have candidates enough (rows S, 2026-12-24).
+"""Probe: how much splitting a candidate could give in frames that have candidates enough (rows T, 2026-12-24).
 
 Row R8 split a candidate also in frames with as many candidates as objects, keeping the split whose naming scores
 highest, and lost ADD-S. Here, for each such frame, every split of one of its candidates
@@ -7,7 +7,7 @@ and the summed IoU of the slots' masks with their objects is compared: as named 
 prefers (where it scores higher than now), and after the best split chosen by the true masks (an oracle: what any
 rule choosing among these splits could reach). Research script, kept as it ran:
 
-    python docs/ladder/split_oracle_probe.py --checkpoint data/checkpoints/caret_cpu.pt --data data/caret --split val_known --frames 64
+    python docs/ladder/split_oracle_probe.py --checkpoint runs/R10_export.pt --data data/caret --split val_known --frames 64
 """
 
 import argparse
