@@ -278,16 +278,10 @@ def branch_terms(model: CaRET, objects: ObjectSet, index: Tensor, crops: Tensor,
                                         objects.symmetric[index].to(device), g["axis"])  # fmt: skip
         terms["category"] = F.cross_entropy(out["category_logits"].float(), category)
     if "translation" in parts:
-        mask_head = model.crop_translation.mask_head is not None
         with autocast(device, precision):
-            if mask_head:
-                code, mask_logits = model.crop_translation.code_and_mask(crops, category, g["signature"])
-            else:
-                code = model.crop_translation(crops, category, g["signature"])
-        code = code.float()
-        if mask_head:
-            target = crop_mask_target(objects.owners, objects.frame[index], objects.gt[index], R_crop_cam.cpu(), K_crop.cpu(), objects.K[index],
-                                      model.config.crop.crop_size)  # fmt: skip
+            code, mask_logits = _code_and_mask(model, crops, category, g["signature"])
+        if mask_logits is not None:
+            target = _mask_target(model, objects.owners, objects, index, R_crop_cam, K_crop)
             terms["mask"] = mask_loss(mask_logits, target.to(device))
         usable = torch.isfinite(g["code"]).all(-1) & (g["code"][..., :2].abs() <= 1).all(-1)
         terms["translation"] = (code[usable] - g["code"][usable]).abs().sum(-1).mean() if bool(usable.any()) else code.sum() * 0
@@ -314,7 +308,6 @@ def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = N
     if not len(every):
         return {}
     R_err, t_err, right, iou, cut_iou = [], [], [], [], []
-    mask_head = model.crop_translation.mask_head is not None
     true_owners = objects.owners if true_owners is None else true_owners
     for start in range(0, len(every), batch_size):
         index = every[start : start + batch_size]
@@ -324,14 +317,9 @@ def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = N
         category = objects.category[index].to(device)
         with evaluating(model.crop_branch), evaluating(model.crop_translation), autocast(device, precision):
             out = model.crop_branch(crops, category, g["signature"])
-            if mask_head:
-                code, mask_logits = model.crop_translation.code_and_mask(crops, category, g["signature"])
-            else:
-                code = model.crop_translation(crops, category, g["signature"])
-            code = code.float()
-        if mask_head:  # the target outside autocast: its pixel coordinates in float32
-            truth = crop_mask_target(true_owners, objects.frame[index], objects.gt[index], R_crop_cam.cpu(), K_crop.cpu(), objects.K[index],
-                                     model.config.crop.crop_size) > 0.5  # fmt: skip
+            code, mask_logits = _code_and_mask(model, crops, category, g["signature"])
+        if mask_logits is not None:  # the target outside autocast: its pixel coordinates in float32
+            truth = _mask_target(model, true_owners, objects, index, R_crop_cam, K_crop) > 0.5
             iou.append(_iou(mask_logits.cpu() > 0, truth))
             if model.config.crop.masked:
                 cut = F.avg_pool2d(crops[:, 3:4].float(), 4)[:, 0].cpu() > 0.5  # the mask channel, at the head's cells
@@ -354,6 +342,19 @@ def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = N
             if cut_iou:
                 row[name]["cut_mask_iou"] = round(float(torch.cat(cut_iou)[sel].median()), 3)
     return row
+
+
+def _code_and_mask(model: CaRET, crops: Tensor, category: Tensor, signature: Tensor) -> tuple[Tensor, Tensor | None]:
+    """The crop translation's ``code`` (B, 3) float32, and its mask head's logits (B, S/4, S/4) where it has one."""
+    if model.crop_translation.mask_head is None:
+        return model.crop_translation(crops, category, signature).float(), None
+    code, mask_logits = model.crop_translation.code_and_mask(crops, category, signature)
+    return code.float(), mask_logits
+
+
+def _mask_target(model: CaRET, owners: Tensor, objects: ObjectSet, index: Tensor, R_crop_cam: Tensor, K_crop: Tensor) -> Tensor:
+    """:func:`caret.crop_rotation.crop_mask_target` of the crops of objects ``index`` (on the CPU, where ``owners`` are)."""
+    return crop_mask_target(owners, objects.frame[index], objects.gt[index], R_crop_cam.cpu(), K_crop.cpu(), objects.K[index], model.config.crop.crop_size)
 
 
 def _iou(a: Tensor, b: Tensor) -> Tensor:

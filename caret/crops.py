@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from caret.geometry import backproject
+from caret.geometry import backproject, project
 from caret.rotations import axis_angle_to_matrix
 
 
@@ -132,8 +132,7 @@ def crop_pixels(R_crop_cam: Tensor, K_crop: Tensor, K: Tensor, size: int) -> Ten
     pixels = torch.stack((u, v), -1).reshape(1, -1, 2).expand(B, -1, -1)
     rays_crop = backproject(pixels, torch.ones_like(pixels[..., 0]), K_crop)  # (B, S*S, 3)
     rays_cam = rays_crop @ R_crop_cam  # row form of R_cam_crop @ r
-    image = rays_cam @ K.transpose(-1, -2)
-    return (image[..., :2] / image[..., 2:]).reshape(B, size, size, 2)
+    return project(rays_cam, K).reshape(B, size, size, 2)
 
 
 def image_to_crop(pixels: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor) -> tuple[Tensor, Tensor]:
@@ -149,8 +148,9 @@ def image_to_crop(pixels: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor)
     """
     rays_cam = backproject(pixels, torch.ones_like(pixels[..., 0]), K)  # (B, P, 3)
     rays_crop = rays_cam @ R_crop_cam.transpose(-1, -2)  # row form of R_crop_cam @ r
-    image = rays_crop @ K_crop.transpose(-1, -2)
-    return image[..., :2] / image[..., 2:].clamp_min(1e-9), image[..., 2] > 0
+    ahead = rays_crop[..., 2] > 0
+    rays_crop = torch.cat((rays_crop[..., :2], rays_crop[..., 2:].clamp_min(1e-9)), -1)  # behind: finite, and masked out
+    return project(rays_crop, K_crop), ahead
 
 
 def sample_at(images: Tensor, pixels: Tensor, mode: str = "bilinear") -> Tensor:
