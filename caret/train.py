@@ -692,8 +692,9 @@ def save_checkpoint(
 def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | None = None, config: TrainConfig | None = None) -> Path:
     """A small file to ship from a training checkpoint: the weights in bfloat16 (half the bytes; the
     network trains under bf16 autocast anyway), the config, the log, the logs of the runs it started from
-    (``earlier_logs``, :func:`training_history`) and ``metadata`` (command, code version, evaluation), without
-    the optimizer. :func:`load_checkpoint` reads it; ``--resume`` refuses it.
+    (``earlier_logs``, :func:`training_history`; both lzma-packed, as each ``train`` run adds some 200 kB of canonical
+    poses) and ``metadata`` (command, code version, evaluation), without the optimizer. :func:`load_checkpoint`
+    reads it; ``--resume`` refuses it.
     ``config``: the config to store instead of the checkpoint's (one of :func:`inference_override`).
 
     Evaluate the exported file, not the checkpoint: its weights are rounded.
@@ -704,7 +705,8 @@ def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | Non
     weights = {k: v.to(torch.bfloat16) for k, v in state["model"].items() if v.is_floating_point()}
     others = {k: v for k, v in state["model"].items() if not v.is_floating_point()}
     exported = {"format": 1, "kind": "weights", "epoch": state["epoch"], "config": state["config"], "model": others,
-                "packed_weights": _pack_bf16(weights), "log": state["log"], "earlier_logs": state.get("earlier_logs", "[]"), "metadata": json.dumps(metadata or {}, sort_keys=True)}  # fmt: skip
+                "packed_weights": _pack_bf16(weights), "packed_logs": _pack_logs(state["log"], state.get("earlier_logs", "[]")),
+                "metadata": json.dumps(metadata or {}, sort_keys=True)}  # fmt: skip
     buffer = io.BytesIO()
     torch.save(exported, buffer)
     return write_bytes(Path(out), buffer.getvalue())
@@ -724,6 +726,18 @@ def _pack_bf16(weights: dict[str, Tensor], codec: str = "lzma") -> dict[str, Any
     flat = torch.cat([v.detach().cpu().contiguous().view(torch.int16).flatten() for v in weights.values()]).numpy().view(np.uint8)
     planes = {name: torch.frombuffer(bytearray(compress(flat[i::2].tobytes())), dtype=torch.uint8) for i, name in enumerate(("low", "high"))}
     return {"names": list(weights), "shapes": [list(v.shape) for v in weights.values()], "codec": codec, **planes}
+
+
+def _pack_logs(log: str, earlier_logs: str) -> Tensor:
+    """A checkpoint's two log strings (JSON), lzma-compressed into one byte tensor (2.3 MB -> 0.12 MB for the
+    shipped model's); :func:`_unpack_logs` reads them back."""
+    return torch.frombuffer(bytearray(_CODECS["lzma"][0](json.dumps([log, earlier_logs]).encode())), dtype=torch.uint8)
+
+
+def _unpack_logs(packed: Tensor) -> tuple[str, str]:
+    """The inverse of :func:`_pack_logs`: ``(log, earlier_logs)``."""
+    log, earlier_logs = json.loads(_CODECS["lzma"][1](packed.numpy().tobytes()))
+    return log, earlier_logs
 
 
 def _unpack_bf16(packed: dict[str, Any]) -> dict[str, Tensor]:
@@ -812,6 +826,8 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
     if "packed_weights" in state:  # an exported file (export_weights)
         try:
             state["model"] = {**state["model"], **_unpack_bf16(state.pop("packed_weights"))}
+            if "packed_logs" in state:  # files exported before 2026-12-24 hold the logs as plain strings
+                state["log"], state["earlier_logs"] = _unpack_logs(state.pop("packed_logs"))
         except (KeyError, TypeError, ValueError, RuntimeError, zlib.error, lzma.LZMAError) as err:
             raise CheckpointError(f"{path}: its packed weights do not read ({type(err).__name__}); export it again") from None
     if config is not None:

@@ -296,3 +296,20 @@ def test_exported_weights_are_the_checkpoints_in_bfloat16(data, tmp_path):
     older = _pack_bf16(weights, codec="zlib")
     del older["codec"]  # as files exported before lzma hold them
     assert all(torch.equal(v, weights[k]) for k, v in _unpack_bf16(older).items())
+
+
+def test_exported_logs_are_packed_and_read_back(data, tmp_path):
+    """The exported file stores its logs lzma-packed (they grow by a run's canonical poses each ``train``), and
+    both that file and one of before, whose logs are plain strings, read back the checkpoint's logs."""
+    from caret.train import export_weights
+
+    train(data, tmp_path / "run", SMOKE, progress=False)
+    export_weights(tmp_path / "run" / "last.pt", tmp_path / "exported.pt")
+    original = load_checkpoint(tmp_path / "run" / "last.pt")
+    raw = torch.load(tmp_path / "exported.pt", weights_only=True)
+    assert "log" not in raw and "earlier_logs" not in raw and raw["packed_logs"].dtype == torch.uint8
+    exported = load_checkpoint(tmp_path / "exported.pt")
+    assert exported["log"] == original["log"] and json.loads(exported["log"]) and exported["earlier_logs"] == original.get("earlier_logs", "[]")
+    older = {k: v for k, v in raw.items() if k != "packed_logs"} | {"log": original["log"], "earlier_logs": "[]"}
+    torch.save(older, tmp_path / "older.pt")
+    assert load_checkpoint(tmp_path / "older.pt")["log"] == original["log"]
