@@ -735,9 +735,15 @@ def _pack_logs(log: str, earlier_logs: str) -> Tensor:
 
 
 def _unpack_logs(packed: Tensor) -> tuple[str, str]:
-    """The inverse of :func:`_pack_logs`: ``(log, earlier_logs)``."""
-    log, earlier_logs = json.loads(_CODECS["lzma"][1](packed.numpy().tobytes()))
-    return log, earlier_logs
+    """The inverse of :func:`_pack_logs`: ``(log, earlier_logs)``.
+
+    Raises:
+        ValueError: where the bytes do not hold two log strings.
+    """
+    logs = json.loads(_CODECS["lzma"][1](packed.numpy().tobytes()))
+    if not (isinstance(logs, list) and len(logs) == 2 and all(isinstance(log, str) for log in logs)):
+        raise ValueError("packed_logs does not hold two log strings")
+    return logs[0], logs[1]
 
 
 def _unpack_bf16(packed: dict[str, Any]) -> dict[str, Tensor]:
@@ -826,10 +832,10 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
     if "packed_weights" in state:  # an exported file (export_weights)
         try:
             state["model"] = {**state["model"], **_unpack_bf16(state.pop("packed_weights"))}
-            if "packed_logs" in state:  # files exported before 2026-12-24 hold the logs as plain strings
+            if "packed_logs" in state:  # files exported before d097254 hold the logs as plain strings
                 state["log"], state["earlier_logs"] = _unpack_logs(state.pop("packed_logs"))
-        except (KeyError, TypeError, ValueError, RuntimeError, zlib.error, lzma.LZMAError) as err:
-            raise CheckpointError(f"{path}: its packed weights do not read ({type(err).__name__}); export it again") from None
+        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError, zlib.error, lzma.LZMAError) as err:
+            raise CheckpointError(f"{path}: its packed weights or logs do not read ({type(err).__name__}); export it again") from None
     if config is not None:
         found, asked = _dotted(_normalised(json.loads(state["config"]))), _dotted(json.loads(json.dumps(config.to_json())))
         keys = sorted(k for k in set(found) | set(asked) if found.get(k) != asked.get(k) and k not in _resumable_across(config))

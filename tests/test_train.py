@@ -300,16 +300,21 @@ def test_exported_weights_are_the_checkpoints_in_bfloat16(data, tmp_path):
 
 def test_exported_logs_are_packed_and_read_back(data, tmp_path):
     """The exported file stores its logs lzma-packed (they grow by a run's canonical poses each ``train``), and
-    both that file and one of before, whose logs are plain strings, read back the checkpoint's logs."""
-    from caret.train import export_weights
+    both that file and one of before, whose logs are plain strings, read back the checkpoint's logs, the earlier
+    runs' included; damaged packed logs are refused."""
+    from caret.train import CheckpointError, export_weights, run_logs
 
-    train(data, tmp_path / "run", SMOKE, progress=False)
+    train(data, tmp_path / "first", SMOKE, progress=False)
+    train(data, tmp_path / "run", SMOKE, progress=False, init=tmp_path / "first" / "last.pt")
     export_weights(tmp_path / "run" / "last.pt", tmp_path / "exported.pt")
     original = load_checkpoint(tmp_path / "run" / "last.pt")
     raw = torch.load(tmp_path / "exported.pt", weights_only=True)
     assert "log" not in raw and "earlier_logs" not in raw and raw["packed_logs"].dtype == torch.uint8
     exported = load_checkpoint(tmp_path / "exported.pt")
-    assert exported["log"] == original["log"] and json.loads(exported["log"]) and exported["earlier_logs"] == original.get("earlier_logs", "[]")
-    older = {k: v for k, v in raw.items() if k != "packed_logs"} | {"log": original["log"], "earlier_logs": "[]"}
+    assert run_logs(exported) == run_logs(original) and len(run_logs(exported)) == 2 and all(run_logs(exported))
+    older = {k: v for k, v in raw.items() if k != "packed_logs"} | {"log": original["log"], "earlier_logs": original["earlier_logs"]}
     torch.save(older, tmp_path / "older.pt")
-    assert load_checkpoint(tmp_path / "older.pt")["log"] == original["log"]
+    assert run_logs(load_checkpoint(tmp_path / "older.pt")) == run_logs(original)
+    torch.save(raw | {"packed_logs": raw["packed_logs"][:-20]}, tmp_path / "damaged.pt")
+    with pytest.raises(CheckpointError, match="packed weights or logs do not read"):
+        load_checkpoint(tmp_path / "damaged.pt")
