@@ -16,7 +16,8 @@ from caret.scenes import SceneConfig
 from caret.shapes import build_catalog
 from caret.errors import CaretError
 from caret.train import (
-    PRESETS, CheckpointError, TrainConfig, category_slots, export_weights, load_checkpoint, override, train, training_history, training_step,
+    PRESETS, CheckpointError, TrainConfig, category_slots, export_weights, load_checkpoint, override, run_logs, train, training_history,
+    training_step,
 )
 
 SMOKE = dataclasses.replace(PRESETS["smoke"], camera_noise=False)
@@ -302,8 +303,6 @@ def test_exported_logs_are_packed_and_read_back(data, tmp_path):
     """The exported file stores its logs lzma-packed (they grow by a run's canonical poses each ``train``), and
     both that file and one of before, whose logs are plain strings, read back the checkpoint's logs, the earlier
     runs' included; damaged packed logs are refused."""
-    from caret.train import CheckpointError, export_weights, run_logs
-
     train(data, tmp_path / "first", SMOKE, progress=False)
     train(data, tmp_path / "run", SMOKE, progress=False, init=tmp_path / "first" / "last.pt")
     export_weights(tmp_path / "run" / "last.pt", tmp_path / "exported.pt")
