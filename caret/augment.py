@@ -172,9 +172,7 @@ def chromatic_aberration(images: Tensor, shift: float | Tensor, scale: float | T
     theta[:, 1, 1] = 1 / scale
     theta[:, :, 2] = -2 * shift / scale[:, None]
     grid = F.affine_grid(theta, [b * c, 1, h, w], align_corners=False)
-    out = F.grid_sample(
-        flat.reshape(b * c, 1, h, w), grid, mode="bilinear", padding_mode="border", align_corners=False
-    )
+    out = F.grid_sample(flat.reshape(b * c, 1, h, w), grid, mode="bilinear", padding_mode="border", align_corners=False)
     return out.reshape(images.shape)
 
 
@@ -426,9 +424,7 @@ class CameraNoiseParams:
     def __getitem__(self, index) -> CameraNoiseParams:
         """The parameters of a sub-batch, indexing the batch dims (``params[i]`` for image ``i``)."""
         fields = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        return CameraNoiseParams(
-            **{k: (v[index] if isinstance(v, Tensor) else v) for k, v in fields.items()}
-        )
+        return CameraNoiseParams(**{k: (v[index] if isinstance(v, Tensor) else v) for k, v in fields.items()})
 
 
 def sample_camera_noise_params(
@@ -475,9 +471,7 @@ def sample_camera_noise_params(
     )
 
 
-def apply_camera_noise(
-    images: Tensor, params: CameraNoiseParams, *, generator: int | torch.Generator
-) -> Tensor:
+def apply_camera_noise(images: Tensor, params: CameraNoiseParams, *, generator: int | torch.Generator) -> Tensor:
     """Apply the six steps with given parameters, in the thesis's order; only the noise field is random.
 
     Steps whose parameters are neutral for the whole batch (zero shift and unit scale, sigma 0, 0 stops,

@@ -9,8 +9,9 @@ from __future__ import annotations
 import gc
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
@@ -52,7 +53,9 @@ def bench_rotations(batch: int = 65536, points: int = 500, poses: int = 256, **_
         lines.append(f"{name + ' -> matrix':<22}{_rate(forward, batch):>14,.0f}{_rate(backward, batch):>14,.0f}")
     for name, rep in REPRESENTATIONS.items():
         matrices = random_rotations(batch, generator=1)
-        lines.append(f"{'matrix -> ' + name:<22}{_rate(lambda: rep.from_matrix(matrices), batch):>14,.0f}{'':>14}")
+        lines.append(
+            f"{'matrix -> ' + name:<22}{_rate(lambda rep=rep, matrices=matrices: rep.from_matrix(matrices), batch):>14,.0f}{'':>14}"
+        )
     cloud = torch.randn(points, 3, generator=gen) * 0.05
     T_gt = make_transform(random_rotations(poses, generator=2), torch.tensor([0.0, 0.0, 0.8]))
     T_est = make_transform(random_rotations(poses, generator=3), torch.tensor([0.01, 0.0, 0.8]))
@@ -72,7 +75,12 @@ def _bench_dataset(root, frames: int, workers: int, size: int, split: str = "tra
     start = time.perf_counter()
     write_models(Path(root), catalog)  # once per dataset: not part of the frame rate
     models_seconds = time.perf_counter() - start
-    spec = SplitSpec(split, "train", seed=0 if split == "train" else 1, scene=SceneConfig(width=size, height=size, focal=280.0 * size / 256))
+    spec = SplitSpec(
+        split,
+        "train",
+        seed=0 if split == "train" else 1,
+        scene=SceneConfig(width=size, height=size, focal=280.0 * size / 256),
+    )
     return generate(root, spec, frames, catalog=catalog, workers=workers, progress=False), models_seconds
 
 
@@ -110,7 +118,9 @@ _GENERATE_PHASES = (
 _COUNTED_ELSEWHERE = {"write_bytes": ("_cached_parts",)}  # callers whose writes belong to their own phase
 
 
-def bench_generate_profile(frames: int = 64, size: int = 256, warmup: int = 8, catalog: Catalog | None = None, **_) -> str:
+def bench_generate_profile(
+    frames: int = 64, size: int = 256, warmup: int = 8, catalog: Catalog | None = None, **_
+) -> str:
     """Where the time of one frame goes: ``frames`` frames generated in this process under cProfile (after the
     ground textures and ``warmup`` frames) into a temporary dataset, with the share of each phase in
     :data:`_GENERATE_PHASES`, with Python's garbage collector off while they run (as ``timeit``); ``catalog``: the
@@ -154,7 +164,9 @@ def bench_generate_profile(frames: int = 64, size: int = 256, warmup: int = 8, c
         ms = 1000 * cumulative.get(name, 0.0) / frames
         accounted += 0.0 if label.startswith(" ") else ms
         lines.append(f"{label:<66}{ms:>9.1f}{ms / per_frame:>8.0%}")
-    lines.append(f"{'the rest (scene choice, poses, annotations, start-up)':<66}{per_frame - accounted:>9.1f}{(per_frame - accounted) / per_frame:>8.0%}")
+    lines.append(
+        f"{'the rest (scene choice, poses, annotations, start-up)':<66}{per_frame - accounted:>9.1f}{(per_frame - accounted) / per_frame:>8.0%}"
+    )
     return "\n".join(lines)
 
 
@@ -169,7 +181,9 @@ def bench_load(frames: int = 64, workers: int = 2, size: int = 256, data: str | 
         dataset = PoseDataset(root, "train")
         n = len(dataset)
         single = _rate(lambda: [dataset[i] for i in range(n)], n, min_seconds=1.0)
-        loader = torch.utils.data.DataLoader(dataset, batch_size=16, shuffle=True, num_workers=workers, persistent_workers=workers > 0)
+        loader = torch.utils.data.DataLoader(
+            dataset, batch_size=16, shuffle=True, num_workers=workers, persistent_workers=workers > 0
+        )
         parallel = _rate(lambda: [b for b in loader], n, min_seconds=2.0)
     return "\n".join(
         [
@@ -233,7 +247,13 @@ def _train_mode(args: tuple) -> dict:
 
 
 def bench_train(
-    frames: int = 64, workers: int = 2, size: int = 256, data: str | None = None, steps: int = 30, batch_size: int = 16, preset: str = "cpu"
+    frames: int = 64,
+    workers: int = 2,
+    size: int = 256,
+    data: str | None = None,
+    steps: int = 30,
+    batch_size: int = 16,
+    preset: str = "cpu",
 ) -> str:
     """Training throughput of a preset (the cpu one by default) in fp32 eager and the faster CPU settings, each in a fresh
     process (same initial weights, same batches, no data loading in the timing), and the mean loss of the
@@ -247,8 +267,12 @@ def bench_train(
         context = multiprocessing.get_context("spawn")
         results = {}
         for mode in TRAIN_MODES:
-            if TRAIN_MODES[mode]["precision"] == "bf16" and not native_bf16("cpu"):  # emulated: ~10x slower, 30 min a mode
-                results[mode] = {"error": "skipped: this CPU has no native bf16 (AMX or AVX512-BF16); precision='auto' trains in fp32 here"}
+            if TRAIN_MODES[mode]["precision"] == "bf16" and not native_bf16(
+                "cpu"
+            ):  # emulated: ~10x slower, 30 min a mode
+                results[mode] = {
+                    "error": "skipped: this CPU has no native bf16 (AMX or AVX512-BF16); precision='auto' trains in fp32 here"
+                }
                 continue
             with context.Pool(1) as pool:
                 try:

@@ -32,7 +32,15 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from caret.crop_rotation import CropRotationConfig, CropRotationNet, branch_loss, crop_mask_target, mask_loss, rotation_errors_deg, widen_stem
+from caret.crop_rotation import (
+    CropRotationConfig,
+    CropRotationNet,
+    branch_loss,
+    crop_mask_target,
+    mask_loss,
+    rotation_errors_deg,
+    widen_stem,
+)
 from caret.crops import camera_to_crop, crop_to_camera, decode_translation, encode_translation, object_extent
 from caret.dataset import resize_labels
 from caret.decode import boxes_from_masks, scale_boxes
@@ -56,11 +64,15 @@ class BranchTrainingConfig:
     """One run of :func:`train_branches`: the budget, the batches and which crops they hold."""
 
     crops: int = 120_000  # the budget in crops seen (rows B4-B6: 115k-129k in 30 minutes on the 2-core AMD machine)
-    seconds: float | None = None  # a wall-clock budget instead (the probe of rows B4-B6); the schedule then follows the clock
+    seconds: float | None = (
+        None  # a wall-clock budget instead (the probe of rows B4-B6); the schedule then follows the clock
+    )
     batch_size: int = 64  # objects per step, each from any training frame
     lr: float = 3e-4  # AdamW, linear warm-up, then a cosine over the budget
     warmup_steps: int = 100
-    own_masks: float = 0.75  # share of the objects that have a matched candidate of the model's own cut there (0: true masks only)
+    own_masks: float = (
+        0.75  # share of the objects that have a matched candidate of the model's own cut there (0: true masks only)
+    )
     min_visib: float = 0.1  # objects less visible than this take no part (as the ladder's and evaluate's)
     eval_every: int = 0  # crops between measurements on the evaluation split (0: only after the last step)
     checkpoint_every: int = 200  # steps between checkpoints (--resume continues from the last)
@@ -68,7 +80,9 @@ class BranchTrainingConfig:
     seed: int = 1  # of the batches, their jitter and rolls
     precision: str = "fp32"  # caret.runtime.PRECISIONS; rows B ran in fp32 (the 2-core AMD machine has no native bf16)
     unmasked: bool = False  # widen the crop encoders to read the crop's image unmasked beside the mask (CropRotationConfig.unmasked; row B10)
-    mask_head: bool = False  # give the crop translation a mask head, trained with it (CropRotationConfig.mask_head; row R10)
+    mask_head: bool = (
+        False  # give the crop translation a mask head, trained with it (CropRotationConfig.mask_head; row R10)
+    )
 
     def __post_init__(self):
         if self.batch_size < 1:
@@ -116,18 +130,28 @@ def own_candidates(model: CaRET, objects: ObjectSet, batch_size: int = 16) -> tu
     """
     frames, H, W = objects.owners.shape
     if H != W:
-        raise ValueError(f"frames of {H}x{W}: the masks are resized as squares (resize_labels), so own candidates need square frames")
+        raise ValueError(
+            f"frames of {H}x{W}: the masks are resized as squares (resize_labels), so own candidates need square frames"
+        )
     device = next(model.parameters()).device
     owners = torch.full_like(objects.owners, -1)
     boxes, matched = [], []
     annotations = int(objects.owners.max()) + 1
     for start in range(0, frames, batch_size):
         f = torch.arange(start, min(start + batch_size, frames))
-        images = (objects.images[f].permute(0, 3, 1, 2).float() / 255).to(device).contiguous(memory_format=torch.channels_last)
+        images = (
+            (objects.images[f].permute(0, 3, 1, 2).float() / 255)
+            .to(device)
+            .contiguous(memory_format=torch.channels_last)
+        )
         with evaluating(model):
-            candidates, _ = model.candidates(model.first_stage(images)[1], model.config.num_categories)  # (b, N + 2, H/2, W/2)
+            candidates, _ = model.candidates(
+                model.first_stage(images)[1], model.config.num_categories
+            )  # (b, N + 2, H/2, W/2)
         w = candidates.shape[-1]
-        truth = resize_labels(objects.owners[f].long(), w)[:, None] == torch.arange(annotations)[None, :, None, None]  # (b, A, w, w)
+        truth = (
+            resize_labels(objects.owners[f].long(), w)[:, None] == torch.arange(annotations)[None, :, None, None]
+        )  # (b, A, w, w)
         masks, found, _ = match_to_truth(candidates.cpu(), truth)  # (b, A, w, w), (b, A)
         up = F.interpolate(masks.float(), size=(H, W), mode="nearest") > 0.5  # (b, A, H, W)
         for a in range(annotations):
@@ -163,7 +187,10 @@ def _write_candidates(path: Path, found: dict[str, tuple[ObjectSet, Tensor]], se
         with atomic_path(path) as tmp:
             torch.save(record, tmp)
     except OSError as err:
-        print(f"train-branches: could not keep the candidates in {path} ({err}); a --resume will find them again", flush=True)
+        print(
+            f"train-branches: could not keep the candidates in {path} ({err}); a --resume will find them again",
+            flush=True,
+        )
 
 
 def _read_candidates(path: Path, sets: dict[str, ObjectSet]) -> dict[str, tuple[ObjectSet, Tensor]] | None:
@@ -182,7 +209,11 @@ def _read_candidates(path: Path, sets: dict[str, ObjectSet]) -> dict[str, tuple[
     for name, objects in sets.items():
         entry = saved[name]
         owners, boxes, matched = entry["owners"], entry["boxes"], entry["matched"]
-        if entry["fingerprint"] != _fingerprint(objects) or owners.dtype != objects.owners.dtype or matched.dtype != torch.bool:
+        if (
+            entry["fingerprint"] != _fingerprint(objects)
+            or owners.dtype != objects.owners.dtype
+            or matched.dtype != torch.bool
+        ):
             print(f"train-branches: {path} was written for other objects; finding the candidates again", flush=True)
             return None
         found[name] = dataclasses.replace(objects, owners=owners, boxes=boxes), matched
@@ -215,7 +246,9 @@ def batch_crops(objects: ObjectSet, own: ObjectSet | None, matched: Tensor | Non
 
 
 @torch.no_grad()
-def branch_targets(model: CaRET, objects: ObjectSet, index: Tensor, R_crop_cam: Tensor, K_crop: Tensor) -> dict[str, Tensor]:
+def branch_targets(
+    model: CaRET, objects: ObjectSet, index: Tensor, R_crop_cam: Tensor, K_crop: Tensor
+) -> dict[str, Tensor]:
     """What the crop branches of objects ``index`` (B,) should output, in the frozen canonical frame.
 
     Args:
@@ -247,7 +280,9 @@ def branch_targets(model: CaRET, objects: ObjectSet, index: Tensor, R_crop_cam: 
         "canon_points": apply_transform(T_canon_obj, points),
         "axis": (rotation_of(T_canon_obj) @ objects.axis[index].to(device)[..., None])[..., 0],
         "extent": extent,
-        "code": encode_translation(translation_of(T_cam_canon), R_crop_cam, K_crop, extent, model.config.crop.crop_size),
+        "code": encode_translation(
+            translation_of(T_cam_canon), R_crop_cam, K_crop, extent, model.config.crop.crop_size
+        ),
     }
 
 
@@ -284,7 +319,9 @@ def branch_terms(model: CaRET, objects: ObjectSet, index: Tensor, crops: Tensor,
             target = _mask_target(model, objects.owners, objects, index, R_crop_cam, K_crop)
             terms["mask"] = mask_loss(mask_logits, target.to(device))
         usable = torch.isfinite(g["code"]).all(-1) & (g["code"][..., :2].abs() <= 1).all(-1)
-        terms["translation"] = (code[usable] - g["code"][usable]).abs().sum(-1).mean() if bool(usable.any()) else code.sum() * 0
+        terms["translation"] = (
+            (code[usable] - g["code"][usable]).abs().sum(-1).mean() if bool(usable.any()) else code.sum() * 0
+        )
     return terms
 
 
@@ -327,7 +364,11 @@ def measure_branches(model: CaRET, objects: ObjectSet, subset: Tensor | None = N
         R_cam_canon = crop_to_camera(CropRotationNet.best(out).float(), R_crop_cam)
         t_cam_canon = decode_translation(code, R_crop_cam, K_crop, g["extent"], model.config.crop.crop_size)
         T_cam_obj = make_transform(R_cam_canon, t_cam_canon) @ g["T_canon_obj"]
-        R_err.append(rotation_errors_deg(rotation_of(T_cam_obj).cpu(), objects.R_cam_obj[index], objects.symmetric[index], objects.axis[index]))
+        R_err.append(
+            rotation_errors_deg(
+                rotation_of(T_cam_obj).cpu(), objects.R_cam_obj[index], objects.symmetric[index], objects.axis[index]
+            )
+        )
         t_err.append((translation_of(T_cam_obj).cpu() - objects.t_cam_obj[index]).norm(dim=-1) * 100)
         right.append(out["category_logits"].argmax(-1).cpu() == objects.category[index])
     R_err, t_err, right = torch.cat(R_err), torch.cat(t_err), torch.cat(right)
@@ -352,9 +393,19 @@ def _code_and_mask(model: CaRET, crops: Tensor, category: Tensor, signature: Ten
     return code.float(), mask_logits
 
 
-def _mask_target(model: CaRET, owners: Tensor, objects: ObjectSet, index: Tensor, R_crop_cam: Tensor, K_crop: Tensor) -> Tensor:
+def _mask_target(
+    model: CaRET, owners: Tensor, objects: ObjectSet, index: Tensor, R_crop_cam: Tensor, K_crop: Tensor
+) -> Tensor:
     """:func:`caret.crop_rotation.crop_mask_target` of the crops of objects ``index`` (on the CPU, where ``owners`` are)."""
-    return crop_mask_target(owners, objects.frame[index], objects.gt[index], R_crop_cam.cpu(), K_crop.cpu(), objects.K[index], model.config.crop.crop_size)
+    return crop_mask_target(
+        owners,
+        objects.frame[index],
+        objects.gt[index],
+        R_crop_cam.cpu(),
+        K_crop.cpu(),
+        objects.K[index],
+        model.config.crop.crop_size,
+    )
 
 
 def _iou(a: Tensor, b: Tensor) -> Tensor:
@@ -378,7 +429,9 @@ def _freeze_all_but(model: CaRET, parts: tuple[str, ...]) -> list[torch.nn.Param
     model.eval()
     for p in model.parameters():
         p.requires_grad_(False)
-    learning = [m for part, m in (("rotation", model.crop_branch), ("translation", model.crop_translation)) if part in parts]
+    learning = [
+        m for part, m in (("rotation", model.crop_branch), ("translation", model.crop_translation)) if part in parts
+    ]
     params = [p for m in learning for p in m.parameters()]
     for m in learning:
         m.train()
@@ -413,7 +466,9 @@ def with_mask_head(model: CaRET, train_config: TrainConfig) -> tuple[CaRET, Trai
     grown = CaRET(model_config)
     missing, unexpected = grown.load_state_dict(model.state_dict(), strict=False)
     if unexpected or not all(".mask_head." in key for key in missing):
-        raise CaretError(f"could not add a mask head: the model's weights do not fit (missing {missing[:3]}, unexpected {unexpected[:3]})")
+        raise CaretError(
+            f"could not add a mask head: the model's weights do not fit (missing {missing[:3]}, unexpected {unexpected[:3]})"
+        )
     device = next(model.parameters()).device
     return grown.to(device).eval(), dataclasses.replace(train_config, model=model_config)
 
@@ -424,7 +479,9 @@ def _check_model(model: CaRET, config: BranchTrainingConfig, init: str | Path) -
         raise CaretError(f"{init} has no crop branches (rotation_input='crop', translation_input='crop'): train-branches trains those; "
                          "train other models with `python -m caret train`")  # fmt: skip
     if config.own_masks and model.config.segmentation != "foreground":
-        raise CaretError(f"{init} segments by category, so it has no candidates of its own to cut crops at: set own_masks=0")
+        raise CaretError(
+            f"{init} segments by category, so it has no candidates of its own to cut crops at: set own_masks=0"
+        )
 
 
 def train_branches(
@@ -475,18 +532,28 @@ def train_branches(
     comparable = lambda r: {**r, "config": {k: v for k, v in r["config"].items() if k != "checkpoint_every"}}  # noqa: E731  (changes no result)
     if resume:
         if not checkpoint.exists():
-            raise CheckpointError(f"{checkpoint} does not exist, so there is nothing to resume: drop --resume to start the run")
+            raise CheckpointError(
+                f"{checkpoint} does not exist, so there is nothing to resume: drop --resume to start the run"
+            )
         state = load_checkpoint(checkpoint)
         if "branch_training" not in state:
-            raise CheckpointError(f"{checkpoint} was not written by train-branches: resume it with the command that wrote it")
+            raise CheckpointError(
+                f"{checkpoint} was not written by train-branches: resume it with the command that wrote it"
+            )
         run = json.loads(state["branch_training"])
-        run["config"] = {**dataclasses.asdict(BranchTrainingConfig()), **run["config"]}  # a run of before a field has its default
+        run["config"] = {
+            **dataclasses.asdict(BranchTrainingConfig()),
+            **run["config"],
+        }  # a run of before a field has its default
         if comparable({k: run[k] for k in record}) != comparable(json.loads(json.dumps(record))):
             raise CheckpointError(f"{checkpoint} was written for another run (config, init or splits differ): use the same settings "
                                   "to resume, or another --out")  # fmt: skip
         if run["finished"]:
             if progress:
-                print(f"train-branches: {checkpoint} holds a finished run ({run['crops_seen']} crops); nothing to do", flush=True)
+                print(
+                    f"train-branches: {checkpoint} holds a finished run ({run['crops_seen']} crops); nothing to do",
+                    flush=True,
+                )
             return run["log"]
         model, train_config, _ = load_model(checkpoint, device)
     elif checkpoint.exists():
@@ -498,7 +565,16 @@ def train_branches(
             model, train_config = with_unmasked_crops(model, train_config)
         if config.mask_head and not model.config.crop.mask_head:
             model, train_config = with_mask_head(model, train_config)
-        run = {**record, "step": 0, "crops_seen": 0, "seconds": 0.0, "finished": False, "sums": {}, "steps_summed": 0, "log": []}
+        run = {
+            **record,
+            "step": 0,
+            "crops_seen": 0,
+            "seconds": 0.0,
+            "finished": False,
+            "sums": {},
+            "steps_summed": 0,
+            "log": [],
+        }
     _check_model(model, config, init)
     out.mkdir(parents=True, exist_ok=True)  # before the minutes of reading and candidates, so a bad --out shows at once
     model.to(memory_format=torch.channels_last)  # about 1.25x on the 2-core CPUs here (fp32)
@@ -520,12 +596,21 @@ def train_branches(
         run.setdefault("own_candidates", {"train_matched": round(float(matched.double().mean()), 4), "seconds": round(time.perf_counter() - started, 1),
                                           **({"eval_matched": round(float(matched_eval.double().mean()), 4)} if held_out is not None else {})})  # fmt: skip
     if progress:
-        share = f"; {run['own_candidates']['train_matched'] * 100:.1f}% have a matched candidate of their own" if config.own_masks else ""
-        print(f"train-branches: {len(objects)} training objects{share} ({time.perf_counter() - started:.0f} s)", flush=True)
+        share = (
+            f"; {run['own_candidates']['train_matched'] * 100:.1f}% have a matched candidate of their own"
+            if config.own_masks
+            else ""
+        )
+        print(
+            f"train-branches: {len(objects)} training objects{share} ({time.perf_counter() - started:.0f} s)",
+            flush=True,
+        )
 
     params = _freeze_all_but(model, config.parts)
     optimizer = torch.optim.AdamW(params, lr=config.lr, weight_decay=train_config.weight_decay)
-    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)  # the lr is set per step (_lr); kept for the checkpoint's format
+    scheduler = torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda _: 1.0
+    )  # the lr is set per step (_lr); kept for the checkpoint's format
     generator = torch.Generator().manual_seed(config.seed)
     if resume:
         optimizer.load_state_dict(state["optimizer"])
@@ -533,16 +618,31 @@ def train_branches(
     step, seen, log, sums, summed = run["step"], run["crops_seen"], run["log"], run["sums"], run["steps_summed"]
 
     def measure_row(elapsed: float) -> dict[str, Any]:
-        row = {"crops": seen, "steps": step, "seconds": round(elapsed, 1), **{k: round(v / max(summed, 1), 4) for k, v in sums.items()}}
+        row = {
+            "crops": seen,
+            "steps": step,
+            "seconds": round(elapsed, 1),
+            **{k: round(v / max(summed, 1), 4) for k, v in sums.items()},
+        }
         row["eval"] = measure_branches(model, held_out, precision=config.precision)
         if own_eval is not None:
-            row["eval_own"] = measure_branches(model, own_eval, matched_eval.nonzero()[:, 0], precision=config.precision, true_owners=held_out.owners)
+            row["eval_own"] = measure_branches(
+                model, own_eval, matched_eval.nonzero()[:, 0], precision=config.precision, true_owners=held_out.owners
+            )
         if progress:
             print(json.dumps(row), flush=True)
         return row
 
     def save(elapsed: float, finished: bool = False) -> None:
-        run.update(step=step, crops_seen=seen, seconds=round(elapsed, 1), finished=finished, sums=sums, steps_summed=summed, log=log)
+        run.update(
+            step=step,
+            crops_seen=seen,
+            seconds=round(elapsed, 1),
+            finished=finished,
+            sums=sums,
+            steps_summed=summed,
+            log=log,
+        )
         save_checkpoint(checkpoint, model, optimizer, scheduler, state["epoch"], train_config, own_log, earlier_logs,
                         extra={"branch_training": json.dumps(run), "branch_generator": generator.get_state()})  # fmt: skip
         write_json(out / "log.json", run)
@@ -559,19 +659,29 @@ def train_branches(
         for group in optimizer.param_groups:
             group["lr"] = lr
         index = torch.randint(len(objects), (config.batch_size,), generator=generator)
-        index, crops, R_crop_cam, K_crop = batch_crops(objects, own, matched, index, config.own_masks, model.config.crop, generator)
+        index, crops, R_crop_cam, K_crop = batch_crops(
+            objects, own, matched, index, config.own_masks, model.config.crop, generator
+        )
         crops = crops.to(device).contiguous(memory_format=torch.channels_last)
-        terms = branch_terms(model, objects, index, crops, R_crop_cam.to(device), K_crop.to(device), config.parts, config.precision)
+        terms = branch_terms(
+            model, objects, index, crops, R_crop_cam.to(device), K_crop.to(device), config.parts, config.precision
+        )
         loss = sum(terms.values())
         if not bool(torch.isfinite(loss)):
-            raise TrainingError(f"the loss became non-finite at step {step + 1}; {checkpoint} is kept as it was: lower the learning rate")
+            raise TrainingError(
+                f"the loss became non-finite at step {step + 1}; {checkpoint} is kept as it was: lower the learning rate"
+            )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
         for k, v in terms.items():
             sums[k] = sums.get(k, 0.0) + float(v.detach())
         summed, step, seen = summed + 1, step + 1, seen + config.batch_size
-        if config.eval_every and held_out is not None and seen // config.eval_every > (seen - config.batch_size) // config.eval_every:
+        if (
+            config.eval_every
+            and held_out is not None
+            and seen // config.eval_every > (seen - config.batch_size) // config.eval_every
+        ):
             log.append(measure_row(clock()))
             sums, summed = {}, 0
         if step % config.checkpoint_every == 0:

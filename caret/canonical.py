@@ -178,7 +178,11 @@ def _best_starts(points: Tensor, starts: int, steps: int, generator: torch.Gener
         return torch.eye(4, dtype=points.dtype).repeat(B, 1, 1), torch.zeros(B, dtype=torch.long)
     cube = _cube_rotations_identity_first(points.dtype)
     extra = max(0, starts - len(cube))
-    R0 = cube[:starts] if extra == 0 else torch.cat([cube, random_rotations(extra, generator=generator, dtype=points.dtype)])
+    R0 = (
+        cube[:starts]
+        if extra == 0
+        else torch.cat([cube, random_rotations(extra, generator=generator, dtype=points.dtype)])
+    )
     K = len(R0)
     c = points.mean(-2)  # (B, 3) centroids
     src = points[1:, None].expand(-1, K, -1, -1).reshape(-1, *points.shape[1:])  # ((B-1) K, N, 3)

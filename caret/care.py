@@ -88,7 +88,8 @@ CAMERA_HEIGHT = 1.5
 
 
 NOMINAL_VIEW = (
-    Rotation.from_euler("x", -25, degrees=True) * Rotation.from_euler("y", 35, degrees=True)
+    Rotation.from_euler("x", -25, degrees=True)
+    * Rotation.from_euler("y", 35, degrees=True)
     * Rotation.from_matrix(np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]]))
 ).as_matrix()
 """``R_cam_design`` of the nominal view (for ``CareDataConfig.max_angle_deg``): the design frame's functional
@@ -298,7 +299,20 @@ def _dataset_bytes(config: CareDataConfig, arrays: dict[str, np.ndarray]) -> byt
     return buffer.getvalue()
 
 
-_ARRAYS = ("images", "masks", "R_cam_obj", "t_cam_obj", "instance", "points", "centres", "diameters", "T_design_obj", "instance_ids", "K", "position")
+_ARRAYS = (
+    "images",
+    "masks",
+    "R_cam_obj",
+    "t_cam_obj",
+    "instance",
+    "points",
+    "centres",
+    "diameters",
+    "T_design_obj",
+    "instance_ids",
+    "K",
+    "position",
+)
 
 
 def _render_arrays(config: CareDataConfig, cache_dir: Path, progress: bool) -> dict[str, np.ndarray]:
@@ -357,7 +371,12 @@ def load_care_dataset(path: str | Path, config: CareDataConfig | None = None) ->
         raise CareDataError(f"{path} was made with other settings (differs in {diff}); {fix}")
     missing = [k for k in _ARRAYS if k not in arrays]
     n, n_inst = stored.count, len(arrays.get("points", ()))
-    if missing or len(arrays["images"]) != n or len(arrays["R_cam_obj"]) != n or arrays["instance"].max(initial=0) >= n_inst:
+    if (
+        missing
+        or len(arrays["images"]) != n
+        or len(arrays["R_cam_obj"]) != n
+        or arrays["instance"].max(initial=0) >= n_inst
+    ):
         raise CareDataError(f"{path} is incomplete (missing {missing} or wrong lengths); {fix}")
     return _to_data(stored, arrays, path)
 
@@ -586,9 +605,21 @@ class CareTrainConfig:
 
     def __post_init__(self):
         if self.model.num_categories != 1:
-            raise ValueError(f"CaRE learns one category: model.num_categories must be 1, got {self.model.num_categories}")
+            raise ValueError(
+                f"CaRE learns one category: model.num_categories must be 1, got {self.model.num_categories}"
+            )
         check_precision(self.precision)
-        if min(self.epochs, self.batch_size, self.num_points, self.loss_points, self.canonical_points, self.eval_batch_size) < 1:
+        if (
+            min(
+                self.epochs,
+                self.batch_size,
+                self.num_points,
+                self.loss_points,
+                self.canonical_points,
+                self.eval_batch_size,
+            )
+            < 1
+        ):
             raise ValueError(f"epochs, batch sizes and point counts must be >= 1: {self}")
         if self.beta < 0:
             raise ValueError(f"beta must be >= 0, got {self.beta}")
@@ -597,7 +628,7 @@ class CareTrainConfig:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_json(cls, record: dict[str, Any]) -> "CareTrainConfig":
+    def from_json(cls, record: dict[str, Any]) -> CareTrainConfig:
         return cls(**{**record, "model": CaretConfig(**record["model"])})
 
 
@@ -623,7 +654,9 @@ def _first_of_each(instance: Tensor) -> Tensor:
     return torch.tensor(sorted(seen.values()), dtype=torch.long)
 
 
-def predict(model: CaRE, data: CareData, batch_size: int = 128, precision: str = "fp32", num_points: int = 256) -> Tensor:
+def predict(
+    model: CaRE, data: CareData, batch_size: int = 128, precision: str = "fp32", num_points: int = 256
+) -> Tensor:
     """The model's ``R_cam_obj`` for every frame of ``data`` (eval mode, no gradient, no point noise).
 
     Args:
@@ -652,7 +685,12 @@ def predict(model: CaRE, data: CareData, batch_size: int = 128, precision: str =
 
 
 def evaluate(
-    model: CaRE, data: CareData, batch_size: int = 128, precision: str = "fp32", fraction: float = 0.1, num_points: int = 256
+    model: CaRE,
+    data: CareData,
+    batch_size: int = 128,
+    precision: str = "fp32",
+    fraction: float = 0.1,
+    num_points: int = 256,
 ) -> dict[str, Any]:
     """:func:`rotation_metrics` of the model's predictions on ``data`` plus :func:`canonical_agreement` of its
     instances; ``R_pred`` holds the predictions and ``T_canon_obj`` the instances' canonical transforms.
@@ -660,13 +698,22 @@ def evaluate(
     Use it with the catalog's *test* split (unknown instances) for thesis Fig. 5.4."""
     R_pred = predict(model, data, batch_size, precision, num_points)
     T = canonical_transforms(model, data.points[:, : min(num_points, data.points.shape[1])])
-    return {**rotation_metrics(R_pred, data, fraction), **canonical_agreement(T, data), "R_pred": R_pred, "T_canon_obj": T}
+    return {
+        **rotation_metrics(R_pred, data, fraction),
+        **canonical_agreement(T, data),
+        "R_pred": R_pred,
+        "T_canon_obj": T,
+    }
 
 
-def _epoch_evaluation(model: CaRE, config: CareTrainConfig, train_data: CareData, val_data: CareData | None) -> dict[str, float]:
+def _epoch_evaluation(
+    model: CaRE, config: CareTrainConfig, train_data: CareData, val_data: CareData | None
+) -> dict[str, float]:
     row: dict[str, float] = {}
     if val_data is not None:
-        m = rotation_metrics(predict(model, val_data, config.eval_batch_size, config.precision, config.num_points), val_data)
+        m = rotation_metrics(
+            predict(model, val_data, config.eval_batch_size, config.precision, config.num_points), val_data
+        )
         row.update(val_median_deg=m["median_deg"], val_mean_deg=m["mean_deg"], val_add_accuracy=m["add_accuracy"])
     T = canonical_transforms(model, train_data.points[:, : min(config.num_points, train_data.points.shape[1])])
     agreement = canonical_agreement(T, train_data)
@@ -679,7 +726,9 @@ def _epoch_evaluation(model: CaRE, config: CareTrainConfig, train_data: CareData
     return row
 
 
-def care_step(model: CaRE, data: CareData, index: Tensor, config: CareTrainConfig, generator: torch.Generator) -> tuple[Tensor, dict[str, float]]:
+def care_step(
+    model: CaRE, data: CareData, index: Tensor, config: CareTrainConfig, generator: torch.Generator
+) -> tuple[Tensor, dict[str, float]]:
     """The loss of one batch: ``PLoss + beta * CanonicalLoss`` (see the module docstring).
 
     Args:
@@ -709,7 +758,9 @@ def care_step(model: CaRE, data: CareData, index: Tensor, config: CareTrainConfi
     canon_points = points[:, _subset(config.canonical_points, P, generator)]
     images = data.image_batch(index)
     if config.inplane_deg > 0:
-        angles = (torch.rand(len(index), generator=generator, dtype=torch.float64) * 2 - 1) * math.radians(config.inplane_deg)
+        angles = (torch.rand(len(index), generator=generator, dtype=torch.float64) * 2 - 1) * math.radians(
+            config.inplane_deg
+        )
         images = rotate_images(images, angles, data.K)
         R_true = rotation_about_optical_axis(angles).float() @ R_true
     images = images.to(device)
@@ -724,11 +775,17 @@ def care_step(model: CaRE, data: CareData, index: Tensor, config: CareTrainConfi
         with torch.set_grad_enabled(config.beta > 0 and torch.is_grad_enabled()):  # measured, not trained, at beta 0
             c_loss = canonical_loss(canon_points[first].to(device), T_canon[first], categories)
         with torch.no_grad():
-            c_centred = centred_canonical_loss(canon_points[first].to(device), centres[first].to(device), T_canon[first])
+            c_centred = centred_canonical_loss(
+                canon_points[first].to(device), centres[first].to(device), T_canon[first]
+            )
     else:
         c_loss, c_centred = T_canon.sum() * 0, torch.zeros(())
     loss = p_loss + config.beta * c_loss if config.beta > 0 else p_loss
-    return loss, {"ploss": float(p_loss.detach()), "canonical": float(c_loss.detach()), "canonical_centred": float(c_centred)}
+    return loss, {
+        "ploss": float(p_loss.detach()),
+        "canonical": float(c_loss.detach()),
+        "canonical_centred": float(c_centred),
+    }
 
 
 def train_care(
@@ -764,7 +821,11 @@ def train_care(
     model.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
     steps_per_epoch = math.ceil(len(train_data) / config.batch_size)
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.epochs * steps_per_epoch) if config.cosine else None
+    scheduler = (
+        torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=config.epochs * steps_per_epoch)
+        if config.cosine
+        else None
+    )
     log = [{"epoch": 0, **_epoch_evaluation(model, config, train_data, val_data)}]
     for epoch in range(config.epochs):
         began = time.perf_counter()
@@ -893,7 +954,15 @@ def run_or_load(
     seconds = time.perf_counter() - began
     model = model.cpu().eval()
     buffer = io.BytesIO()
-    torch.save({"record": json.dumps(record, sort_keys=True), "log": json.dumps(log), "model": model.state_dict(), "seconds": seconds}, buffer)
+    torch.save(
+        {
+            "record": json.dumps(record, sort_keys=True),
+            "log": json.dumps(log),
+            "model": model.state_dict(),
+            "seconds": seconds,
+        },
+        buffer,
+    )
     write_bytes(path / "result.pt", buffer.getvalue())
     write_json(path / "log.json", {"record": record, "log": log, "seconds": seconds})
     return CareRun(name, config, model, log, path, "trained", seconds, record)

@@ -44,12 +44,18 @@ def _number(kind: type, low: float | None = None, high: float | None = None, *, 
             value = kind(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
-        bad = not math.isfinite(value) or (low is not None and (value <= low if above else value < low)) or (high is not None and value > high)
+        bad = (
+            not math.isfinite(value)
+            or (low is not None and (value <= low if above else value < low))
+            or (high is not None and value > high)
+        )
         if bad:
             show = (lambda v: str(int(v))) if kind is int else (lambda v: f"{v:g}")  # noqa: E731
             bounds = [f"{'>' if above else '>='} {show(low)}"] if low is not None else []
             bounds += [f"<= {show(high)}"] if high is not None else []
-            raise argparse.ArgumentTypeError(f"must be {'an integer' if kind is int else 'a finite number'} {' and '.join(bounds)}, got {text}")
+            raise argparse.ArgumentTypeError(
+                f"must be {'an integer' if kind is int else 'a finite number'} {' and '.join(bounds)}, got {text}"
+            )
         return value
 
     parse.__name__ = kind.__name__  # argparse names the type in its messages
@@ -101,9 +107,13 @@ def _output_file(path: str | Path, *, inputs: tuple = (), kind: str, is_kind=Non
         raise CaretError(f"--out {out} is a folder: give the path of the {kind} to write")
     for source in inputs:
         if source is not None and Path(source).exists() and out.resolve() == Path(source).resolve():
-            raise CaretError(f"--out {out} is also an input ({source}): writing it would destroy it; choose another path")
+            raise CaretError(
+                f"--out {out} is also an input ({source}): writing it would destroy it; choose another path"
+            )
     if out.exists() and is_kind is not None and not is_kind(out):
-        raise CaretError(f"--out {out} exists and is not a {kind}: it is left as it is; choose another path, or move it away")
+        raise CaretError(
+            f"--out {out} exists and is not a {kind}: it is left as it is; choose another path, or move it away"
+        )
     return out
 
 
@@ -167,13 +177,20 @@ def _race(args: argparse.Namespace) -> int:
         },
     )
     write_bytes(out / "race.txt", (table + "\n").encode())
-    print(f"wrote {out / 'race.png'}, {out / 'race_errors.png'}, {out / 'race.json'} in {time.perf_counter() - start:.0f} s")
+    print(
+        f"wrote {out / 'race.png'}, {out / 'race_errors.png'}, {out / 'race.json'} in {time.perf_counter() - start:.0f} s"
+    )
     return 0
 
 
 def _add_race(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("race", help="the rotation race of notebook 01 (quat / 6d / 9d): a table and figures")
-    p.add_argument("--steps", type=_number(int, 1, 10**6), default=None, help="training steps per representation (default 600; 20 under CARET_SMOKE)")
+    p.add_argument(
+        "--steps",
+        type=_number(int, 1, 10**6),
+        default=None,
+        help="training steps per representation (default 600; 20 under CARET_SMOKE)",
+    )
     p.add_argument("--seed", type=SEED, default=0)
     p.add_argument("--out", default=None, help="output folder (default: runs/race)")
     p.add_argument("--quiet", action="store_true", help="no progress bars")
@@ -187,14 +204,23 @@ def _quickstart(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else runs_dir() / "quickstart"
     if out.exists() and not out.is_dir():
         raise CaretError(f"--out {out} is a file: give a folder for the quickstart's data and report")
-    print(f"caret quickstart: render test frames, {'train a short run' if args.train else 'load the shipped checkpoint'}, evaluate, report -> {out}")
+    print(
+        f"caret quickstart: render test frames, {'train a short run' if args.train else 'load the shipped checkpoint'}, evaluate, report -> {out}"
+    )
     run_quickstart(out, config, progress=not args.quiet)
     return 0
 
 
 def _add_quickstart(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("quickstart", help="the first thing to run: render test frames, load (or --train) a model, evaluate, write a report")
-    p.add_argument("--train", action="store_true", help="train a short run of the cpu preset (8 epochs of 250 frames) instead of loading the shipped checkpoint")
+    p = sub.add_parser(
+        "quickstart",
+        help="the first thing to run: render test frames, load (or --train) a model, evaluate, write a report",
+    )
+    p.add_argument(
+        "--train",
+        action="store_true",
+        help="train a short run of the cpu preset (8 epochs of 250 frames) instead of loading the shipped checkpoint",
+    )
     p.add_argument("--frames", type=_number(int, 1, 10_000), default=48, help="frames of each test split")
     p.add_argument("--workers", type=_number(int, 1, 256), default=2, help="rendering processes")
     p.add_argument("--out", default=None, help="output folder (default: runs/quickstart)")
@@ -222,7 +248,9 @@ def _generate(args: argparse.Namespace) -> int:
     scene = resumed_scene(out, args.split, scene, chosen)  # a split made under an earlier default resumes with it
     spec = SplitSpec(args.split, instances, args.seed, args.frames_per_scene, scene)
     n_train, n_val, n_test = args.catalog
-    catalog = build_catalog(seed=args.catalog_seed, frames=args.frames, n_train=n_train, n_val=n_val, n_test=n_test, meshes=args.meshes)
+    catalog = build_catalog(
+        seed=args.catalog_seed, frames=args.frames, n_train=n_train, n_val=n_val, n_test=n_test, meshes=args.meshes
+    )
     check_existing(out, spec, catalog)  # a refused command changes nothing, also with --repair
     if args.repair and (out / args.split / "split.json").exists():
         stale = stale_scene_files(out, args.split)
@@ -230,13 +258,21 @@ def _generate(args: argparse.Namespace) -> int:
         print(f"repair: {len(broken)} broken frame(s) will be rewritten" + (f": {broken[:20]}" if broken else ""))
         if stale:
             names = [str(p.relative_to(out / args.split)) for p in stale]
-            print(f"repair: {len(stale)} scene file(s) disagree with frame_gt/: {names[:10]}; a run over their scenes' frames "
-                  "reassembles them (this one does for the frames from --start on)")
-    report = generate(out, spec, frames, catalog=catalog, workers=args.workers, start=args.start, progress=not args.quiet)
+            print(
+                f"repair: {len(stale)} scene file(s) disagree with frame_gt/: {names[:10]}; a run over their scenes' frames "
+                "reassembles them (this one does for the frames from --start on)"
+            )
+    report = generate(
+        out, spec, frames, catalog=catalog, workers=args.workers, start=args.start, progress=not args.quiet
+    )
     print(
         f"{report.split_dir}: wrote {report.written} frame(s), {report.skipped} already there; "
         f"{report.seconds:.1f} s ({report.frames_per_second:.1f} frames/s with {args.workers} worker(s))"
-        + (f"; the workers stalled {report.restarts} time(s) and were replaced (the frames are the same)" if report.restarts else "")
+        + (
+            f"; the workers stalled {report.restarts} time(s) and were replaced (the frames are the same)"
+            if report.restarts
+            else ""
+        )
     )
     if report.models_rewritten:
         names = [str(p.relative_to(out)) for p in report.models_rewritten]
@@ -247,29 +283,91 @@ def _generate(args: argparse.Namespace) -> int:
 def _add_generate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("generate", help="render a dataset in the BOP layout (parallel, resumable)")
     p.add_argument("--out", default=None, help="dataset folder (default: data/caret)")
-    p.add_argument("--split", default="train", help="split folder: train, val, test or your own (then give --instances)")
-    p.add_argument("--instances", choices=("train", "val", "test"), default=None, help="which catalog split the shapes come from (default: the split's name)")
-    p.add_argument("--scenes", type=_number(int, 0, MAX_SCENES), default=None, help=f"number of frames (one image per simulated scene; at most {MAX_SCENES}); default from --preset")
-    p.add_argument("--preset", choices=sorted(DATA_PRESETS), default=None, help="frame counts (default: cpu; smoke under CARET_SMOKE)")
-    p.add_argument("--workers", type=_number(int, 1, 256), default=max(1, os.cpu_count() or 1), help="rendering processes (default: all cores)")
+    p.add_argument(
+        "--split", default="train", help="split folder: train, val, test or your own (then give --instances)"
+    )
+    p.add_argument(
+        "--instances",
+        choices=("train", "val", "test"),
+        default=None,
+        help="which catalog split the shapes come from (default: the split's name)",
+    )
+    p.add_argument(
+        "--scenes",
+        type=_number(int, 0, MAX_SCENES),
+        default=None,
+        help=f"number of frames (one image per simulated scene; at most {MAX_SCENES}); default from --preset",
+    )
+    p.add_argument(
+        "--preset",
+        choices=sorted(DATA_PRESETS),
+        default=None,
+        help="frame counts (default: cpu; smoke under CARET_SMOKE)",
+    )
+    p.add_argument(
+        "--workers",
+        type=_number(int, 1, 256),
+        default=max(1, os.cpu_count() or 1),
+        help="rendering processes (default: all cores)",
+    )
     p.add_argument("--seed", type=SEED, default=0, help="frames' seed: frame k depends only on (seed, k)")
-    p.add_argument("--start", type=_number(int, 0, MAX_SCENES), default=0, help="first frame (machines can share a dataset by disjoint ranges)")
+    p.add_argument(
+        "--start",
+        type=_number(int, 0, MAX_SCENES),
+        default=0,
+        help="first frame (machines can share a dataset by disjoint ranges)",
+    )
     p.add_argument("--frames-per-scene", type=_number(int, 1, 10**6), default=1000, help="images per BOP scene folder")
     p.add_argument("--per-category", type=_number(int, 1, 8), default=1, help="instances of each category per scene")
     p.add_argument("--distractors", type=_number(int, 0, 20), default=2, help="distractor objects per scene")
     p.add_argument("--container", choices=("plane", "bin"), default="plane")
-    p.add_argument("--size", type=_number(int, 32, MAX_IMAGE_SIZE), default=256, help=f"image width and height, pixels (32 to {MAX_IMAGE_SIZE})")
-    p.add_argument("--focal", type=_number(float, 0, 1e5, above=True), default=280.0, help="focal length in pixels at 256 px (scaled with --size)")
+    p.add_argument(
+        "--size",
+        type=_number(int, 32, MAX_IMAGE_SIZE),
+        default=256,
+        help=f"image width and height, pixels (32 to {MAX_IMAGE_SIZE})",
+    )
+    p.add_argument(
+        "--focal",
+        type=_number(float, 0, 1e5, above=True),
+        default=280.0,
+        help="focal length in pixels at 256 px (scaled with --size)",
+    )
     p.add_argument("--no-shadows", action="store_true")
-    p.add_argument("--physics-hz", type=int, choices=(120, 240, 480, 960), default=240,  # caret.scenes.PHYSICS_HZ, not imported: +3 s to start
-                   help="physics steps per second: 120 generated 18%% faster, objects alone within 0.7 mm of the ground (docs/dataset.md); every recorded result used 240")
-    p.add_argument("--distractor-rolling-friction", type=_number(float, 0, 1), default=None,
-                   help="the distractors' rolling friction (default: an existing split's own, else 0.02, which settles piles in a fifth "
-                        "fewer steps; splits whose split.json lacks the field used 0.005)")
-    p.add_argument("--frames", choices=("prealigned", "permuted", "scattered"), default="prealigned", help="authoring frames of the shapes")
+    p.add_argument(
+        "--physics-hz",
+        type=int,
+        choices=(120, 240, 480, 960),
+        default=240,  # caret.scenes.PHYSICS_HZ, not imported: +3 s to start
+        help="physics steps per second: 120 generated 18%% faster, objects alone within 0.7 mm of the ground (docs/dataset.md); every recorded result used 240",
+    )
+    p.add_argument(
+        "--distractor-rolling-friction",
+        type=_number(float, 0, 1),
+        default=None,
+        help="the distractors' rolling friction (default: an existing split's own, else 0.02, which settles piles in a fifth "
+        "fewer steps; splits whose split.json lacks the field used 0.005)",
+    )
+    p.add_argument(
+        "--frames",
+        choices=("prealigned", "permuted", "scattered"),
+        default="prealigned",
+        help="authoring frames of the shapes",
+    )
     p.add_argument("--catalog-seed", type=SEED, default=0, help="seed of the shapes")
-    p.add_argument("--meshes", default=None, help="your own meshes: a folder with a manifest.json (category, symmetry, scale, split per file) instead of the parametric shapes")
-    p.add_argument("--catalog", type=_number(int, 1, 1000), nargs=3, metavar=("TRAIN", "VAL", "TEST"), default=(16, 4, 4), help="instances per category in each split")
+    p.add_argument(
+        "--meshes",
+        default=None,
+        help="your own meshes: a folder with a manifest.json (category, symmetry, scale, split per file) instead of the parametric shapes",
+    )
+    p.add_argument(
+        "--catalog",
+        type=_number(int, 1, 1000),
+        nargs=3,
+        metavar=("TRAIN", "VAL", "TEST"),
+        default=(16, 4, 4),
+        help="instances per category in each split",
+    )
     p.add_argument("--repair", action="store_true", help="check every written frame and rewrite broken ones")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=_generate)
@@ -282,7 +380,17 @@ def _train(args: argparse.Namespace) -> int:
 
     preset = args.preset or ("smoke" if SMOKE else "cpu")
     config = PRESETS[preset]
-    overrides = {k: v for k, v in {"epochs": args.epochs, "beta": args.beta, "point_noise_deg": args.point_noise, "seed": args.seed, "precision": args.precision}.items() if v is not None}
+    overrides = {
+        k: v
+        for k, v in {
+            "epochs": args.epochs,
+            "beta": args.beta,
+            "point_noise_deg": args.point_noise,
+            "seed": args.seed,
+            "precision": args.precision,
+        }.items()
+        if v is not None
+    }
     model_overrides = {k: v for k, v in {"rotation": args.rotation}.items() if v is not None}
     if args.no_canonical:
         model_overrides["canonical"] = False
@@ -293,11 +401,24 @@ def _train(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CaretError(f"--out {out} is a file: give a run folder (it will hold last.pt, log.jsonl and config.json)")
     if _in_dataset_files(out, data):
-        raise CaretError(f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)")
-    log = train(data, out, config, split=args.split, resume=args.resume, progress=not args.quiet, stop_after=args.stop_after, init=args.init)
+        raise CaretError(
+            f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)"
+        )
+    log = train(
+        data,
+        out,
+        config,
+        split=args.split,
+        resume=args.resume,
+        progress=not args.quiet,
+        stop_after=args.stop_after,
+        init=args.init,
+    )
     for row in log:
         terms = "  ".join(f"{k[5:]} {row[k]:.4f}" for k in sorted(row) if k.startswith("loss_"))
-        print(f"epoch {row['epoch']:4d} ({row['stage']}): {terms}  lr {row['lr']:.2e}  {row['frames_per_second']:.1f} frames/s")
+        print(
+            f"epoch {row['epoch']:4d} ({row['stage']}): {terms}  lr {row['lr']:.2e}  {row['frames_per_second']:.1f} frames/s"
+        )
     print(f"checkpoint: {out / 'last.pt'}; log: {out / 'log.jsonl'}")
     return 0
 
@@ -307,22 +428,47 @@ def _add_train(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--data", default=None, help="dataset folder (default: data/caret)")
     p.add_argument("--split", default="train")
     p.add_argument("--out", default=None, help="run folder (default: runs/train_<preset>)")
-    p.add_argument("--preset", choices=("smoke", "cpu", "cpu_roi", "paper"), default=None, help="default: cpu (smoke under CARET_SMOKE)")
+    p.add_argument(
+        "--preset",
+        choices=("smoke", "cpu", "cpu_roi", "paper"),
+        default=None,
+        help="default: cpu (smoke under CARET_SMOKE)",
+    )
     p.add_argument("--epochs", type=_number(int, 1, 10**6), default=None)
     p.add_argument("--beta", type=_number(float, 0, 1e6), default=None, help="weight of the CanonicalLoss")
     p.add_argument("--rotation", choices=("quat", "6d", "9d"), default=None)
-    p.add_argument("--point-noise", type=_number(float, 0, 180), default=None, metavar="DEG", help="largest rotational noise on the input points (0: none)")
+    p.add_argument(
+        "--point-noise",
+        type=_number(float, 0, 180),
+        default=None,
+        metavar="DEG",
+        help="largest rotational noise on the input points (0: none)",
+    )
     p.add_argument("--no-canonical", action="store_true", help="the baseline without the canonical module")
-    p.add_argument("--precision", choices=PRECISIONS, default=None, help="auto (the presets): bf16 where the hardware has it natively, else fp32")
+    p.add_argument(
+        "--precision",
+        choices=PRECISIONS,
+        default=None,
+        help="auto (the presets): bf16 where the hardware has it natively, else fp32",
+    )
     p.add_argument("--seed", type=SEED, default=None)
-    p.add_argument("--set", action="append", default=[], metavar="FIELD=JSON",
-                   help="any TrainConfig field, nested ones dotted, after the flags above (repeatable): --set lr=3e-4 "
-                        "--set crop_masks='\"matched\"' --set model.crop.reject=true")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="FIELD=JSON",
+        help="any TrainConfig field, nested ones dotted, after the flags above (repeatable): --set lr=3e-4 "
+        "--set crop_masks='\"matched\"' --set model.crop.reject=true",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
-    p.add_argument("--init", default=None, metavar="CHECKPOINT",
-                   help="start a new run from this model's weights (fresh optimizer and schedule), e.g. naming epochs on a "
-                        "trained model (docs/training.md, row F6): --init data/checkpoints/caret_cpu.pt --set epochs=10 "
-                        "--set naming_epochs=10 --set model.crop.namer=true --set camera_noise=false")
+    p.add_argument(
+        "--init",
+        default=None,
+        metavar="CHECKPOINT",
+        help="start a new run from this model's weights (fresh optimizer and schedule), e.g. naming epochs on a "
+        "trained model (docs/training.md, row F6): --init data/checkpoints/caret_cpu.pt --set epochs=10 "
+        "--set naming_epochs=10 --set model.crop.namer=true --set camera_noise=false",
+    )
     p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many epochs (resume later)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_train)
@@ -339,7 +485,9 @@ def _train_branches(args: argparse.Namespace) -> int:
     if out.exists() and not out.is_dir():
         raise CaretError(f"--out {out} is a file: give a run folder (it will hold last.pt and log.json)")
     if _in_dataset_files(out, data):
-        raise CaretError(f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)")
+        raise CaretError(
+            f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)"
+        )
     eval_split = None if args.eval_split == "none" else args.eval_split
     train_branches(args.init, data, out, config, split=args.split, eval_split=eval_split, resume=args.resume, progress=not args.quiet,
                    stop_after=args.stop_after)  # fmt: skip
@@ -348,24 +496,58 @@ def _train_branches(args: argparse.Namespace) -> int:
 
 
 def _add_train_branches(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("train-branches", help="train a trained model's crop branches alone, on objects from all frames (docs/training.md, rows B; --resume)")
-    p.add_argument("--init", required=True, metavar="CHECKPOINT", help="the trained model (a run's last.pt or an exported file)")
+    p = sub.add_parser(
+        "train-branches",
+        help="train a trained model's crop branches alone, on objects from all frames (docs/training.md, rows B; --resume)",
+    )
+    p.add_argument(
+        "--init", required=True, metavar="CHECKPOINT", help="the trained model (a run's last.pt or an exported file)"
+    )
     p.add_argument("--data", default=None, help="dataset folder (default: data/caret)")
     p.add_argument("--split", default="train")
-    p.add_argument("--eval-split", default="val_known", help="measured every --eval-every crops and at the end ('none': never)")
+    p.add_argument(
+        "--eval-split", default="val_known", help="measured every --eval-every crops and at the end ('none': never)"
+    )
     p.add_argument("--out", required=True, help="run folder (it will hold last.pt and log.json)")
-    p.add_argument("--crops", type=POSITIVE, default=120_000, help="the budget: crops seen (about 30 minutes on a 2-core CPU)")
-    p.add_argument("--seconds", type=_number(float, 0, 10**7, above=True), default=None, help="a wall-clock budget instead of --crops")
-    p.add_argument("--own-masks", type=_number(float, 0, 1), default=0.75, help="share of the crops cut at the model's own matched candidates")
+    p.add_argument(
+        "--crops", type=POSITIVE, default=120_000, help="the budget: crops seen (about 30 minutes on a 2-core CPU)"
+    )
+    p.add_argument(
+        "--seconds",
+        type=_number(float, 0, 10**7, above=True),
+        default=None,
+        help="a wall-clock budget instead of --crops",
+    )
+    p.add_argument(
+        "--own-masks",
+        type=_number(float, 0, 1),
+        default=0.75,
+        help="share of the crops cut at the model's own matched candidates",
+    )
     p.add_argument("--batch-size", type=_number(int, 1, 4096), default=64)
     p.add_argument("--lr", type=_number(float, 0, 10, above=True), default=3e-4)
-    p.add_argument("--eval-every", type=_number(int, 0, 10**9), default=0, help="crops between measurements (0: at the end only)")
-    p.add_argument("--parts", default="rotation,translation", help="the branches that learn: rotation (with the category head), translation")
+    p.add_argument(
+        "--eval-every", type=_number(int, 0, 10**9), default=0, help="crops between measurements (0: at the end only)"
+    )
+    p.add_argument(
+        "--parts",
+        default="rotation,translation",
+        help="the branches that learn: rotation (with the category head), translation",
+    )
     p.add_argument("--seed", type=SEED, default=1)
-    p.add_argument("--precision", choices=PRECISIONS, default="fp32", help="the forward passes' autocast (rows B ran in fp32)")
-    p.add_argument("--unmasked", action="store_true", help="widen the crop encoders to read the image unmasked beside the mask (row B10)")
-    p.add_argument("--mask-head", action="store_true",
-                   help="give the crop translation a head that predicts the object's mask in the crop, trained with it (row R10)")
+    p.add_argument(
+        "--precision", choices=PRECISIONS, default="fp32", help="the forward passes' autocast (rows B ran in fp32)"
+    )
+    p.add_argument(
+        "--unmasked",
+        action="store_true",
+        help="widen the crop encoders to read the image unmasked beside the mask (row B10)",
+    )
+    p.add_argument(
+        "--mask-head",
+        action="store_true",
+        help="give the crop translation a head that predicts the object's mask in the crop, trained with it (row R10)",
+    )
     p.add_argument("--resume", action="store_true", help="continue the run in --out")
     p.add_argument("--stop-after", type=POSITIVE, default=None, help="stop after this many steps in all (resume later)")
     p.add_argument("--quiet", action="store_true")
@@ -403,20 +585,38 @@ def _add_evaluate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("evaluate", help="per-category ADD / ADD-S AUC and errors of a checkpoint on test splits")
     p.add_argument("--checkpoint", required=True, help="a training checkpoint (last.pt)")
     p.add_argument("--data", default=None, help="dataset folder (default: data/caret)")
-    p.add_argument("--splits", nargs="+", default=["test_known", "test"], help="splits to evaluate (default: known, then unknown instances)")
+    p.add_argument(
+        "--splits",
+        nargs="+",
+        default=["test_known", "test"],
+        help="splits to evaluate (default: known, then unknown instances)",
+    )
     p.add_argument("--out", default=None, help="JSON report (default: evaluation.json beside the checkpoint)")
     p.add_argument("--batch-size", type=_number(int, 1, 1024), default=8)
     p.add_argument("--limit", type=POSITIVE, default=None, help="only the first LIMIT frames of each split")
-    p.add_argument("--figures", default=None, metavar="DIR", help="also write pixel accuracy, rotation-error and training-log figures here")
+    p.add_argument(
+        "--figures",
+        default=None,
+        metavar="DIR",
+        help="also write pixel accuracy, rotation-error and training-log figures here",
+    )
     p.add_argument("--figure-prefix", default="", help="prefix of the figures' file names")
-    p.add_argument("--true-masks", action="store_true", help="crop models: cut the crops at the true masks (the pose branches without the segmentation's errors)")
+    p.add_argument(
+        "--true-masks",
+        action="store_true",
+        help="crop models: cut the crops at the true masks (the pose branches without the segmentation's errors)",
+    )
     _add_inference_settings(p)
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(run=_evaluate)
 
 
 _INFERENCE_FIELDS = (  # caret.train.INFERENCE_FIELDS, without importing torch here (a test keeps them equal)
-    "model.heat_naming", "model.test_rolls", "model.foreground_opening", "model.zmap_depth", "model.split_merged",
+    "model.heat_naming",
+    "model.test_rolls",
+    "model.foreground_opening",
+    "model.zmap_depth",
+    "model.split_merged",
     "model.refine_masks",
 )
 
@@ -435,8 +635,12 @@ def _code_version() -> str:
 
     try:
         root = Path(__file__).resolve().parent.parent
-        commit = subprocess.run(["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True).stdout.strip()
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True
+        ).stdout.strip()
         return commit + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return f"caret {__version__}"
@@ -457,9 +661,13 @@ def _export(args: argparse.Namespace) -> int:
     if args.notes:
         metadata["notes"] = args.notes
     if Path(args.out).suffix == ".json":
-        raise CaretError(f"--out {args.out} ends in .json, the name of the metadata written beside the weights: use e.g. model.pt")
+        raise CaretError(
+            f"--out {args.out} ends in .json, the name of the metadata written beside the weights: use e.g. model.pt"
+        )
     out = _output_file(args.out, inputs=(args.checkpoint,), kind="exported checkpoint", is_kind=_is_exported)
-    _output_file(out.with_suffix(".json"), inputs=(args.checkpoint,), kind="checkpoint metadata (JSON)", is_kind=_is_metadata)
+    _output_file(
+        out.with_suffix(".json"), inputs=(args.checkpoint,), kind="checkpoint metadata (JSON)", is_kind=_is_metadata
+    )
     state = load_checkpoint(Path(args.checkpoint))
     config = inference_override(config_of(state, args.checkpoint), *args.set) if args.set else None
     metadata.update(epoch=state["epoch"], config=config.to_json() if config else json.loads(state["config"]))
@@ -480,7 +688,9 @@ def _export(args: argparse.Namespace) -> int:
 
 
 def _add_export(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("export", help="a small bf16 weights file (config, log, metadata) to ship from a training checkpoint")
+    p = sub.add_parser(
+        "export", help="a small bf16 weights file (config, log, metadata) to ship from a training checkpoint"
+    )
     p.add_argument("--checkpoint", required=True, help="a training checkpoint (last.pt)")
     p.add_argument("--out", required=True, help="file to write, e.g. data/checkpoints/caret_cpu.pt")
     p.add_argument("--command-line", default=None, help="the command that trained it, for the metadata")
@@ -501,7 +711,9 @@ def _mosaic(args: argparse.Namespace) -> int:
     if Path(args.out).suffix.lower() not in (".png", ".jpg", ".jpeg"):
         raise CaretError(f"--out {args.out}: cannot write that kind of image; end the name in .png or .jpg")
     if _in_dataset_files(Path(args.out), Path(args.data)):
-        raise CaretError(f"--out {args.out} lies among the dataset's frames or models ({args.data}): write the mosaic outside them")
+        raise CaretError(
+            f"--out {args.out} lies among the dataset's frames or models ({args.data}): write the mosaic outside them"
+        )
     out = _output_file(args.out, kind="image", is_kind=lambda p: cv2.imread(str(p)) is not None)
     store = FrameStore(args.data, args.split)
     images = [store.rgb(i) for i in range(min(args.count, len(store)))]
@@ -563,11 +775,18 @@ def _add_bench(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("bench", help="speed benchmarks that print figures")
     p.add_argument("target", choices=sorted(BENCHES), help="what to measure")
-    p.add_argument("--frames", type=_number(int, 1, 10**5), default=64, help="generate/load: frames to write; rest: objects per category")
+    p.add_argument(
+        "--frames",
+        type=_number(int, 1, 10**5),
+        default=64,
+        help="generate/load: frames to write; rest: objects per category",
+    )
     p.add_argument("--workers", type=_number(int, 1, 256), default=2, help="generate/load: processes")
     p.add_argument("--size", type=_number(int, 32, MAX_IMAGE_SIZE), default=256, help="generate/load: image size")
     p.add_argument("--data", default=None, help="load: an existing dataset folder (default: write a temporary one)")
-    p.add_argument("--preset", choices=("cpu", "cpu_roi", "paper"), default="cpu", help="train: the training preset to time")
+    p.add_argument(
+        "--preset", choices=("cpu", "cpu_roi", "paper"), default="cpu", help="train: the training preset to time"
+    )
     p.set_defaults(run=_bench)
 
 
@@ -583,27 +802,43 @@ def _rotation_ladder(args: argparse.Namespace) -> int:
                            eval_every_s=args.eval_every)  # fmt: skip
     out = Path(args.out) if args.out else runs_dir() / "rotation_ladder.json"
     out = _output_file(out, inputs=(args.data,), kind="ladder log (JSON)", is_kind=lambda p: _json_with(p, "log"))
-    print(f"caret rotation-ladder: reading the objects of {args.data}, then training for {args.seconds:g} s", flush=True)
+    print(
+        f"caret rotation-ladder: reading the objects of {args.data}, then training for {args.seconds:g} s", flush=True
+    )
     result = run_ladder(args.data, config, train_split=args.split, test_split=args.test_split, out=out)
     print(f"wrote {out} ({result['samples_per_second']} samples/s)")
     return 0
 
 
 def _add_rotation_ladder(sub: argparse._SubParsersAction) -> None:
-    p = sub.add_parser("rotation-ladder", help="train the crop rotation branch for a time budget; per-category errors on fit and test objects")
+    p = sub.add_parser(
+        "rotation-ladder",
+        help="train the crop rotation branch for a time budget; per-category errors on fit and test objects",
+    )
     p.add_argument("--data", required=True, help="a dataset folder written by generate")
     p.add_argument("--split", default="train")
     p.add_argument("--test-split", default="test_known")
     p.add_argument("--frames", type=POSITIVE, default=2000, help="first frames of the training split to use")
-    p.add_argument("--seconds", type=_number(float, 0, 10**6, above=True), default=300.0, help="wall-clock training budget")
-    p.add_argument("--eval-every", type=_number(float, 0, 10**6, above=True), default=60.0, help="seconds between evaluations")
+    p.add_argument(
+        "--seconds", type=_number(float, 0, 10**6, above=True), default=300.0, help="wall-clock training budget"
+    )
+    p.add_argument(
+        "--eval-every", type=_number(float, 0, 10**6, above=True), default=60.0, help="seconds between evaluations"
+    )
     p.add_argument("--batch-size", type=_number(int, 1, 4096), default=64)
     p.add_argument("--lr", type=_number(float, 0, 10, above=True), default=1e-3)
     p.add_argument("--crop-size", type=_number(int, 16, 512), default=64)
     p.add_argument("--width", type=_number(int, 1, 512), default=32)
     p.add_argument("--hypotheses", type=_number(int, 1, 64), default=1)
-    p.add_argument("--bins", type=_number(int, 0, 8192), default=0, help="anchor rotations scored by cross-entropy, each with a residual (0: plain regression)")
-    p.add_argument("--inplane", type=_number(float, 0, 180), default=180.0, help="in-plane roll augmentation, degrees (0: none)")
+    p.add_argument(
+        "--bins",
+        type=_number(int, 0, 8192),
+        default=0,
+        help="anchor rotations scored by cross-entropy, each with a residual (0: plain regression)",
+    )
+    p.add_argument(
+        "--inplane", type=_number(float, 0, 180), default=180.0, help="in-plane roll augmentation, degrees (0: none)"
+    )
     p.add_argument("--no-mask", action="store_true", help="RGB crops without the object's mask")
     p.add_argument("--egocentric", action="store_true", help="affine crops and camera-frame labels")
     p.add_argument("--no-jitter", action="store_true", help="crops at the exact boxes")
@@ -619,7 +854,19 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG,
     )
     sub = parser.add_subparsers(dest="command", metavar="SUBCOMMAND")
-    for add in (_add_quickstart, _add_race, _add_generate, _add_train, _add_train_branches, _add_evaluate, _add_export, _add_mosaic, _add_stats, _add_bench, _add_rotation_ladder):
+    for add in (
+        _add_quickstart,
+        _add_race,
+        _add_generate,
+        _add_train,
+        _add_train_branches,
+        _add_evaluate,
+        _add_export,
+        _add_mosaic,
+        _add_stats,
+        _add_bench,
+        _add_rotation_ladder,
+    ):
         add(sub)
     return parser
 
@@ -653,7 +900,10 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         if debug:
             raise
-        print("error: interrupted; every file written so far is complete: rerun the same command to continue (train: add --resume)", file=sys.stderr)
+        print(
+            "error: interrupted; every file written so far is complete: rerun the same command to continue (train: add --resume)",
+            file=sys.stderr,
+        )
         return 130
     except (CaretError, ValueError, OSError) as err:  # bad input: the message says what to do
         if debug:
@@ -663,7 +913,10 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as err:
         if debug:
             raise
-        print(f"error: unexpected {type(err).__name__}: {_one_line(err)} (rerun with --debug for the traceback, and please report it)", file=sys.stderr)
+        print(
+            f"error: unexpected {type(err).__name__}: {_one_line(err)} (rerun with --debug for the traceback, and please report it)",
+            file=sys.stderr,
+        )
         return 1
 
 

@@ -19,8 +19,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from caret.crops import boxes_to_centres, crop_camera, crop_pixels, jitter_boxes, roll, sample_frames
 from caret.blocks import BasicBlock
+from caret.crops import boxes_to_centres, crop_camera, crop_pixels, jitter_boxes, roll, sample_frames
 from caret.metrics import axis_angle_deg
 from caret.rotations import geodesic_angle, random_rotations, sixd_to_matrix
 from caret.shapes import CATEGORIES
@@ -123,7 +123,9 @@ class CropEncoder(nn.Module):
     def __init__(self, config: CropRotationConfig):
         super().__init__()
         w, c_in = config.width, crop_channels(config)
-        self.stem = nn.Sequential(nn.Conv2d(c_in, w, 3, padding=1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True))
+        self.stem = nn.Sequential(
+            nn.Conv2d(c_in, w, 3, padding=1, bias=False), nn.BatchNorm2d(w), nn.ReLU(inplace=True)
+        )
         stages, c = [], w
         for cout in (w, 2 * w, 4 * w, 8 * w):  # S -> S/2 -> S/4 -> S/8 -> S/16
             stages.append(nn.Sequential(BasicBlock(c, cout, 2), BasicBlock(cout, cout)))
@@ -182,9 +184,15 @@ class CropRotationNet(nn.Module):
         self.namer = None
         if config.namer:
             if not config.classify:
-                raise ValueError("CropRotationConfig.namer names candidates: it needs classify=True (CaRET: segmentation='foreground')")
-            with torch.random.fork_rng(devices=[]):  # start_namer overwrites it: the modules built after keep their draws
-                self.namer = nn.Sequential(CropEncoder(config), nn.Linear(config.hidden, N + 1))  # the last class: "no object"
+                raise ValueError(
+                    "CropRotationConfig.namer names candidates: it needs classify=True (CaRET: segmentation='foreground')"
+                )
+            with torch.random.fork_rng(
+                devices=[]
+            ):  # start_namer overwrites it: the modules built after keep their draws
+                self.namer = nn.Sequential(
+                    CropEncoder(config), nn.Linear(config.hidden, N + 1)
+                )  # the last class: "no object"
             self.register_buffer("namer_ready", torch.tensor(False))  # saved: whether start_namer has run
         if config.bins:
             self.register_buffer("anchors", anchor_rotations(config.bins), persistent=False)  # (H, 3, 3), deterministic
@@ -193,10 +201,16 @@ class CropRotationNet(nn.Module):
                 self.head.weight.view(N, H, 7, -1)[..., :6, :].mul_(0.01)
                 self.head.bias.view(N, H, 7)[..., :6] = torch.tensor([1.0, 0, 0, 0, 1, 0])
 
-    def forward(self, crops: Tensor, category: Tensor, signature: Tensor | None = None, reject_crops: Tensor | None = None) -> dict[str, Tensor]:
+    def forward(
+        self, crops: Tensor, category: Tensor, signature: Tensor | None = None, reject_crops: Tensor | None = None
+    ) -> dict[str, Tensor]:
         B = crops.shape[0]
-        if reject_crops is not None and len(reject_crops):  # one encoder pass: one set of BatchNorm statistics, as at test time
-            encoded, rejected = self.encoder(torch.cat((crops, reject_crops.to(crops.dtype)))).split((B, len(reject_crops)))
+        if reject_crops is not None and len(
+            reject_crops
+        ):  # one encoder pass: one set of BatchNorm statistics, as at test time
+            encoded, rejected = self.encoder(torch.cat((crops, reject_crops.to(crops.dtype)))).split(
+                (B, len(reject_crops))
+            )
         else:
             encoded, rejected = self.encoder(crops), None  # (B, hidden)
         features = _with_signature(encoded, signature, self.config)  # (B, hidden [+ F])
@@ -258,7 +272,9 @@ class CropTranslationNet(nn.Module):
         self.config = config
         self.encoder = CropEncoder(config)
         features, N = config.hidden + config.signature_features, config.num_categories
-        self.head = nn.Sequential(nn.Linear(features, config.hidden), nn.ReLU(inplace=True), nn.Linear(config.hidden, N * 3))
+        self.head = nn.Sequential(
+            nn.Linear(features, config.hidden), nn.ReLU(inplace=True), nn.Linear(config.hidden, N * 3)
+        )
         self.mask_head = CropMaskHead(config) if config.mask_head else None
 
     def forward(self, crops: Tensor, category: Tensor, signature: Tensor | None = None) -> Tensor:
@@ -277,7 +293,9 @@ class CropTranslationNet(nn.Module):
         return code[torch.arange(features.shape[0], device=features.device), category]
 
 
-def crop_mask_target(owners: Tensor, frame: Tensor, gt: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor, crop_size: int) -> Tensor:
+def crop_mask_target(
+    owners: Tensor, frame: Tensor, gt: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor, crop_size: int
+) -> Tensor:
     """The share of each ``4 x 4``-pixel cell of a crop that shows its object: :class:`CropMaskHead`'s target.
 
     Args:
@@ -298,7 +316,9 @@ def _object_mask(owners: Tensor, frame: Tensor, gt: Tensor, pixels: Tensor) -> T
     """``(B, h, w)`` bool: whether object ``gt`` (B,) of ``frame`` (B,) is visible at image pixels ``(B, h, w, 2)`` (nearest
     pixel; outside the image nothing is, though :func:`caret.crops.sample_frames` reads 0 there, annotation 0's index)."""
     nearest = pixels.round()
-    inside = ((nearest >= 0) & (nearest <= nearest.new_tensor(owners.shape[:0:-1]) - 1)).all(-1)  # owners (F, H, W): (W, H)
+    inside = ((nearest >= 0) & (nearest <= nearest.new_tensor(owners.shape[:0:-1]) - 1)).all(
+        -1
+    )  # owners (F, H, W): (W, H)
     return (sample_frames(owners[..., None], frame, pixels, mode="nearest")[:, 0] == gt[:, None, None]) & inside
 
 
@@ -342,7 +362,7 @@ def bin_loss(out: dict[str, Tensor], anchors: Tensor, R_true: Tensor, points: Te
     return F.cross_entropy(out["score"], target) + point_distance(R_near, R_true, points, diameter, symmetric).mean()
 
 
-def branch_loss(net: "CropRotationNet", out: dict[str, Tensor], R_true: Tensor, points: Tensor, diameter: Tensor,
+def branch_loss(net: CropRotationNet, out: dict[str, Tensor], R_true: Tensor, points: Tensor, diameter: Tensor,
                 symmetric: Tensor, axis: Tensor) -> Tensor:  # fmt: skip
     """The crop branch's training loss for its config: :func:`bin_loss` with anchors, else :func:`hypothesis_loss`."""
     config = net.config
@@ -360,8 +380,15 @@ def anchor_spacing_deg(anchors: Tensor) -> Tensor:
 
 
 def make_crops(
-    images: Tensor, owners: Tensor, frame: Tensor, gt: Tensor, boxes: Tensor, K: Tensor, config: CropRotationConfig,
-    generator: torch.Generator | None = None, theta: Tensor | None = None,
+    images: Tensor,
+    owners: Tensor,
+    frame: Tensor,
+    gt: Tensor,
+    boxes: Tensor,
+    K: Tensor,
+    config: CropRotationConfig,
+    generator: torch.Generator | None = None,
+    theta: Tensor | None = None,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """Crops for the network and their cameras.
 
@@ -416,15 +443,22 @@ def point_distance(R_pred: Tensor, R_true: Tensor, points: Tensor, diameter: Ten
     distance = (a - b).norm(dim=-1).mean(-1)
     if bool(symmetric.any()):  # nearest points only where needed: cdist is the costly part
         symmetric = symmetric.expand(distance.shape)
-        a_s, b_s = a.expand(*distance.shape, *a.shape[-2:])[symmetric], b.expand(*distance.shape, *b.shape[-2:])[symmetric]
+        a_s, b_s = (
+            a.expand(*distance.shape, *a.shape[-2:])[symmetric],
+            b.expand(*distance.shape, *b.shape[-2:])[symmetric],
+        )
         distance = distance.masked_scatter(symmetric, torch.cdist(b_s, a_s).amin(-1).mean(-1))
     return distance / diameter
 
 
-def hypothesis_loss(out: dict[str, Tensor], R_true: Tensor, points: Tensor, diameter: Tensor, symmetric: Tensor, epsilon: float) -> Tensor:
+def hypothesis_loss(
+    out: dict[str, Tensor], R_true: Tensor, points: Tensor, diameter: Tensor, symmetric: Tensor, epsilon: float
+) -> Tensor:
     """Relaxed winner-takes-all point loss over the hypotheses plus cross-entropy on the scores (mean over B)."""
     H = out["R"].shape[1]
-    distance = point_distance(out["R"], R_true[:, None], points[:, None], diameter[:, None], symmetric[:, None])  # (B, H)
+    distance = point_distance(
+        out["R"], R_true[:, None], points[:, None], diameter[:, None], symmetric[:, None]
+    )  # (B, H)
     if H == 1:
         return distance.mean()
     best = distance.detach().argmin(-1)

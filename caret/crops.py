@@ -43,7 +43,11 @@ def boxes_to_centres(boxes: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def jitter_boxes(
-    centre: Tensor, side: Tensor, generator: torch.Generator, shift: float = 0.25, scale: tuple[float, float] = (0.75, 1.25)
+    centre: Tensor,
+    side: Tensor,
+    generator: torch.Generator,
+    shift: float = 0.25,
+    scale: tuple[float, float] = (0.75, 1.25),
 ) -> tuple[Tensor, Tensor]:
     """Dynamic zoom-in (CDPN): move each centre by ``U[-shift, shift]`` of the side, scale the side by ``U[scale]``.
 
@@ -85,7 +89,9 @@ def roll(theta: Tensor) -> Tensor:
     return torch.stack((c, -s, zero, s, c, zero, zero, zero, one), -1).reshape(*theta.shape, 3, 3)
 
 
-def crop_camera(centre: Tensor, side: Tensor, K: Tensor, crop_size: int, theta: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def crop_camera(
+    centre: Tensor, side: Tensor, K: Tensor, crop_size: int, theta: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """The virtual camera of a zoom-in crop.
 
     Args:
@@ -149,7 +155,9 @@ def image_to_crop(pixels: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor)
     rays_cam = backproject(pixels, torch.ones_like(pixels[..., 0]), K)  # (B, P, 3)
     rays_crop = rays_cam @ R_crop_cam.transpose(-1, -2)  # row form of R_crop_cam @ r
     ahead = rays_crop[..., 2] > 0
-    rays_crop = torch.cat((rays_crop[..., :2], rays_crop[..., 2:].clamp_min(1e-9)), -1)  # behind: finite, and masked out
+    rays_crop = torch.cat(
+        (rays_crop[..., :2], rays_crop[..., 2:].clamp_min(1e-9)), -1
+    )  # behind: finite, and masked out
     return project(rays_crop, K_crop), ahead
 
 
@@ -178,13 +186,19 @@ def paste_crop_maps(maps: Tensor, R_crop_cam: Tensor, K_crop: Tensor, K: Tensor,
         ``inside`` ``(B, h, w)`` bool, whether the crop sees that pixel.
     """
     (H, W), (h, w), s = image_size, size, maps.shape[-1]
-    v, u = torch.meshgrid(torch.arange(h, dtype=K.dtype, device=K.device), torch.arange(w, dtype=K.dtype, device=K.device), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(h, dtype=K.dtype, device=K.device), torch.arange(w, dtype=K.dtype, device=K.device), indexing="ij"
+    )
     fy, fx = H / h, W / w
-    pixels = torch.stack((u * fx + (fx - 1) / 2, v * fy + (fy - 1) / 2), -1).reshape(1, -1, 2).expand(len(maps), -1, -1)  # centres, H x W pixels
+    pixels = (
+        torch.stack((u * fx + (fx - 1) / 2, v * fy + (fy - 1) / 2), -1).reshape(1, -1, 2).expand(len(maps), -1, -1)
+    )  # centres, H x W pixels
     xy, ahead = image_to_crop(pixels, R_crop_cam, K_crop, K)  # (B, h * w, 2) crop pixels
     inside = ahead & (xy >= -0.5).all(-1) & (xy <= crop_size - 0.5).all(-1)
     cell = crop_size / s
-    at = ((xy - (cell - 1) / 2) / cell).clamp(0, s - 1)  # cells' centres at integers; the outer half-cells read the edge cells
+    at = ((xy - (cell - 1) / 2) / cell).clamp(
+        0, s - 1
+    )  # cells' centres at integers; the outer half-cells read the edge cells
     values = sample_at(maps[:, None], at[:, None])[:, 0, 0]  # (B, h * w)
     return (values * inside).reshape(-1, h, w), inside.reshape(-1, h, w)
 
@@ -312,7 +326,11 @@ def object_coordinates(
     """
     H, W = depth.shape[-2:]
     pixels = crop_pixels(R_crop_cam, K_crop, K, size).round()  # (B, S, S, 2): the nearest image pixel
-    pixels = torch.where((pixels >= 0).all(-1, keepdim=True) & (pixels[..., :1] < W) & (pixels[..., 1:] < H), pixels, pixels.new_tensor(-10.0))
+    pixels = torch.where(
+        (pixels >= 0).all(-1, keepdim=True) & (pixels[..., :1] < W) & (pixels[..., 1:] < H),
+        pixels,
+        pixels.new_tensor(-10.0),
+    )
     z = sample_at(depth[:, None].float(), pixels, mode="nearest")[:, 0]
     mask = (sample_at(owner[:, None].float(), pixels, mode="nearest")[:, 0] > 0.5) & (z > 0)
     points_cam = backproject(pixels.flatten(1, 2), z.flatten(1), K)  # (B, S*S, 3)

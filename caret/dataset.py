@@ -29,12 +29,11 @@ import io
 import json
 import math
 import multiprocessing
-import os
 import time
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from functools import lru_cache
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import cv2
 import numpy as np
@@ -43,8 +42,8 @@ from tqdm.auto import tqdm
 
 from caret.errors import CaretError
 from caret.io import read_json, write_bytes, write_json
-from caret.shapes import CATEGORIES, Catalog, Instance, build_catalog, distractor_paths
 from caret.scenes import Frame, SceneConfig, SceneError, SceneRenderer, choose_scene
+from caret.shapes import CATEGORIES, Catalog, Instance, build_catalog, distractor_paths
 
 FORMAT_VERSION = 2
 """2: BOP's gt_info definitions (whole silhouettes, also outside the image; ``w = x_max - x_min``), amodal
@@ -102,7 +101,9 @@ class SplitSpec:
         if not self.split or not self.split.replace("_", "").replace("-", "").isalnum():
             raise ValueError(f"split name {self.split!r} must be a plain folder name (letters, digits, _ or -)")
         if self.split in MODEL_FOLDERS:
-            raise ValueError(f"split name {self.split!r} is the dataset's folder of object models: choose another name (e.g. train2)")
+            raise ValueError(
+                f"split name {self.split!r} is the dataset's folder of object models: choose another name (e.g. train2)"
+            )
         if self.instances not in SPLITS_OF_INSTANCES:
             raise ValueError(f"instances must be one of {SPLITS_OF_INSTANCES}, not {self.instances!r}")
         if self.frames_per_scene < 1:
@@ -112,9 +113,14 @@ class SplitSpec:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_json(cls, record: dict[str, Any]) -> "SplitSpec":
+    def from_json(cls, record: dict[str, Any]) -> SplitSpec:
         try:
-            scene = SceneConfig(**{**_IMPLIED_SCENE_SETTINGS, **{k: tuple(v) if isinstance(v, list) else v for k, v in record["scene"].items()}})
+            scene = SceneConfig(
+                **{
+                    **_IMPLIED_SCENE_SETTINGS,
+                    **{k: tuple(v) if isinstance(v, list) else v for k, v in record["scene"].items()},
+                }
+            )
             return cls(record["split"], record["instances"], record["seed"], record["frames_per_scene"], scene)
         except (KeyError, TypeError, ValueError, AttributeError) as err:
             raise DatasetError(
@@ -158,7 +164,8 @@ def _check_record(path: Path, expected: dict, what: str) -> None:
     differences = _describe_mismatch(found, expected)
     if differences:
         raise DatasetError(
-            f"{path} was written with other {what} than asked for: " + "; ".join(differences)
+            f"{path} was written with other {what} than asked for: "
+            + "; ".join(differences)
             + ". Use the same settings to add to or complete it, or write to another --out folder."
         )
 
@@ -189,7 +196,9 @@ def _model_info(instance: Instance) -> dict[str, Any]:
     }  # fmt: skip
     if instance.symmetric:
         offset = instance.symmetry_offset if instance.symmetry_offset is not None else np.zeros(3)
-        info["symmetries_continuous"] = [{"axis": list(map(float, instance.symmetry_axis)), "offset": list(map(float, offset * 1000.0))}]
+        info["symmetries_continuous"] = [
+            {"axis": list(map(float, instance.symmetry_axis)), "offset": list(map(float, offset * 1000.0))}
+        ]
     return {k: (float(v) if isinstance(v, (float, np.floating)) else v) for k, v in info.items()}
 
 
@@ -202,7 +211,11 @@ def _refuse_foreign_folder(root: Path) -> None:
     """
     if root.exists() and not root.is_dir():
         raise DatasetError(f"{root} is a file: give a dataset folder (new, empty, or a caret dataset) as --out")
-    if root.is_dir() and not (root / "dataset.json").exists() and any(not p.name.startswith(".") for p in root.iterdir()):
+    if (
+        root.is_dir()
+        and not (root / "dataset.json").exists()
+        and any(not p.name.startswith(".") for p in root.iterdir())
+    ):
         raise DatasetError(f"{root} is not empty and holds no caret dataset (no dataset.json): nothing was written; "
                            "give a new or empty folder, or a caret dataset, as --out")  # fmt: skip
 
@@ -221,7 +234,9 @@ def check_existing(root: str | Path, spec: SplitSpec, catalog: Catalog) -> None:
     split_dir = root / spec.split
     if (split_dir / "split.json").exists():
         _check_record(split_dir / "split.json", spec.to_json(), "split settings")
-    elif next(split_dir.glob("*/frame_gt/*.json"), None) is not None:  # new frames would join others of unknown settings
+    elif (
+        next(split_dir.glob("*/frame_gt/*.json"), None) is not None
+    ):  # new frames would join others of unknown settings
         raise DatasetError(f"{split_dir} holds frames but no split.json, so the settings they were made with are unknown: "
                            f"restore its split.json, or delete the folder {split_dir} and generate the split again")  # fmt: skip
 
@@ -239,7 +254,9 @@ def resumed_scene(root: str | Path, split: str, scene: SceneConfig, chosen: Iter
     except CaretError:
         return scene
     chosen = set(chosen)
-    return dataclasses.replace(scene, **{name: getattr(stored, name) for name in _CHANGED_SCENE_DEFAULTS if name not in chosen})
+    return dataclasses.replace(
+        scene, **{name: getattr(stored, name) for name in _CHANGED_SCENE_DEFAULTS if name not in chosen}
+    )
 
 
 def _check_catalog(root: Path, catalog: Catalog) -> None:
@@ -332,7 +349,10 @@ def bop_toolkit_params(root: str | Path) -> dict[str, Any]:
         "obj_ids": sorted(int(k) for k in categories),
         "symmetric_obj_ids": sorted(int(k) for k, c in categories.items() if c["symmetric"]),
         "im_size": (camera["width"], camera["height"]),
-        "scene_ids": {split: sorted(int(d.name) for d in (root / split).iterdir() if d.is_dir() and d.name.isdigit()) for split in splits},
+        "scene_ids": {
+            split: sorted(int(d.name) for d in (root / split).iterdir() if d.is_dir() and d.name.isdigit())
+            for split in splits
+        },
         "rgb_ext": ".jpg",
     }
 
@@ -416,13 +436,18 @@ def write_frame(split_dir: Path, k: int, frame: Frame, obj_ids: dict[str, int], 
         f"rgb/{im:06d}.jpg": _encode(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), ".jpg"),
         f"depth/{im:06d}.png": _png(depth),
         **{f"mask/{im:06d}_{gt:06d}.png": _png((o.mask * 255).astype(np.uint8)) for gt, o in enumerate(frame.objects)},
-        **{f"mask_visib/{im:06d}_{gt:06d}.png": _png(((frame.instance_mask == gt) * 255).astype(np.uint8)) for gt in range(len(frame.objects))},
+        **{
+            f"mask_visib/{im:06d}_{gt:06d}.png": _png(((frame.instance_mask == gt) * 255).astype(np.uint8))
+            for gt in range(len(frame.objects))
+        },
         f"segmentation/{im:06d}.png": _png((frame.instance_mask.astype(np.int32) + 1).astype(np.uint8)),
     }
     for name, data in files.items():
         write_bytes(d / name, data)
     record = frame_record(frame, obj_ids)
-    record["caret"]["sha1"] = {name: hashlib.sha1(data).hexdigest() for name, data in files.items()}  # what --repair checks
+    record["caret"]["sha1"] = {
+        name: hashlib.sha1(data).hexdigest() for name, data in files.items()
+    }  # what --repair checks
     write_json(d / "frame_gt" / f"{im:06d}.json", record)
 
 
@@ -583,8 +608,14 @@ def generate(
         raise ValueError(f"frame_timeout must be > 0 seconds, got {frame_timeout}")
     catalog = catalog or build_catalog()
     if not catalog.instances(spec.instances):
-        where = f"the manifest of {catalog.meshes} names no mesh with \"split\": \"{spec.instances}\"" if catalog.meshes else f"the catalog has no {spec.instances!r} instances"
-        raise DatasetError(f"{where}: nothing to render in split {spec.split!r}; give those shapes, or another --instances")
+        where = (
+            f'the manifest of {catalog.meshes} names no mesh with "split": "{spec.instances}"'
+            if catalog.meshes
+            else f"the catalog has no {spec.instances!r} instances"
+        )
+        raise DatasetError(
+            f"{where}: nothing to render in split {spec.split!r}; give those shapes, or another --instances"
+        )
     check_existing(root, spec, catalog)  # before anything is written
     split_dir = root / spec.split
     models_rewritten = write_models(root, catalog)
@@ -618,7 +649,9 @@ def generate(
     return GenerateReport(len(todo), num_frames - start - len(todo), seconds, split_dir, restarts, models_rewritten)
 
 
-def _render_in_pool(workers: int, init_args: tuple, todo: list[int], bar, split_dir: Path, frames_per_scene: int, timeout: float) -> int:
+def _render_in_pool(
+    workers: int, init_args: tuple, todo: list[int], bar, split_dir: Path, frames_per_scene: int, timeout: float
+) -> int:
     """Render frames ``todo`` in a pool of ``workers`` processes, with a watchdog: when no frame has come back for
     ``timeout`` seconds (a worker stalled), the pool is terminated and a fresh one renders the frames still
     missing. A frame depends only on ``(seed, k)``, so a retried frame has the same bytes. Returns the number of
@@ -653,7 +686,9 @@ def _render_in_pool(workers: int, init_args: tuple, todo: list[int], bar, split_
                                "render one alone to see why: generate ... --start K --scenes K+1 --workers 1")  # fmt: skip
         restarts += 1
         remaining = left
-        bar.write(f"generate: no frame finished for {timeout:.0f} s; restarted the workers for the {len(left)} frame(s) left")
+        bar.write(
+            f"generate: no frame finished for {timeout:.0f} s; restarted the workers for the {len(left)} frame(s) left"
+        )
     return restarts
 
 
@@ -686,7 +721,9 @@ class ModelInfo:
     symmetric: bool
     diameter: float  # metres
     points: np.ndarray  # (P, 3) float32, metres, object frame
-    symmetry_axis: np.ndarray = field(default_factory=lambda: np.array([0.0, 0.0, 1.0], np.float32))  # (3,) unit, object frame
+    symmetry_axis: np.ndarray = field(
+        default_factory=lambda: np.array([0.0, 0.0, 1.0], np.float32)
+    )  # (3,) unit, object frame
 
 
 _END_MARKS = {".jpg": b"\xff\xd9", ".png": b"IEND\xaeB`\x82"}
@@ -732,7 +769,9 @@ class FrameStore:
         self.split_dir = self.root / split
         if not (self.root / "dataset.json").exists():
             if (self.root / "split.json").exists():
-                raise DatasetError(f"{self.root} is a split folder of a dataset, not the dataset: give its parent, {self.root.parent}")
+                raise DatasetError(
+                    f"{self.root} is a split folder of a dataset, not the dataset: give its parent, {self.root.parent}"
+                )
             raise DatasetError(
                 f"{self.root} is not a caret dataset (no dataset.json): check the path, or create it with "
                 f"`python -m caret generate --out {self.root} --split {split}`"
@@ -742,12 +781,16 @@ class FrameStore:
             raise DatasetError(f"{self.root} has no split {split!r} (it has {present or 'none'}); generate it first")
         version = read_json(self.root / "dataset.json").get("format_version")
         if version not in READABLE_VERSIONS:
-            raise DatasetError(f"{self.root} has format version {version}, this caret reads {READABLE_VERSIONS}: regenerate it")
+            raise DatasetError(
+                f"{self.root} has format version {version}, this caret reads {READABLE_VERSIONS}: regenerate it"
+            )
         self.spec = SplitSpec.from_json(read_json(self.split_dir / "split.json"))
         if expect:
             differences = _describe_mismatch(self.spec.to_json(), json.loads(json.dumps(expect)), partial=True)
             if differences:
-                raise DatasetError(f"{self.split_dir} was written with other settings than expected:\n  " + "\n  ".join(differences))
+                raise DatasetError(
+                    f"{self.split_dir} was written with other settings than expected:\n  " + "\n  ".join(differences)
+                )
         self.models = self._read_models()
         self.frames: list[tuple[Path, int, dict, list[FrameAnnotation]]] = []
         for scene_dir in sorted(p for p in self.split_dir.iterdir() if p.is_dir() and p.name.isdigit()):
@@ -772,7 +815,9 @@ class FrameStore:
             try:
                 points = np.load(path)
             except (OSError, ValueError) as err:
-                raise DatasetError(f"{path} is missing or broken ({err}): rerun generate to rewrite the models") from None
+                raise DatasetError(
+                    f"{path} is missing or broken ({err}): rerun generate to rewrite the models"
+                ) from None
             symmetries = info[key].get("symmetries_continuous") or [{"axis": [0.0, 0.0, 1.0]}]
             models[int(key)] = ModelInfo(
                 int(key), c["instance_id"], c["category"], c["class_id"], c["symmetric"], info[key]["diameter"] / 1000.0, points,
@@ -784,14 +829,18 @@ class FrameStore:
         names = ("scene_gt.json", "scene_camera.json", "scene_gt_info.json")
         missing = [n for n in names if not (scene_dir / n).exists()]
         if missing:
-            raise DatasetError(f"{scene_dir} is unfinished (no {', '.join(missing)}): rerun the generate command to complete it")
+            raise DatasetError(
+                f"{scene_dir} is unfinished (no {', '.join(missing)}): rerun the generate command to complete it"
+            )
         try:
             gt, camera, info = (read_json(scene_dir / n) for n in names)
         except ValueError as err:
             raise DatasetError(f"{err}; rerunning the generate command reassembles it from frame_gt/") from None
         n_marks = len(list((scene_dir / "frame_gt").glob("*.json")))
         if n_marks != len(gt):
-            raise DatasetError(f"{scene_dir}: scene_gt.json lists {len(gt)} frames but {n_marks} are written: rerun generate to reassemble it")
+            raise DatasetError(
+                f"{scene_dir}: scene_gt.json lists {len(gt)} frames but {n_marks} are written: rerun generate to reassemble it"
+            )
         frames, im = [], "?"
         try:
             for im in sorted(gt, key=int):
@@ -859,12 +908,16 @@ def _annotation(gt: dict, info: dict, models: dict) -> FrameAnnotation:
     if not np.isfinite(T).all() or not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
         raise ValueError(f"the pose of obj_id {gt['obj_id']} is not a finite rotation and translation")
     if np.linalg.norm(T[:3, 3]) > MAX_OBJECT_DISTANCE:
-        raise ValueError(f"obj_id {gt['obj_id']} lies {np.linalg.norm(T[:3, 3]):.3g} m from the camera: the physics flung it away "
-                         "when the frame was made; delete this frame's frame_gt/ record and run generate again to render it anew "
-                         "(generate drops such bodies again since 2026-12-24)")
+        raise ValueError(
+            f"obj_id {gt['obj_id']} lies {np.linalg.norm(T[:3, 3]):.3g} m from the camera: the physics flung it away "
+            "when the frame was made; delete this frame's frame_gt/ record and run generate again to render it anew "
+            "(generate drops such bodies again since 2026-12-24)"
+        )
     visib, box = float(info["visib_fract"]), [float(x) for x in info["bbox_visib"]]
     if not (0 <= visib <= 1) or len(box) != 4 or not np.isfinite(box).all():
-        raise ValueError(f"visib_fract {info['visib_fract']} or bbox_visib {info['bbox_visib']} of obj_id {gt['obj_id']} is not valid")
+        raise ValueError(
+            f"visib_fract {info['visib_fract']} or bbox_visib {info['bbox_visib']} of obj_id {gt['obj_id']} is not valid"
+        )
     return FrameAnnotation(gt["obj_id"], T, visib, info["bbox_visib"])
 
 
@@ -892,10 +945,16 @@ def broken_frames(root: str | Path, split: str) -> list[int]:
             record = read_json(mark)
             sums = record.get("caret", {}).get("sha1")
             if sums:  # every byte of every file, as written
-                if any(hashlib.sha1((scene_dir / name).read_bytes()).hexdigest() != digest for name, digest in sums.items()):
+                if any(
+                    hashlib.sha1((scene_dir / name).read_bytes()).hexdigest() != digest for name, digest in sums.items()
+                ):
                     broken.append(k)
                 continue
-            files = [scene_dir / "rgb" / f"{im:06d}.jpg", scene_dir / "depth" / f"{im:06d}.png", scene_dir / "segmentation" / f"{im:06d}.png"]
+            files = [
+                scene_dir / "rgb" / f"{im:06d}.jpg",
+                scene_dir / "depth" / f"{im:06d}.png",
+                scene_dir / "segmentation" / f"{im:06d}.png",
+            ]
             files += [scene_dir / "mask_visib" / f"{im:06d}_{gt:06d}.png" for gt in range(len(record["gt"]))]
             if any(_decode(f, cv2.IMREAD_UNCHANGED) is None for f in files):
                 broken.append(k)
@@ -932,7 +991,9 @@ class TargetSizes:
 
 def resize_labels(labels: torch.Tensor, size: int) -> torch.Tensor:
     """(B, H, W) integer labels -> (B, size, size), sampling the nearest pixel centre."""
-    return torch.nn.functional.interpolate(labels[:, None].float(), size=(size, size), mode="nearest-exact")[:, 0].long()
+    return torch.nn.functional.interpolate(labels[:, None].float(), size=(size, size), mode="nearest-exact")[
+        :, 0
+    ].long()
 
 
 def dense_targets(
@@ -965,7 +1026,9 @@ def dense_targets(
     """
     B, H, W = instance_mask.shape
     device = instance_mask.device
-    padded_cats = torch.cat((torch.zeros(B, 1, dtype=torch.long, device=device), categories.long()), 1)  # index 0: background
+    padded_cats = torch.cat(
+        (torch.zeros(B, 1, dtype=torch.long, device=device), categories.long()), 1
+    )  # index 0: background
     seg = padded_cats.gather(1, (resize_labels(instance_mask, sizes.seg) + 1).flatten(1)).view(B, sizes.seg, sizes.seg)
 
     small = resize_labels(instance_mask, sizes.zmap) + 1  # (B, Z, Z), 0 = background
@@ -1025,7 +1088,9 @@ def _to_sample(
         visib[j] = visib_fract
     K_t = torch.as_tensor(K, dtype=torch.float32)
     mask = torch.from_numpy(np.where(instance_mask < M, instance_mask, -1).astype(np.int64))
-    targets = {} if sizes is None else dense_targets(mask[None], category[None], T[None, :, :3, 3], K_t[None], sizes=sizes)
+    targets = (
+        {} if sizes is None else dense_targets(mask[None], category[None], T[None, :, :3, 3], K_t[None], sizes=sizes)
+    )
     return {
         "image": torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1))).float() / 255.0,
         "K": K_t,
@@ -1063,7 +1128,9 @@ class PoseDataset(torch.utils.data.Dataset):
         expect: settings the split must have been written with (see :class:`FrameStore`).
     """
 
-    def __init__(self, root: str | Path, split: str, sizes: TargetSizes | None = TargetSizes(), expect: dict | None = None):
+    def __init__(
+        self, root: str | Path, split: str, sizes: TargetSizes | None = TargetSizes(), expect: dict | None = None
+    ):
         self.store = FrameStore(root, split, expect)
         self.sizes = sizes
         self.max_objects = self.store.spec.scene.per_category * len(CATEGORIES)
@@ -1074,7 +1141,9 @@ class PoseDataset(torch.utils.data.Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         store = self.store
         annotations = [(store.models[a.obj_id], a.T_cam_obj, a.visib_fract) for a in store.annotations(index)]
-        return _to_sample(store.rgb(index), store.instance_mask(index), store.K(index), annotations, self.max_objects, self.sizes)
+        return _to_sample(
+            store.rgb(index), store.instance_mask(index), store.K(index), annotations, self.max_objects, self.sizes
+        )
 
 
 class MixedDataset(torch.utils.data.Dataset):
@@ -1139,5 +1208,12 @@ class MixedDataset(torch.utils.data.Dataset):
         frame = state.renderer.render(instances, distractors, rng)
         models = self.stored.store.models
         annotations = [(models[state.obj_ids[o.instance_id]], o.T_cam_obj, o.visib_fract) for o in frame.objects]
-        rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(_encode(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), ".jpg"), np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
-        return _to_sample(rgb, frame.instance_mask.astype(np.int64), frame.K, annotations, self.stored.max_objects, self.stored.sizes)
+        rgb = cv2.cvtColor(
+            cv2.imdecode(
+                np.frombuffer(_encode(cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR), ".jpg"), np.uint8), cv2.IMREAD_COLOR
+            ),
+            cv2.COLOR_BGR2RGB,
+        )
+        return _to_sample(
+            rgb, frame.instance_mask.astype(np.int64), frame.K, annotations, self.stored.max_objects, self.stored.sizes
+        )

@@ -19,8 +19,9 @@ Conventions:
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -36,7 +37,16 @@ from caret.models import CaRET, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import repo_root
 from caret.shapes import CATEGORIES
-from caret.train import TrainConfig, category_slots, config_of, foreign_checkpoint, gather_slots, inference_override, load_checkpoint, slot_masks
+from caret.train import (
+    TrainConfig,
+    category_slots,
+    config_of,
+    foreign_checkpoint,
+    gather_slots,
+    inference_override,
+    load_checkpoint,
+    slot_masks,
+)
 
 PIXEL_THRESHOLDS = tuple(range(0, 31))
 """Distance thresholds (px) of the heatmap pixel accuracy curve (Fig. 5.12)."""
@@ -51,7 +61,9 @@ SHIPPED_CHECKPOINT = repo_root() / "data" / "checkpoints" / "caret_cpu.pt"
 evaluation lie beside it (``caret_cpu.json``, ``caret_cpu.evaluation.json``)."""
 
 
-def load_model(checkpoint: str | Path, device: torch.device | None = None, settings: Sequence[str] = ()) -> tuple[CaRET, TrainConfig, dict]:
+def load_model(
+    checkpoint: str | Path, device: torch.device | None = None, settings: Sequence[str] = ()
+) -> tuple[CaRET, TrainConfig, dict]:
     """The network of a training checkpoint, in eval mode.
 
     Args:
@@ -77,7 +89,9 @@ def load_model(checkpoint: str | Path, device: torch.device | None = None, setti
     return model, config, state
 
 
-def rows_from_outputs(outputs: dict[str, Tensor], batch: dict[str, Tensor], num_categories: int, first: int = 0) -> dict[str, Tensor]:
+def rows_from_outputs(
+    outputs: dict[str, Tensor], batch: dict[str, Tensor], num_categories: int, first: int = 0
+) -> dict[str, Tensor]:
     """Decode one batch of network outputs and compare with its ground truth: the rows of :func:`predict`.
 
     Args:
@@ -174,8 +188,15 @@ def predict(
             if model.crop_branch is None:
                 raise ValueError("true_masks needs a model with the crop branch (rotation_input='crop')")
             owner = slot_masks(batch["instance_mask"], index, present)  # (B, N, H, W)
-            crops = tuple(x.to(device) for x in crop_inputs(batch["image"], owner, batch["K"], model.config.crop, repeats=model.config.test_rolls))
-        masks = owner.to(device) if true_masks else None  # the objects the true-mask crops were cut at (zmap_depth reads them)
+            crops = tuple(
+                x.to(device)
+                for x in crop_inputs(
+                    batch["image"], owner, batch["K"], model.config.crop, repeats=model.config.test_rolls
+                )
+            )
+        masks = (
+            owner.to(device) if true_masks else None
+        )  # the objects the true-mask crops were cut at (zmap_depth reads them)
         outputs = model(batch["image"].to(device), points.to(device), K=batch["K"].to(device), crops=crops, masks=masks)
         if true_masks:
             outputs["masks"] = masks  # the masks the crops were cut at: boxes and "found" follow them
@@ -264,7 +285,16 @@ def evaluate_splits(
     summaries, rows_of = {}, {}
     for split in splits:
         dataset = PoseDataset(data, split, sizes=None)
-        rows = predict(model, dataset, num_points=config.num_points, batch_size=batch_size, device=device, progress=progress, limit=limit, true_masks=true_masks)
+        rows = predict(
+            model,
+            dataset,
+            num_points=config.num_points,
+            batch_size=batch_size,
+            device=device,
+            progress=progress,
+            limit=limit,
+            true_masks=true_masks,
+        )
         frames = len(dataset) if limit is None else min(limit, len(dataset))
         summaries[split], rows_of[split] = {"frames": frames, **summarise(rows)}, rows
     return summaries, rows_of
@@ -296,14 +326,32 @@ def evaluate(
         caret.dataset.DatasetError: a split is missing or damaged.
     """
     model, config, state = load_model(checkpoint, device, settings)
-    summaries, _ = evaluate_splits(model, config, data, splits, batch_size=batch_size, limit=limit, device=device, progress=progress, true_masks=true_masks)
+    summaries, _ = evaluate_splits(
+        model,
+        config,
+        data,
+        splits,
+        batch_size=batch_size,
+        limit=limit,
+        device=device,
+        progress=progress,
+        true_masks=true_masks,
+    )
     report = {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": config.to_json(), "splits": summaries}
     return {**report, "true_masks": True} if true_masks else report
 
 
 def _numbers(figures: dict[str, Any]) -> dict[str, Any]:
     """A report's figures with ``null`` (a NaN in strict JSON) and absent keys (older reports) as NaN."""
-    keys = ("add_auc", "adds_auc", "accuracy_0.1d", "median_rotation_deg", "median_axis_deg", "median_translation_cm", "median_pixel_error")
+    keys = (
+        "add_auc",
+        "adds_auc",
+        "accuracy_0.1d",
+        "median_rotation_deg",
+        "median_axis_deg",
+        "median_translation_cm",
+        "median_pixel_error",
+    )
     nan = lambda x: math.nan if x is None else x  # noqa: E731
     out = {**figures, **{k: nan(figures.get(k)) for k in keys}}
     out["gt_translation"] = {k: nan(v) for k, v in figures.get("gt_translation", {"adds_auc": None}).items()}
@@ -317,7 +365,10 @@ def format_report(report: dict[str, Any]) -> str:
     order = {name: k for k, name in enumerate(SPLIT_NAMES)}  # known, then unknown (JSON files sort their keys)
     for split, result in sorted(report["splits"].items(), key=lambda item: order.get(item[0], len(order))):
         lines += ["", f"{split} ({SPLIT_NAMES.get(split, split)}, {result['frames']} frames)", head]
-        categories = sorted(result["categories"].items(), key=lambda item: CATEGORIES.index(item[0]) if item[0] in CATEGORIES else len(CATEGORIES))
+        categories = sorted(
+            result["categories"].items(),
+            key=lambda item: CATEGORIES.index(item[0]) if item[0] in CATEGORIES else len(CATEGORIES),
+        )
         rows = categories + [("all", result["all"])]
         for name, c in rows:
             c = _numbers(c)
@@ -327,7 +378,9 @@ def format_report(report: dict[str, Any]) -> str:
                 f"{c['gt_translation']['adds_auc']:>9.1f}"
             )
         m = _numbers(result["mean"])
-        lines.append(f"{'mean':<10}{'':>5}{m['add_auc']:>9.1f}{m['adds_auc']:>11.1f}{m['accuracy_0.1d'] * 100:>7.1f}%{'':>34}{m['gt_translation']['adds_auc']:>9.1f}")
+        lines.append(
+            f"{'mean':<10}{'':>5}{m['add_auc']:>9.1f}{m['adds_auc']:>11.1f}{m['accuracy_0.1d'] * 100:>7.1f}%{'':>34}{m['gt_translation']['adds_auc']:>9.1f}"
+        )
     lines += ["", "AUC to 10 cm (x100); acc.1d: ADD(-S) < 10% of the diameter; medians of rotation (deg), of the",
               "symmetry axis's angle (deg; the bottle's rotation error), translation and origin pixel error;",
               "ADD-S|t: ADD-S AUC with the ground-truth translation substituted (Fig. 5.16)."]  # fmt: skip
@@ -370,7 +423,9 @@ def comparison_table(reports: dict[str, dict], split: str, metric: str = "adds")
     for category, thesis in THESIS_AUC[split][metric].items():
         cells = []
         for name, theirs in zip(THESIS_MODELS, thesis):
-            ours = reports.get(name, {}).get("splits", {}).get(split, {}).get("categories", {}).get(category, {}).get(key)
+            ours = (
+                reports.get(name, {}).get("splits", {}).get(split, {}).get("categories", {}).get(category, {}).get(key)
+            )
             cells.append(f"{('-' if ours is None else f'{ours:.1f}'):>13} / {theirs:5.1f}")
         lines.append(f"{category:<9}" + "".join(f"{c:>22}" for c in cells))
     cells = []
@@ -387,7 +442,9 @@ CHECK_SEED = 7000
 re-checked (``tests/test_shipped_checkpoint.py``); no training or test set uses it."""
 
 
-def check_figures(checkpoint: str | Path, workdir: str | Path, *, seed: int = CHECK_SEED, frames: int = 16, workers: int = 1) -> dict[str, float]:
+def check_figures(
+    checkpoint: str | Path, workdir: str | Path, *, seed: int = CHECK_SEED, frames: int = 16, workers: int = 1
+) -> dict[str, float]:
     """Render ``frames`` new frames of the known instances (default catalog, seed ``seed``) into ``workdir``
     and evaluate ``checkpoint`` on them: the figures recorded beside a shipped checkpoint, so that a test can
     tell when a change of the generator, the decoding or the model has left it stale.
@@ -403,7 +460,13 @@ def check_figures(checkpoint: str | Path, workdir: str | Path, *, seed: int = CH
     generate(Path(workdir), spec, frames, catalog=build_catalog(), workers=workers, progress=False)
     model, config, _ = load_model(checkpoint, torch.device("cpu"))
     summary = evaluate_splits(model, config, workdir, ["check"])[0]["check"]
-    return {"seed": seed, "frames": frames, "n": summary["all"]["n"], "add_auc": summary["mean"]["add_auc"], "adds_auc": summary["mean"]["adds_auc"]}
+    return {
+        "seed": seed,
+        "frames": frames,
+        "n": summary["all"]["n"],
+        "add_auc": summary["mean"]["add_auc"],
+        "adds_auc": summary["mean"]["adds_auc"],
+    }
 
 
 def frame_overlay(store, rows: dict[str, Tensor], frame: int, pose_key: str = "T_est") -> np.ndarray:
@@ -423,10 +486,14 @@ def frame_overlay(store, rows: dict[str, Tensor], frame: int, pose_key: str = "T
     sel = (rows["frame"] == frame).nonzero().flatten()
     names = [CATEGORIES[int(c) - 1] for c in rows["category"][sel]]
     points = [store.models[int(k)].points for k in rows["obj_id"][sel]]
-    return overlay_predictions(store.rgb(frame), store.K(frame), rows[pose_key][sel].numpy(), points, names, rows["T_gt"][sel].numpy())
+    return overlay_predictions(
+        store.rgb(frame), store.K(frame), rows[pose_key][sel].numpy(), points, names, rows["T_gt"][sel].numpy()
+    )
 
 
-def write_figures(report: dict[str, Any], out: str | Path, log: list[dict] | None = None, prefix: str = "") -> list[Path]:
+def write_figures(
+    report: dict[str, Any], out: str | Path, log: list[dict] | None = None, prefix: str = ""
+) -> list[Path]:
     """The report's figures as PNG files in ``out``: heatmap pixel accuracy per split (Fig. 5.12), rotation-error
     histograms per category and split (Fig. 5.14-5.15), and the training log when given.
 
@@ -439,13 +506,20 @@ def write_figures(report: dict[str, Any], out: str | Path, log: list[dict] | Non
 
     out = Path(out)
     order = sorted(report["splits"], key=lambda s: list(SPLIT_NAMES).index(s) if s in SPLIT_NAMES else len(SPLIT_NAMES))
-    curves = {SPLIT_NAMES.get(s, s): (report["splits"][s]["all"]["pixel_accuracy"], report["splits"][s]["all"]["n"]) for s in order}
+    curves = {
+        SPLIT_NAMES.get(s, s): (report["splits"][s]["all"]["pixel_accuracy"], report["splits"][s]["all"]["n"])
+        for s in order
+    }
     fig = viz.plot_pixel_accuracy(PIXEL_THRESHOLDS, curves, cell=256 / 32)
     paths = [viz.save_figure(fig, out / f"{prefix}pixel_accuracy.png")]
     plt.close(fig)
     fig, axes = plt.subplots(1, len(CATEGORIES), figsize=(4 * len(CATEGORIES), 3.2), squeeze=False)
     for ax, category in zip(axes[0], CATEGORIES):
-        histograms = {SPLIT_NAMES.get(s, s): report["splits"][s]["categories"][category]["rotation_histogram"] for s in order if category in report["splits"][s]["categories"]}
+        histograms = {
+            SPLIT_NAMES.get(s, s): report["splits"][s]["categories"][category]["rotation_histogram"]
+            for s in order
+            if category in report["splits"][s]["categories"]
+        }
         viz.plot_rotation_histograms(histograms, ROTATION_BINS, ax=ax, title=category)
     paths.append(viz.save_figure(fig, out / f"{prefix}rotation_errors.png"))
     plt.close(fig)

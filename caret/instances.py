@@ -44,11 +44,18 @@ def _visible_centroids(instance: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     valid = instance >= 0
     labels = torch.where(valid, instance.long(), 0)
     M = int(labels.max()) + 1 if valid.any() else 1
-    v, u = torch.meshgrid(torch.arange(h, device=instance.device), torch.arange(w, device=instance.device), indexing="ij")
-    flat = (labels + M * torch.arange(B, device=instance.device)[:, None, None]).flatten()  # one bin per (frame, object)
+    v, u = torch.meshgrid(
+        torch.arange(h, device=instance.device), torch.arange(w, device=instance.device), indexing="ij"
+    )
+    flat = (
+        labels + M * torch.arange(B, device=instance.device)[:, None, None]
+    ).flatten()  # one bin per (frame, object)
     weight = valid.flatten().float()
     count = torch.zeros(B * M, device=instance.device).index_add_(0, flat, weight)
-    sums = [torch.zeros(B * M, device=instance.device).index_add_(0, flat, weight * c.expand(B, h, w).flatten().float()) for c in (u, v)]
+    sums = [
+        torch.zeros(B * M, device=instance.device).index_add_(0, flat, weight * c.expand(B, h, w).flatten().float())
+        for c in (u, v)
+    ]
     centres = torch.stack(sums, -1) / count.clamp_min(1)[:, None]  # (B * M, 2)
     return centres.view(B, M, 2), count.view(B, M), labels
 
@@ -66,7 +73,9 @@ def centroid_offsets(instance: Tensor) -> tuple[Tensor, Tensor]:
     B, h, w = instance.shape
     valid = instance >= 0
     centres, _, labels = _visible_centroids(instance)
-    v, u = torch.meshgrid(torch.arange(h, device=instance.device), torch.arange(w, device=instance.device), indexing="ij")
+    v, u = torch.meshgrid(
+        torch.arange(h, device=instance.device), torch.arange(w, device=instance.device), indexing="ij"
+    )
     target = centres.gather(1, labels.flatten(1)[..., None].expand(-1, -1, 2)).view(B, h, w, 2)  # each pixel's centroid
     offsets = (target - torch.stack((u, v), -1).float()).permute(0, 3, 1, 2) / OFFSET_UNIT
     return offsets * valid[:, None], valid
@@ -111,7 +120,9 @@ def centre_peaks(centre_logits: Tensor, count: int, threshold: float = 0.1, wind
     w = centre_logits.shape[-1]
     probability = torch.sigmoid(centre_logits.float())[:, 0]  # (B, h, w)
     maximum = F.max_pool2d(probability[:, None], window, stride=1, padding=window // 2)[:, 0]
-    score = torch.where((probability == maximum) & (probability >= threshold), probability, torch.zeros_like(probability)).flatten(1)
+    score = torch.where(
+        (probability == maximum) & (probability >= threshold), probability, torch.zeros_like(probability)
+    ).flatten(1)
     top, where = score.topk(min(count, score.shape[1]), dim=1)  # (B, M')
     centres = torch.stack(((where % w).float(), torch.div(where, w, rounding_mode="floor").float()), -1)
     return centres, top > 0
@@ -131,7 +142,9 @@ def foreground_mask(seg_logits: Tensor, open_kernel: int = 3) -> Tensor:
     mask = (seg_logits[:, 1] > seg_logits[:, 0]).float()[:, None]
     if open_kernel > 1:
         pad = open_kernel // 2
-        mask = F.max_pool2d(-F.max_pool2d(-mask, open_kernel, stride=1, padding=pad), open_kernel, stride=1, padding=pad)
+        mask = F.max_pool2d(
+            -F.max_pool2d(-mask, open_kernel, stride=1, padding=pad), open_kernel, stride=1, padding=pad
+        )
     return mask[:, 0] > 0.5
 
 
@@ -151,7 +164,12 @@ def centre_votes(offsets: Tensor) -> Tensor:
 
 
 def group_instances(
-    foreground: Tensor, offsets: Tensor, count: int, cell: int = 4, min_votes: int = 12, max_distance: float | None = None,
+    foreground: Tensor,
+    offsets: Tensor,
+    count: int,
+    cell: int = 4,
+    min_votes: int = 12,
+    max_distance: float | None = None,
     centres: tuple[Tensor, Tensor] | None = None,
 ) -> tuple[Tensor, Tensor]:
     """Split a foreground into at most ``count`` objects by their pixels' centre votes.
@@ -188,7 +206,11 @@ def group_instances(
     distance = torch.where(valid[:, None], distance, torch.full_like(distance, float("inf")))
     closest, nearest = distance.min(-1)
     near = foreground if max_distance is None else foreground & (closest.view(B, h, w) <= max_distance)
-    masks = (nearest.view(B, h, w)[:, None] == torch.arange(valid.shape[1], device=device)[None, :, None, None]) & near[:, None] & valid[..., None, None]
+    masks = (
+        (nearest.view(B, h, w)[:, None] == torch.arange(valid.shape[1], device=device)[None, :, None, None])
+        & near[:, None]
+        & valid[..., None, None]
+    )
     if masks.shape[1] < count:  # fewer cells than candidates asked for
         masks = torch.cat((masks, masks.new_zeros(B, count - masks.shape[1], h, w)), 1)
         valid = torch.cat((valid, valid.new_zeros(B, count - valid.shape[1])), 1)
@@ -199,21 +221,30 @@ def _densest_votes(foreground: Tensor, votes: Tensor, count: int, cell: int, min
     """:func:`group_instances`'s centres from its votes (B, 2, h, w): ``centres`` (B, M', 2) pixels, ``valid`` (B, M')."""
     B, h, w = foreground.shape
     device = foreground.device
-    gh, gw = h // cell + 1, w // cell + 1  # cells centred on multiples of ``cell``: the last one holds votes up to w - 0.5
+    gh, gw = (
+        h // cell + 1,
+        w // cell + 1,
+    )  # cells centred on multiples of ``cell``: the last one holds votes up to w - 0.5
     cu = (votes[:, 0] / cell).round().long().clamp(0, gw - 1)
     cv = (votes[:, 1] / cell).round().long().clamp(0, gh - 1)
     index = (cv * gw + cu + gh * gw * torch.arange(B, device=device)[:, None, None]).flatten()
     grid = torch.zeros(B * gh * gw, device=device).index_add_(0, index, foreground.flatten().float()).view(B, 1, gh, gw)
     grid = grid.double()  # whole counts: float64 keeps them and the tie-break below exact
-    votes_near = F.conv2d(grid, torch.ones(1, 1, 3, 3, dtype=grid.dtype, device=device), padding=1)  # votes within 3 x 3 cells
+    votes_near = F.conv2d(
+        grid, torch.ones(1, 1, 3, 3, dtype=grid.dtype, device=device), padding=1
+    )  # votes within 3 x 3 cells
     tent = torch.tensor([1.0, 2.0, 1.0], dtype=grid.dtype, device=device)
     smooth = F.conv2d(grid, (tent[:, None] * tent[None, :] / 4)[None, None], padding=1)  # peaks at the densest cell
-    smooth = smooth + torch.arange(gh * gw, device=device, dtype=grid.dtype).view(1, 1, gh, gw) * 1e-6  # no plateaus: one peak each
+    smooth = (
+        smooth + torch.arange(gh * gw, device=device, dtype=grid.dtype).view(1, 1, gh, gw) * 1e-6
+    )  # no plateaus: one peak each
     peaks = (smooth == F.max_pool2d(smooth, 3, stride=1, padding=1)) & (votes_near >= min_votes)
     score = torch.where(peaks, votes_near, torch.zeros_like(votes_near)).flatten(1)  # (B, gh * gw)
     top, where = score.topk(min(count, score.shape[1]), dim=1)  # (B, M')
     valid = top > 0
-    centres = torch.stack(((where % gw).float(), torch.div(where, gw, rounding_mode="floor").float()), -1) * cell  # (B, M', 2)
+    centres = (
+        torch.stack(((where % gw).float(), torch.div(where, gw, rounding_mode="floor").float()), -1) * cell
+    )  # (B, M', 2)
     return centres, valid
 
 
@@ -305,13 +336,17 @@ def heatmap_scores(heatmap_logits: Tensor, candidates: Tensor) -> Tensor:
         (B, M, N) log-probabilities (at most 0); ``-1e4`` for an empty candidate.
     """
     B, M = candidates.shape[:2]
-    cells = F.adaptive_max_pool2d(candidates.flatten(0, 1)[:, None].float(), heatmap_logits.shape[-2:]) > 0  # (B * M, 1, h', w')
+    cells = (
+        F.adaptive_max_pool2d(candidates.flatten(0, 1)[:, None].float(), heatmap_logits.shape[-2:]) > 0
+    )  # (B * M, 1, h', w')
     cells = cells.view(B, M, 1, *heatmap_logits.shape[-2:])
     log_p = F.logsigmoid(heatmap_logits.float())[:, None]  # (B, 1, N, h', w')
     return torch.where(cells, log_p, torch.tensor(-1e4, device=log_p.device)).flatten(3).amax(-1)
 
 
-def assign_slots(category_logits: Tensor, valid: Tensor, slots: int, extra: Tensor | None = None) -> tuple[Tensor, Tensor]:
+def assign_slots(
+    category_logits: Tensor, valid: Tensor, slots: int, extra: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """Give each category slot the candidate its classifier prefers, one candidate per slot.
 
     The assignment maximises the summed log-probability of the chosen (candidate, category) pairs, plus
@@ -377,7 +412,11 @@ def _match_by_iou(candidates: Tensor, truth: Tensor, min_iou: float) -> tuple[Te
         good = iou[b, objects, picked] >= min_iou
         index[b, objects[good]], matched[b, objects[good]], claimed[b, picked[good]] = picked[good], True, True
     device = truth.device
-    return torch.from_numpy(index).to(device), torch.from_numpy(matched).to(device), torch.from_numpy(claimed).to(device)
+    return (
+        torch.from_numpy(index).to(device),
+        torch.from_numpy(matched).to(device),
+        torch.from_numpy(claimed).to(device),
+    )
 
 
 def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> tuple[Tensor, Tensor, Tensor]:
@@ -401,7 +440,9 @@ def match_to_truth(candidates: Tensor, truth: Tensor, min_iou: float = 0.25) -> 
     return torch.where(matched[..., None, None], chosen, truth), matched, claimed
 
 
-def candidate_labels(candidates: Tensor, valid: Tensor, objects: Tensor, category: Tensor, num_categories: int, min_iou: float = 0.25) -> Tensor:
+def candidate_labels(
+    candidates: Tensor, valid: Tensor, objects: Tensor, category: Tensor, num_categories: int, min_iou: float = 0.25
+) -> Tensor:
     """What each candidate stands for, as a label for the classifier that names them: the category of the
     annotated object it is matched to (one candidate per object, :func:`match_to_truth`'s assignment over all
     the objects of the frame), or "no object" (a distractor, a fragment, a duplicate).

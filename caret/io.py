@@ -11,9 +11,10 @@ import json
 import math
 import os
 import tempfile
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 
 def _current_umask() -> int:
@@ -80,4 +81,6 @@ def read_json(path: str | Path) -> Any:
     except FileNotFoundError:
         raise FileNotFoundError(f"{path} does not exist: check the path, or regenerate it") from None
     except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is not valid JSON ({err}); it may be truncated: delete it and regenerate it") from None
+        raise ValueError(
+            f"{path} is not valid JSON ({err}); it may be truncated: delete it and regenerate it"
+        ) from None

@@ -49,15 +49,35 @@ class ObjectSet:
     def __len__(self) -> int:
         return len(self.frame)
 
-    def subset(self, index: Tensor) -> "ObjectSet":
-        return dataclasses.replace(self, **{f.name: getattr(self, f.name)[index] for f in dataclasses.fields(self) if f.name not in ("images", "owners")})
+    def subset(self, index: Tensor) -> ObjectSet:
+        return dataclasses.replace(
+            self,
+            **{
+                f.name: getattr(self, f.name)[index]
+                for f in dataclasses.fields(self)
+                if f.name not in ("images", "owners")
+            },
+        )
 
-    def crops(self, index: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None) -> tuple[Tensor, Tensor, Tensor]:
+    def crops(
+        self, index: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor, Tensor]:
         """:func:`make_crops` for objects ``index``."""
-        return make_crops(self.images, self.owners, self.frame[index], self.gt[index], self.boxes[index], self.K[index], config, generator)
+        return make_crops(
+            self.images,
+            self.owners,
+            self.frame[index],
+            self.gt[index],
+            self.boxes[index],
+            self.K[index],
+            config,
+            generator,
+        )
 
 
-def load_objects(root: str | Path, split: str, max_frames: int, min_visib: float = 0.3, num_points: int = 256) -> ObjectSet:
+def load_objects(
+    root: str | Path, split: str, max_frames: int, min_visib: float = 0.3, num_points: int = 256
+) -> ObjectSet:
     """Every annotated object with ``visib_fract >= min_visib`` in the first ``max_frames`` frames of a split."""
     store = FrameStore(root, split)
     n = min(max_frames, len(store))
@@ -87,7 +107,9 @@ def load_objects(root: str | Path, split: str, max_frames: int, min_visib: float
 
 
 @torch.no_grad()
-def predict_rotations(model: CropRotationNet, objects: ObjectSet, batch_size: int = 256, precision: str = "auto") -> Tensor:
+def predict_rotations(
+    model: CropRotationNet, objects: ObjectSet, batch_size: int = 256, precision: str = "auto"
+) -> Tensor:
     """``R_cam_obj`` (O, 3, 3) predicted from un-augmented crops at the objects' boxes."""
     was_training = model.training
     model.eval()
@@ -96,7 +118,9 @@ def predict_rotations(model: CropRotationNet, objects: ObjectSet, batch_size: in
         index = torch.arange(start, min(start + batch_size, len(objects)))
         crops, R_crop_cam, _ = objects.crops(index, model.config)
         with autocast("cpu", precision):
-            R_crop_obj = CropRotationNet.best(model(crops.contiguous(memory_format=torch.channels_last), objects.category[index]))
+            R_crop_obj = CropRotationNet.best(
+                model(crops.contiguous(memory_format=torch.channels_last), objects.category[index])
+            )
         out.append(crop_to_camera(R_crop_obj, R_crop_cam))
     model.train(was_training)
     return torch.cat(out)
@@ -104,7 +128,9 @@ def predict_rotations(model: CropRotationNet, objects: ObjectSet, batch_size: in
 
 def error_summary(model: CropRotationNet, objects: ObjectSet, precision: str = "auto") -> dict[str, dict[str, float]]:
     """Per category: median error (deg; bottle: axis), % under 30 deg, % over 150 deg (flips), n."""
-    errors = rotation_errors_deg(predict_rotations(model, objects, precision=precision), objects.R_cam_obj, objects.symmetric, objects.axis)
+    errors = rotation_errors_deg(
+        predict_rotations(model, objects, precision=precision), objects.R_cam_obj, objects.symmetric, objects.axis
+    )
     summary = {}
     for c, name in enumerate(CATEGORIES):
         e = errors[objects.category == c]
@@ -153,14 +179,22 @@ def run_ladder(root: str | Path, config: LadderConfig, train_split: str = "train
     generator = torch.Generator().manual_seed(config.seed)
     log, seen, step, last_eval = [], 0, 0, -math.inf
     if progress:
-        print(f"rotation-ladder: {len(train)} training objects ({config.train_frames} frames), {len(test)} test objects", flush=True)
+        print(
+            f"rotation-ladder: {len(train)} training objects ({config.train_frames} frames), {len(test)} test objects",
+            flush=True,
+        )
     start = time.perf_counter()
     while True:
         elapsed = time.perf_counter() - start
         done = elapsed >= config.seconds or (config.max_steps is not None and step >= config.max_steps)
         if elapsed - last_eval >= config.eval_every_s or done:
             last_eval = elapsed
-            row = {"seconds": round(elapsed, 1), "samples": seen, "train": error_summary(model, fit, config.precision), "test": error_summary(model, test, config.precision)}
+            row = {
+                "seconds": round(elapsed, 1),
+                "samples": seen,
+                "train": error_summary(model, fit, config.precision),
+                "test": error_summary(model, test, config.precision),
+            }
             log.append(row)
             if progress:
                 print(json.dumps(row), flush=True)
@@ -175,7 +209,9 @@ def run_ladder(root: str | Path, config: LadderConfig, train_split: str = "train
         with autocast("cpu", config.precision):
             out_ = model(crops.contiguous(memory_format=torch.channels_last), train.category[index])
         R_true = camera_to_crop(train.R_cam_obj[index], R_crop_cam)
-        loss = branch_loss(model, out_, R_true, train.points[index], train.diameter[index], train.symmetric[index], train.axis[index])
+        loss = branch_loss(
+            model, out_, R_true, train.points[index], train.diameter[index], train.symmetric[index], train.axis[index]
+        )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

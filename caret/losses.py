@@ -43,9 +43,7 @@ def _nearest_indices(query: Tensor, reference: Tensor) -> Tensor:
     """
     with torch.no_grad():
         chunk = max(1, _NN_BUDGET // max(1, query.shape[-2] * reference.shape[-2]))
-        return torch.cat(
-            [torch.cdist(q, r).argmin(-1) for q, r in zip(query.split(chunk), reference.split(chunk))]
-        )
+        return torch.cat([torch.cdist(q, r).argmin(-1) for q, r in zip(query.split(chunk), reference.split(chunk))])
 
 
 def shape_match(x_pred: Tensor, x_true: Tensor) -> Tensor:

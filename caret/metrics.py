@@ -68,9 +68,7 @@ def adds(T_est: Tensor, T_gt: Tensor, points: Tensor) -> Tensor:
     x_est = x_est.expand(*batch, n, 3).reshape(-1, n, 3)
     x_gt = x_gt.expand(*batch, n, 3).reshape(-1, n, 3)
     chunk = max(1, _CDIST_BUDGET // (n * n))
-    nearest = [
-        torch.cdist(g, e).amin(-1).mean(-1) for g, e in zip(x_gt.split(chunk), x_est.split(chunk))
-    ]
+    nearest = [torch.cdist(g, e).amin(-1).mean(-1) for g, e in zip(x_gt.split(chunk), x_est.split(chunk))]
     return torch.cat(nearest).reshape(batch)
 
 

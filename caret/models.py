@@ -29,7 +29,14 @@ from caret.crops import crop_to_camera, decode_translation, object_extent, paste
 from caret.decode import blend_depth, boxes_from_masks, category_masks, mean_depth, scale_boxes
 from caret.geometry import make_transform
 from caret.instances import (
-    assign_slots, assignment_score, centre_peaks, centre_votes, foreground_mask, group_instances, heatmap_scores, split_alternatives,
+    assign_slots,
+    assignment_score,
+    centre_peaks,
+    centre_votes,
+    foreground_mask,
+    group_instances,
+    heatmap_scores,
+    split_alternatives,
 )
 from caret.losses import FOCAL_PRIOR_BIAS
 from caret.rotations import get_representation, rotation_medoid
@@ -156,13 +163,19 @@ class CaretConfig:
         if self.segmentation not in ("category", "foreground"):
             raise ValueError(f"segmentation must be 'category' or 'foreground', not {self.segmentation!r}")
         if self.segmentation == "foreground" and self.rotation_input != "crop":
-            raise ValueError("segmentation='foreground' names its objects with the crop branch: set rotation_input='crop' too")
+            raise ValueError(
+                "segmentation='foreground' names its objects with the crop branch: set rotation_input='crop' too"
+            )
         if not 0 <= self.heat_naming < math.inf:
             raise ValueError(f"heat_naming is a weight, a finite number at least 0; got {self.heat_naming}")
         if self.heat_naming and self.segmentation != "foreground":
-            raise ValueError("heat_naming weighs the heatmap when the foreground's candidates are named: set segmentation='foreground' too")
+            raise ValueError(
+                "heat_naming weighs the heatmap when the foreground's candidates are named: set segmentation='foreground' too"
+            )
         if self.crop.reject and self.segmentation != "foreground":
-            raise ValueError("crop.reject adds a 'no object' class to the foreground's classifier: set segmentation='foreground' too")
+            raise ValueError(
+                "crop.reject adds a 'no object' class to the foreground's classifier: set segmentation='foreground' too"
+            )
         if isinstance(self.test_rolls, bool) or not isinstance(self.test_rolls, int) or not 1 <= self.test_rolls <= 36:
             raise ValueError(f"test_rolls is a count of crops, 1 to 36; got {self.test_rolls!r}")
         if self.test_rolls > 1 and self.rotation_input != "crop":
@@ -185,23 +198,43 @@ class CaretConfig:
         if self.crop.mask_head and self.translation_input != "crop":
             raise ValueError("crop.mask_head sits on the crop translation: set translation_input='crop' too")
         if self.refine_masks and not self.crop.mask_head:
-            raise ValueError("refine_masks reads the crop translation's mask head, which this network has not got: "
-                             "`python -m caret train-branches --mask-head` trains one")
+            raise ValueError(
+                "refine_masks reads the crop translation's mask head, which this network has not got: "
+                "`python -m caret train-branches --mask-head` trains one"
+            )
         if self.translation_input == "crop" and self.rotation_input != "crop":
             raise ValueError("translation_input='crop' is predicted by the crop branch: set rotation_input='crop' too")
         if isinstance(self.zmap_depth, list):  # read back from JSON
             object.__setattr__(self, "zmap_depth", tuple(self.zmap_depth))
         if isinstance(self.zmap_depth, tuple) and len(self.zmap_depth) != self.num_categories:
-            raise ValueError(f"zmap_depth has one weight per category: {self.num_categories} of them, not {len(self.zmap_depth)}")
+            raise ValueError(
+                f"zmap_depth has one weight per category: {self.num_categories} of them, not {len(self.zmap_depth)}"
+            )
         if any(isinstance(w, bool) or not isinstance(w, (int, float)) or not 0 <= w <= 1 for w in self.zmap_weights):
-            raise ValueError(f"zmap_depth is the z-map's weight in the depth, 0 to 1 (or one such weight per category); got {self.zmap_depth!r}")
+            raise ValueError(
+                f"zmap_depth is the z-map's weight in the depth, 0 to 1 (or one such weight per category); got {self.zmap_depth!r}"
+            )
         if any(self.zmap_weights) and self.translation_input != "crop":
-            raise ValueError("zmap_depth blends the z-map into the crop translation's depth: set translation_input='crop' too")
+            raise ValueError(
+                "zmap_depth blends the z-map into the crop translation's depth: set translation_input='crop' too"
+            )
         if self.rotation_input == "crop" and self.rotation != "6d":
-            raise ValueError("the crop rotation branch predicts 6D rotations: use rotation='6d' with rotation_input='crop'")
+            raise ValueError(
+                "the crop rotation branch predicts 6D rotations: use rotation='6d' with rotation_input='crop'"
+            )
         if self.roi_size < 4 or self.roi_size & (self.roi_size - 1):
             raise ValueError(f"roi_size must be a power of two >= 4, got {self.roi_size}")
-        if min(self.num_categories, self.width, self.refine_channels, self.branch_channels, self.point_features, self.hidden) < 1:
+        if (
+            min(
+                self.num_categories,
+                self.width,
+                self.refine_channels,
+                self.branch_channels,
+                self.point_features,
+                self.hidden,
+            )
+            < 1
+        ):
             raise ValueError(f"every size in {self} must be positive")
 
 
@@ -274,7 +307,9 @@ class RefineBlock(nn.Module):
     def __init__(self, in_channels: tuple[int, ...], channels: int):
         super().__init__()
         self.adapt = nn.ModuleList(
-            nn.Sequential(nn.Conv2d(c, channels, 3, padding=1, bias=False), ResidualConvUnit(channels), ResidualConvUnit(channels))
+            nn.Sequential(
+                nn.Conv2d(c, channels, 3, padding=1, bias=False), ResidualConvUnit(channels), ResidualConvUnit(channels)
+            )
             for c in in_channels
         )
         self.fuse = nn.ModuleList(nn.Conv2d(channels, channels, 3, padding=1, bias=False) for _ in in_channels)
@@ -286,7 +321,9 @@ class RefineBlock(nn.Module):
         fused = 0
         for x, adapt, fuse in zip(inputs, self.adapt, self.fuse):
             y = fuse(adapt(x))
-            fused = fused + (y if y.shape[-2:] == size else F.interpolate(y, size=size, mode="bilinear", align_corners=False))
+            fused = fused + (
+                y if y.shape[-2:] == size else F.interpolate(y, size=size, mode="bilinear", align_corners=False)
+            )
         return self.out(self.pool(fused))
 
 
@@ -418,7 +455,12 @@ class RotationBranch(nn.Module):
         b = config.branch_channels
         layers, size, c = [], config.roi_size, in_channels
         while size > 4:  # 3x3 convolutions, then a stride-2 convolution, until 4 x 4
-            layers += [nn.Conv2d(c, b, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(b, b, 3, stride=2, padding=1), nn.ReLU(inplace=True)]
+            layers += [
+                nn.Conv2d(c, b, 3, padding=1),
+                nn.ReLU(inplace=True),
+                nn.Conv2d(b, b, 3, stride=2, padding=1),
+                nn.ReLU(inplace=True),
+            ]
             c, size = b, size // 2
         self.features = nn.Sequential(*layers, nn.Flatten())
         self.image_mlp = nn.Sequential(nn.Linear(c * 16, config.hidden), nn.ReLU(inplace=True))
@@ -465,16 +507,26 @@ class CaRET(nn.Module):
             nn.init.constant_(self.centre_head[-1].bias, FOCAL_PRIOR_BIAS)
         self.fine_head = FineHead(c, config.width) if config.fine_head else None
         self.z_head = nn.Sequential(nn.Conv2d(c, c, 3, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
-        self.heat_head = nn.Sequential(nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1))
+        self.heat_head = nn.Sequential(
+            nn.Conv2d(c, c, 3, stride=2, padding=1), nn.ReLU(inplace=True), nn.Conv2d(c, n, 1)
+        )
         nn.init.constant_(self.z_head[-1].bias, config.initial_depth)
         nn.init.constant_(self.heat_head[-1].bias, FOCAL_PRIOR_BIAS)
         self.pointnet = PointNet(config.point_features)
         self.canonical = CanonicalModule(config) if config.canonical else None
         if config.rotation_input == "crop":
-            crop = replace(config.crop, num_categories=n, signature_features=config.point_features if config.crop_signature else 0,
-                           classify=config.segmentation == "foreground")
+            crop = replace(
+                config.crop,
+                num_categories=n,
+                signature_features=config.point_features if config.crop_signature else 0,
+                classify=config.segmentation == "foreground",
+            )
             self.crop_branch = CropRotationNet(crop)
-            self.crop_translation = CropTranslationNet(replace(crop, width=config.translation_width)) if config.translation_input == "crop" else None
+            self.crop_translation = (
+                CropTranslationNet(replace(crop, width=config.translation_width))
+                if config.translation_input == "crop"
+                else None
+            )
             self.branches = nn.ModuleList()
         else:
             self.crop_branch = self.crop_translation = None
@@ -486,13 +538,21 @@ class CaRET(nn.Module):
         ``centre_head``; with ``fine_head`` the foreground's logits and offsets carry its correction)."""
         features, stem = self.backbone.features(images)
         up = lambda x: F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
-        out = {"seg_logits": up(self.seg_head(features)), "zmap": self.z_head(features), "heatmap_logits": self.heat_head(features)}
+        out = {
+            "seg_logits": up(self.seg_head(features)),
+            "zmap": self.z_head(features),
+            "heatmap_logits": self.heat_head(features),
+        }
         if self.offset_head is not None:
             out["offsets"] = up(self.offset_head(features))
         if self.fine_head is not None:  # corrections at H/2 from the stem's detail
             correction = self.fine_head(features, stem)
-            if correction.shape[-2:] != out["offsets"].shape[-2:]:  # H not a multiple of 4: the stem's grid is not twice H/4's
-                correction = F.interpolate(correction, size=out["offsets"].shape[-2:], mode="bilinear", align_corners=False)
+            if (
+                correction.shape[-2:] != out["offsets"].shape[-2:]
+            ):  # H not a multiple of 4: the stem's grid is not twice H/4's
+                correction = F.interpolate(
+                    correction, size=out["offsets"].shape[-2:], mode="bilinear", align_corners=False
+                )
             out["seg_logits"] = out["seg_logits"] + correction[:, :2]
             out["offsets"] = out["offsets"] + correction[:, 2:]
         if self.centre_head is not None:
@@ -524,7 +584,9 @@ class CaRET(nn.Module):
         heat = out["heatmap_logits"].detach()
         index, found, _ = self._name_candidates(images, heat, K, candidates, valid, slots)
         if self.config.split_merged:
-            candidates, index, found = self._split_short_images(images, heat, K, out["offsets"].detach(), candidates, valid, index, found)
+            candidates, index, found = self._split_short_images(
+                images, heat, K, out["offsets"].detach(), candidates, valid, index, found
+            )
         masks = candidates.gather(1, index[..., None, None].expand(-1, -1, *candidates.shape[-2:]))
         return masks & found[..., None, None]
 
@@ -542,19 +604,31 @@ class CaRET(nn.Module):
         k = self.config.test_rolls
         patches, R_crop_cam, K_crop = crop_inputs(images, masks, K, self.config.crop, repeats=k)  # (B, N * k, ...)
         category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
-        _, logits = self.crop_translation.code_and_mask(patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1))
+        _, logits = self.crop_translation.code_and_mask(
+            patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1)
+        )
         with torch.autocast(images.device.type, enabled=False):
             probability, inside = paste_crop_maps(torch.sigmoid(logits.float()), R_crop_cam.flatten(0, 1).float(), K_crop.flatten(0, 1).float(),
                                                   K.float().repeat_interleave(N * k, 0), self.config.crop.crop_size, images.shape[-2:], (h, w))  # fmt: skip
         found = masks.flatten(2).any(-1)  # (B, N); an empty slot's crop is the whole image: it claims nothing
         looks = inside.unflatten(0, (B, N, k)).sum(2)  # (B, N, h, w)
         probability = probability.unflatten(0, (B, N, k)).sum(2) / looks.clamp_min(1) * found[..., None, None]
-        refined = (probability > 0.5) & (probability >= probability.amax(1, keepdim=True))  # a pixel to its likeliest slot
+        refined = (probability > 0.5) & (
+            probability >= probability.amax(1, keepdim=True)
+        )  # a pixel to its likeliest slot
         keep = found & refined.flatten(2).any(-1)
         return torch.where(keep[..., None, None], refined, masks)
 
     def _split_short_images(
-        self, images: Tensor, heat: Tensor, K: Tensor, offsets: Tensor, candidates: Tensor, valid: Tensor, index: Tensor, found: Tensor
+        self,
+        images: Tensor,
+        heat: Tensor,
+        K: Tensor,
+        offsets: Tensor,
+        candidates: Tensor,
+        valid: Tensor,
+        index: Tensor,
+        found: Tensor,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """``split_merged``: in the images with fewer ``valid`` candidates (B, M) than slots, one candidate more per
         round, the split (:func:`caret.instances.split_alternatives`) whose names score highest; returns new
@@ -568,11 +642,18 @@ class CaRET(nn.Module):
             )
             if len(image) == 0:
                 break
-            a_index, a_found, a_score = self._name_candidates(images[image], heat[image], K[image], alternatives, alternative_valid, slots)
+            a_index, a_found, a_score = self._name_candidates(
+                images[image], heat[image], K[image], alternatives, alternative_valid, slots
+            )
             for b in image.unique().tolist():
                 own = (image == b).nonzero()[:, 0]  # image b's alternatives
                 a = int(own[a_score[own].argmax()])
-                candidates[b], valid[b], index[b], found[b] = alternatives[a], alternative_valid[a], a_index[a], a_found[a]
+                candidates[b], valid[b], index[b], found[b] = (
+                    alternatives[a],
+                    alternative_valid[a],
+                    a_index[a],
+                    a_found[a],
+                )
         return candidates, index, found
 
     def _name_candidates(
@@ -636,9 +717,13 @@ class CaRET(nn.Module):
             ``reject_crops`` also ``reject_logits`` (R, N + 1).
         """
         if branches_only and (crops is None or self.crop_branch is None or masks is not None):
-            raise ValueError("branches_only trains the crop branches on the crops it is given: pass crops (rotation_input='crop'), no masks")
+            raise ValueError(
+                "branches_only trains the crop branches on the crops it is given: pass crops (rotation_input='crop'), no masks"
+            )
         if masks is not None and crops is None:
-            raise ValueError("masks name the objects the given crops were cut at: pass them with crops (without crops the model cuts its own)")
+            raise ValueError(
+                "masks name the objects the given crops were cut at: pass them with crops (without crops the model cuts its own)"
+            )
         features, out = (None, {}) if branches_only else self.first_stage(images)
         # staged training reads the canonical frame (for the targets) without training it: no graph to keep
         with torch.set_grad_enabled(torch.is_grad_enabled() and not (first_stage_only or branches_only)):
@@ -657,16 +742,26 @@ class CaRET(nn.Module):
                 out["masks"] = self.object_masks(images, out, K, N)
                 if self.config.refine_masks:
                     out["masks"] = self.refined_masks(images, out["masks"], K, signature)
-                crops = crop_inputs(images, out["masks"], K, self.config.crop, repeats=self.config.test_rolls)  # rolled evenly
+                crops = crop_inputs(
+                    images, out["masks"], K, self.config.crop, repeats=self.config.test_rolls
+                )  # rolled evenly
             patches, R_crop_cam, K_crop = crops  # (B, N * k, ...): k crops of each category slot, slot-major
             k = patches.shape[1] // N
-            rolled = k > 1 and not (self.training or branches_only)  # at test time a slot's k looks are read together; in training its first
+            rolled = k > 1 and not (
+                self.training or branches_only
+            )  # at test time a slot's k looks are read together; in training its first
             category = torch.arange(N, device=images.device).repeat_interleave(k).expand(B, N * k)
-            flat = patches.flatten(0, 1), category.flatten(), signature.repeat_interleave(k, 1).flatten(0, 1)  # (B * N * k, ...)
+            flat = (
+                patches.flatten(0, 1),
+                category.flatten(),
+                signature.repeat_interleave(k, 1).flatten(0, 1),
+            )  # (B * N * k, ...)
             rotation = self.crop_branch(*flat, reject_crops=reject_crops)
             best = CropRotationNet.best(rotation).unflatten(0, (B, N * k))  # (B, N * k, 3, 3)
             R = crop_to_camera(best, R_crop_cam)  # (B, N * k, 3, 3) R_cam_canon from each crop
-            R = rotation_medoid(R.unflatten(1, (N, k)).float()) if rolled else R[:, ::k]  # (B, N, 3, 3): the looks' medoid, or the first
+            R = (
+                rotation_medoid(R.unflatten(1, (N, k)).float()) if rolled else R[:, ::k]
+            )  # (B, N, 3, 3): the looks' medoid, or the first
             extra = {"R_crop_canon": rotation["R"].unflatten(0, (B, N * k)), "score": rotation["score"].unflatten(0, (B, N * k)),
                      "R_crop_cam": R_crop_cam, "K_crop": K_crop}  # fmt: skip
             if "category_logits" in rotation:
@@ -678,11 +773,23 @@ class CaRET(nn.Module):
                 extent = object_extent(points.float())  # (B, N)
                 extra["t_code"] = code
                 with torch.autocast(images.device.type, enabled=False):  # metres: float32, not bf16
-                    t = decode_translation(code.float(), R_crop_cam.float(), K_crop.float(), extent.repeat_interleave(k, 1), self.config.crop.crop_size)  # (B, N * k, 3)
-                    t = t.unflatten(1, (N, k)).mean(2) if rolled else t[:, ::k]  # (B, N, 3) the looks' mean, or the first
+                    t = decode_translation(
+                        code.float(),
+                        R_crop_cam.float(),
+                        K_crop.float(),
+                        extent.repeat_interleave(k, 1),
+                        self.config.crop.crop_size,
+                    )  # (B, N * k, 3)
+                    t = (
+                        t.unflatten(1, (N, k)).mean(2) if rolled else t[:, ::k]
+                    )  # (B, N, 3) the looks' mean, or the first
                     masks = out.get("masks") if masks is None else masks
-                    if masks is not None and any(self.config.zmap_weights):  # the z-map over each object's mask (eq. 4.7) too
-                        weight = torch.tensor(self.config.zmap_weights, device=t.device)  # (N,), broadcast over the batch
+                    if masks is not None and any(
+                        self.config.zmap_weights
+                    ):  # the z-map over each object's mask (eq. 4.7) too
+                        weight = torch.tensor(
+                            self.config.zmap_weights, device=t.device
+                        )  # (N,), broadcast over the batch
                         t = blend_depth(t, mean_depth(out["zmap"].float(), masks), weight)
                     extra["t_cam_canon"] = t
             if rois is None:
@@ -699,7 +806,12 @@ class CaRET(nn.Module):
 
 
 def crop_inputs(
-    images: Tensor, masks: Tensor, K: Tensor, config: CropRotationConfig, generator: torch.Generator | None = None, repeats: int = 1,
+    images: Tensor,
+    masks: Tensor,
+    K: Tensor,
+    config: CropRotationConfig,
+    generator: torch.Generator | None = None,
+    repeats: int = 1,
     boxes: Tensor | None = None,
 ) -> tuple[Tensor, Tensor]:
     """The crop branch's inputs from per-category masks: ``repeats`` crops per (image, category).
@@ -735,7 +847,9 @@ def crop_inputs(
     theta = None
     if generator is None and k > 1:
         theta = (torch.arange(k, device=images.device, dtype=K.dtype) * (2 * math.pi / k)).repeat(B * N)
-    patches, R_crop_cam, K_crop = make_crops(images.permute(0, 2, 3, 1), labels, frame, gt, boxes, K.repeat_interleave(N * k, 0), config, generator, theta)
+    patches, R_crop_cam, K_crop = make_crops(
+        images.permute(0, 2, 3, 1), labels, frame, gt, boxes, K.repeat_interleave(N * k, 0), config, generator, theta
+    )
     return patches.unflatten(0, (B, N * k)), R_crop_cam.unflatten(0, (B, N * k)), K_crop.unflatten(0, (B, N * k))
 
 
@@ -766,7 +880,11 @@ class CaRE(nn.Module):
         else:
             T_canon_obj = torch.eye(4, device=images.device, dtype=signature.dtype).expand(points.shape[0], 4, 4)
         R_cam_canon = self.branch(patch, signature)
-        return {"T_canon_obj": T_canon_obj, "R_cam_canon": R_cam_canon, "R_cam_obj": R_cam_canon @ T_canon_obj[..., :3, :3]}
+        return {
+            "T_canon_obj": T_canon_obj,
+            "R_cam_canon": R_cam_canon,
+            "R_cam_obj": R_cam_canon @ T_canon_obj[..., :3, :3],
+        }
 
 
 def baseline(config: CaretConfig = CaretConfig()) -> CaRET:

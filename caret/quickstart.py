@@ -53,10 +53,18 @@ class QuickstartConfig:
 def _train_config(config: QuickstartConfig):
     if config.smoke:
         return dataclasses.replace(PRESETS["smoke"], epochs=2, frames_per_epoch=8, seed=config.seed)
-    return dataclasses.replace(PRESETS["cpu"], epochs=config.epochs, frames_per_epoch=config.frames_per_epoch, warmup_steps=20, seed=config.seed)
+    return dataclasses.replace(
+        PRESETS["cpu"],
+        epochs=config.epochs,
+        frames_per_epoch=config.frames_per_epoch,
+        warmup_steps=20,
+        seed=config.seed,
+    )
 
 
-def run_quickstart(out: str | Path, config: QuickstartConfig = QuickstartConfig(), *, progress: bool = True, log=print) -> dict:
+def run_quickstart(
+    out: str | Path, config: QuickstartConfig = QuickstartConfig(), *, progress: bool = True, log=print
+) -> dict:
     """Render, load or train, evaluate, and write ``out/report.md``; returns the evaluation report.
 
     Raises:
@@ -68,14 +76,26 @@ def run_quickstart(out: str | Path, config: QuickstartConfig = QuickstartConfig(
     data = out / "data"
     n_test = 4 if config.smoke else config.test_frames
     for split, instances, seed in (("test_known", "train", config.seed), ("test", "test", config.seed + 1)):
-        spec = SplitSpec(split, instances, seed=seed, frames_per_scene=1000, scene=resumed_scene(data, split, SceneConfig()))
-        log(f"[{time.perf_counter() - began:5.0f} s] rendering {n_test} frames of {split} ({'known' if instances == 'train' else 'unknown'} instances)")
+        spec = SplitSpec(
+            split, instances, seed=seed, frames_per_scene=1000, scene=resumed_scene(data, split, SceneConfig())
+        )
+        log(
+            f"[{time.perf_counter() - began:5.0f} s] rendering {n_test} frames of {split} ({'known' if instances == 'train' else 'unknown'} instances)"
+        )
         generate(data, spec, n_test, catalog=catalog, workers=1 if config.smoke else config.workers, progress=progress)
     if config.train:
         train_config = _train_config(config)
         n_train = 8 if config.smoke else config.train_frames
-        log(f"[{time.perf_counter() - began:5.0f} s] rendering {n_train} training frames, then {train_config.epochs} epochs of {train_config.frames_per_epoch}")
-        spec = SplitSpec("train", "train", seed=config.seed + 2, frames_per_scene=1000, scene=resumed_scene(data, "train", SceneConfig()))
+        log(
+            f"[{time.perf_counter() - began:5.0f} s] rendering {n_train} training frames, then {train_config.epochs} epochs of {train_config.frames_per_epoch}"
+        )
+        spec = SplitSpec(
+            "train",
+            "train",
+            seed=config.seed + 2,
+            frames_per_scene=1000,
+            scene=resumed_scene(data, "train", SceneConfig()),
+        )
         generate(data, spec, n_train, catalog=catalog, workers=1 if config.smoke else config.workers, progress=progress)
         run = out / "run"
         train(data, run, train_config, resume=(run / "last.pt").exists(), progress=progress)
@@ -83,16 +103,25 @@ def run_quickstart(out: str | Path, config: QuickstartConfig = QuickstartConfig(
     else:
         checkpoint = SHIPPED_CHECKPOINT
         if not checkpoint.exists():
-            raise CheckpointError(f"{checkpoint} is missing (it ships with the repository: restore it with git checkout), or pass --train")
+            raise CheckpointError(
+                f"{checkpoint} is missing (it ships with the repository: restore it with git checkout), or pass --train"
+            )
     log(f"[{time.perf_counter() - began:5.0f} s] evaluating {checkpoint}")
     model, train_config, state = load_model(checkpoint, torch.device("cpu"))
     summaries, rows_of = evaluate_splits(model, train_config, data, ("test_known", "test"), progress=progress)
-    report = {"checkpoint": str(checkpoint), "epoch": state["epoch"], "config": train_config.to_json(), "splits": summaries}
+    report = {
+        "checkpoint": str(checkpoint),
+        "epoch": state["epoch"],
+        "config": train_config.to_json(),
+        "splits": summaries,
+    }
     write_report(report, out / "evaluation.json")
     figure = _overlay_figure(data, "test_known", PoseDataset(data, "test_known", sizes=None), rows_of["test_known"])
     table = format_report(report)
     seconds = time.perf_counter() - began
-    write_bytes(out / "report.md", _report_markdown(checkpoint, state["epoch"], table, figure.name, seconds, config).encode())
+    write_bytes(
+        out / "report.md", _report_markdown(checkpoint, state["epoch"], table, figure.name, seconds, config).encode()
+    )
     log(table)
     log(f"[{seconds:5.0f} s] wrote {out / 'report.md'}, {figure} and {out / 'evaluation.json'}")
     return report
@@ -106,15 +135,24 @@ def _overlay_figure(data: Path, split: str, dataset: PoseDataset, rows: dict, co
     fig, ax = plt.subplots(figsize=(12, 3.2 * -(-len(images) // 4)))
     ax.imshow(viz.image_mosaic(images, columns=4))
     ax.set_axis_off()
-    ax.set_title(f"{split}: model points under the predicted pose (colour), predicted axes, true origin (white cross)", fontsize=9)
+    ax.set_title(
+        f"{split}: model points under the predicted pose (colour), predicted axes, true origin (white cross)",
+        fontsize=9,
+    )
     path = data.parent / "overlays.png"
     viz.save_figure(fig, path)
     plt.close(fig)
     return path
 
 
-def _report_markdown(checkpoint: Path, epoch: int, table: str, figure: str, seconds: float, config: QuickstartConfig) -> str:
-    source = "trained here (a short run: numbers far below the shipped model's)" if config.train else "the shipped checkpoint"
+def _report_markdown(
+    checkpoint: Path, epoch: int, table: str, figure: str, seconds: float, config: QuickstartConfig
+) -> str:
+    source = (
+        "trained here (a short run: numbers far below the shipped model's)"
+        if config.train
+        else "the shipped checkpoint"
+    )
     return (
         "# caret quickstart\n\n"
         f"Model: `{checkpoint}` ({source}, {epoch} epochs). Test frames: seeds {config.seed} (known instances) and "

@@ -18,7 +18,8 @@ finite rotation and finite gradients.
 
 from __future__ import annotations
 
-from typing import Callable, NamedTuple
+from collections.abc import Callable
+from typing import NamedTuple
 
 import roma
 import torch
@@ -373,6 +374,4 @@ def get_representation(name: str) -> Representation:
     try:
         return REPRESENTATIONS[name]
     except KeyError:
-        raise ValueError(
-            f"unknown rotation representation {name!r}; choose one of {sorted(REPRESENTATIONS)}"
-        ) from None
+        raise ValueError(f"unknown rotation representation {name!r}; choose one of {sorted(REPRESENTATIONS)}") from None

@@ -18,9 +18,9 @@ Everything that depends on the machine or the environment is decided here and no
 from __future__ import annotations
 
 import os
+from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator
 
 import numpy as np
 import torch

@@ -23,11 +23,11 @@ import io
 import math
 import os
 import sys
+from collections.abc import Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from functools import lru_cache
+from functools import cache
 from pathlib import Path
-from typing import Sequence
 
 import cv2
 import numpy as np
@@ -118,11 +118,15 @@ class SceneConfig:
         if not 0 < self.near < self.far:
             raise ValueError(f"need 0 < near < far, got near={self.near}, far={self.far}")
         if self.physics_hz not in PHYSICS_HZ:
-            raise ValueError(f"SceneConfig.physics_hz must be one of {PHYSICS_HZ} steps per second, not {self.physics_hz!r}")
+            raise ValueError(
+                f"SceneConfig.physics_hz must be one of {PHYSICS_HZ} steps per second, not {self.physics_hz!r}"
+            )
         friction = self.distractor_rolling_friction
         if isinstance(friction, bool) or not isinstance(friction, (int, float)) or not 0 <= friction <= 1:
             raise ValueError(f"SceneConfig.distractor_rolling_friction must be a number in [0, 1], not {friction!r}")
-        object.__setattr__(self, "distractor_rolling_friction", float(friction) + 0.0)  # -0 is 0 (split.json compares it)
+        object.__setattr__(
+            self, "distractor_rolling_friction", float(friction) + 0.0
+        )  # -0 is 0 (split.json compares it)
 
     @property
     def intrinsics(self) -> np.ndarray:
@@ -216,7 +220,9 @@ class Pile:
 # ---------------------------------------------------------------------------------------------
 
 
-def look_at(eye: np.ndarray, target: np.ndarray, roll: float = 0.0, up: Sequence[float] = (0.0, 0.0, 1.0)) -> np.ndarray:
+def look_at(
+    eye: np.ndarray, target: np.ndarray, roll: float = 0.0, up: Sequence[float] = (0.0, 0.0, 1.0)
+) -> np.ndarray:
     """``T_world_cam`` of an OpenCV camera at ``eye`` looking at ``target``.
 
     Args:
@@ -304,7 +310,11 @@ def bop_box(xs: np.ndarray, ys: np.ndarray) -> list[int]:
 
 
 def silhouette_pixels(
-    vertices_cam: np.ndarray, faces: np.ndarray, K: np.ndarray, image_size: tuple[int, int] | None = None, subpixels: int = 16
+    vertices_cam: np.ndarray,
+    faces: np.ndarray,
+    K: np.ndarray,
+    image_size: tuple[int, int] | None = None,
+    subpixels: int = 16,
 ) -> np.ndarray:
     """Every pixel whose centre the unoccluded, projected mesh covers, also outside the image (BOP's
     ``px_count_all`` and ``bbox_obj`` count the truncated part of a silhouette too).
@@ -397,7 +407,10 @@ def procedural_texture(index: int, size: int = 256) -> np.ndarray:
     y, x = np.mgrid[0:size, 0:size] / size
     kind = index % 4
     if kind == 0:  # blotches: smoothed noise at two scales
-        noise = sum(cv2.resize(rng.random((n, n)), (size, size), interpolation=cv2.INTER_CUBIC) / k for n, k in ((6, 1), (24, 2)))
+        noise = sum(
+            cv2.resize(rng.random((n, n)), (size, size), interpolation=cv2.INTER_CUBIC) / k
+            for n, k in ((6, 1), (24, 2))
+        )
         t = (noise - noise.min()) / (np.ptp(noise) + 1e-9)
     elif kind == 1:  # stripes at a random angle
         a = rng.uniform(0, math.pi)
@@ -415,7 +428,7 @@ def procedural_texture(index: int, size: int = 256) -> np.ndarray:
     return (np.clip(img, 0, 1) * 255).astype(np.uint8)
 
 
-@lru_cache(maxsize=None)
+@cache
 def texture_file(cache_dir: str, index: int) -> str:
     """Path of pool texture ``index`` as a PNG under ``cache_dir`` (written once, atomically)."""
     path = Path(cache_dir) / f"ground_v{TEXTURE_VERSION}_{index:03d}.png"
@@ -473,7 +486,11 @@ def _body_parts(instance: Instance, cache_dir: Path | None = None) -> _BodyParts
     mesh = instance.mesh
     key = (instance.instance_id, _mesh_digest(mesh))
     if key not in _BODY_PARTS:
-        _BODY_PARTS[key] = _cached_parts(mesh, instance.instance_id, key[1], cache_dir) if cache_dir else _split_into_convex_parts(mesh, instance.instance_id)
+        _BODY_PARTS[key] = (
+            _cached_parts(mesh, instance.instance_id, key[1], cache_dir)
+            if cache_dir
+            else _split_into_convex_parts(mesh, instance.instance_id)
+        )
     return _BODY_PARTS[key]
 
 
@@ -481,7 +498,9 @@ def _mesh_digest(mesh) -> str:
     """What the convex parts depend on: the mesh's vertices and faces, the splitting's settings and trimesh's version
     (its hulls and normals), as 20 hex digits of a SHA-1."""
     settings = f"{BODY_CACHE_VERSION} {_DENSITY} {_MIN_PART_FRACTION} {trimesh.__version__}".encode()
-    data = np.ascontiguousarray(mesh.vertices, np.float64).tobytes() + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
+    data = (
+        np.ascontiguousarray(mesh.vertices, np.float64).tobytes() + np.ascontiguousarray(mesh.faces, np.int64).tobytes()
+    )
     return hashlib.sha1(settings + data).hexdigest()[:20]
 
 
@@ -531,7 +550,9 @@ def _split_into_convex_parts(mesh, name: str) -> _BodyParts:
     try:
         hulls = [part.convex_hull for part in (mesh.split(only_watertight=False) or [mesh])]
     except Exception as err:  # qhull refuses flat input outright
-        raise MeshError(f"{name}: qhull finds no convex hull: its parts enclose no volume (a flat or degenerate mesh)") from err
+        raise MeshError(
+            f"{name}: qhull finds no convex hull: its parts enclose no volume (a flat or degenerate mesh)"
+        ) from err
     total = sum(h.volume for h in hulls)
     if not total > 1e-9:
         raise MeshError(f"{name}: its parts enclose no volume (a flat or degenerate mesh): pybullet cannot simulate it")
@@ -555,14 +576,16 @@ def _merge_small_parts(hulls: list, min_volume: float) -> list:
     """Convex hulls of the parts, largest first, each small part (a button, a lens, a trigger) merged into the
     hull of the nearest large one: a link fewer per small part, and the collision shape still holds every
     vertex of the rendered mesh, so nothing sinks into the ground (the hull's lowest point is a mesh vertex)."""
-    large = sorted((h for h in hulls if h.volume >= min_volume), key=lambda h: -h.volume) or [max(hulls, key=lambda h: h.volume)]
+    large = sorted((h for h in hulls if h.volume >= min_volume), key=lambda h: -h.volume) or [
+        max(hulls, key=lambda h: h.volume)
+    ]
     groups = [[np.asarray(h.vertices)] for h in large]
     centres = np.array([h.centroid for h in large])
     for h in hulls:
-        if any(h is l for l in large):
+        if any(h is kept for kept in large):
             continue
         groups[int(np.linalg.norm(centres - h.centroid, axis=1).argmin())].append(np.asarray(h.vertices))
-    return [trimesh.convex.convex_hull(np.concatenate(g)) if len(g) > 1 else l for g, l in zip(groups, large)]
+    return [trimesh.convex.convex_hull(np.concatenate(g)) if len(g) > 1 else hull for g, hull in zip(groups, large)]
 
 
 @contextmanager
@@ -597,7 +620,7 @@ class SceneRenderer:
             self.client.disconnect()
             self.client = None
 
-    def __enter__(self) -> "SceneRenderer":
+    def __enter__(self) -> SceneRenderer:
         return self
 
     def __exit__(self, *exc) -> None:
@@ -612,7 +635,11 @@ class SceneRenderer:
         # Kubric's settling settings: no bounce, no warm start, no slop.
         # 10 solver iterations instead of 50 settle piles as well here at 2/3 of the cost (measured).
         p.setPhysicsEngineParameter(
-            fixedTimeStep=1.0 / self.config.physics_hz, restitutionVelocityThreshold=0, warmStartingFactor=0, contactSlop=0, numSolverIterations=10
+            fixedTimeStep=1.0 / self.config.physics_hz,
+            restitutionVelocityThreshold=0,
+            warmStartingFactor=0,
+            contactSlop=0,
+            numSolverIterations=10,
         )
         half, tiles = 2.0, 8.0  # 4 m x 4 m, so the camera never sees past it; one texture tile per 0.5 m
         ground_visual = p.createVisualShape(
@@ -683,8 +710,17 @@ class SceneRenderer:
             linkJointAxis=[[0, 0, 1]] * n_links,
         )
         for link in range(-1, n_links):  # every part: the base is not always the one that touches
-            p.changeDynamics(body, link, lateralFriction=0.7, restitution=0.0, rollingFriction=_ROLLING_FRICTION, spinningFriction=_ROLLING_FRICTION)
-            p.changeDynamics(body, link, collisionMargin=_COLLISION_MARGIN)  # alone: beside it, a link's other values are dropped
+            p.changeDynamics(
+                body,
+                link,
+                lateralFriction=0.7,
+                restitution=0.0,
+                rollingFriction=_ROLLING_FRICTION,
+                spinningFriction=_ROLLING_FRICTION,
+            )
+            p.changeDynamics(
+                body, link, collisionMargin=_COLLISION_MARGIN
+            )  # alone: beside it, a link's other values are dropped
         return body, T_obj_com
 
     def _object_pose(self, body: int, T_obj_com: np.ndarray) -> np.ndarray:
@@ -724,7 +760,9 @@ class SceneRenderer:
         for step in range(1, self.config.settle_steps * hz // 240 + 1):
             p.stepSimulation()
             if step % (hz // 12) == 0:
-                speeds = [np.linalg.norm(v) + 0.05 * np.linalg.norm(w) for v, w in (p.getBaseVelocity(b) for b in bodies)]
+                speeds = [
+                    np.linalg.norm(v) + 0.05 * np.linalg.norm(w) for v, w in (p.getBaseVelocity(b) for b in bodies)
+                ]
                 if max(speeds, default=0.0) < 0.01:
                     return
 
@@ -807,7 +845,11 @@ class SceneRenderer:
                 fallen = [b for b in all_bodies if self._fallen_off(b)]
                 if not fallen:
                     break
-                top = max(self._aabb(b)[1][2] for b in all_bodies if b not in fallen) if len(fallen) < len(all_bodies) else 0.0
+                top = (
+                    max(self._aabb(b)[1][2] for b in all_bodies if b not in fallen)
+                    if len(fallen) < len(all_bodies)
+                    else 0.0
+                )
                 for b in fallen:
                     position, quat = self._drop_pose(rng, 0.0)
                     p.resetBasePositionAndOrientation(b, position, quat)
@@ -829,7 +871,11 @@ class SceneRenderer:
         return Pile(list(instances), bodies, T_world_objs, all_bodies)
 
     def render_posed(
-        self, instances: Sequence[Instance], T_world_objs: Sequence[np.ndarray], T_cam_world: np.ndarray, rng: np.random.Generator
+        self,
+        instances: Sequence[Instance],
+        T_world_objs: Sequence[np.ndarray],
+        T_cam_world: np.ndarray,
+        rng: np.random.Generator,
     ) -> Frame:
         """Render instances at given poses, without physics (for tests, figures and step-by-step teaching).
 
@@ -849,7 +895,9 @@ class SceneRenderer:
             quat = _matrix_to_quat_xyzw(T_world_obj[:3, :3])
             body, _ = self._add_instance(instance, T_world_obj[:3, 3].tolist(), quat, rng, static=True)
             bodies.append(body)
-        return self._render(instances, bodies, [np.asarray(T, float) for T in T_world_objs], np.asarray(T_cam_world, float), rng, {})
+        return self._render(
+            instances, bodies, [np.asarray(T, float) for T in T_world_objs], np.asarray(T_cam_world, float), rng, {}
+        )
 
     def draw_camera(self, pile: Pile, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
         """A camera on a shell around the pile: random azimuth, elevation, distance and a little roll.
@@ -859,7 +907,9 @@ class SceneRenderer:
         """
         cfg = self.config
         bodies = pile.all_bodies
-        centres = np.array([self.client.getBasePositionAndOrientation(b)[0] for b in bodies]) if bodies else np.zeros((1, 3))
+        centres = (
+            np.array([self.client.getBasePositionAndOrientation(b)[0] for b in bodies]) if bodies else np.zeros((1, 3))
+        )
         target = centres.mean(0) + rng.normal(0, 0.02, 3)
         target[2] = max(target[2], 0.02)
         distance = rng.uniform(*cfg.camera_distance)
@@ -873,7 +923,9 @@ class SceneRenderer:
         info = {"distance": distance, "elevation_deg": math.degrees(elevation), "azimuth_deg": math.degrees(azimuth)}
         return np.linalg.inv(T_world_cam), info
 
-    def snapshot(self, pile: Pile, T_cam_world: np.ndarray, rng: np.random.Generator, camera_info: dict | None = None) -> Frame:
+    def snapshot(
+        self, pile: Pile, T_cam_world: np.ndarray, rng: np.random.Generator, camera_info: dict | None = None
+    ) -> Frame:
         """Light the scene at random (direction, colour, ambient / diffuse / specular) and render it.
 
         Can be called several times on one pile, for other cameras or lights.
@@ -886,7 +938,11 @@ class SceneRenderer:
         light_elevation = rng.uniform(math.radians(30), math.radians(85))
         light_azimuth = rng.uniform(0, 2 * math.pi)
         light = {
-            "direction": [math.cos(light_elevation) * math.cos(light_azimuth), math.cos(light_elevation) * math.sin(light_azimuth), math.sin(light_elevation)],
+            "direction": [
+                math.cos(light_elevation) * math.cos(light_azimuth),
+                math.cos(light_elevation) * math.sin(light_azimuth),
+                math.sin(light_elevation),
+            ],
             "colour": (1 - rng.uniform(0, 0.25, 3)).tolist(),
             "ambient": float(rng.uniform(0.25, 0.6)),
             "diffuse": float(rng.uniform(0.4, 0.8)),
@@ -938,7 +994,9 @@ class SceneRenderer:
                     mask=mask,
                 )
             )
-        return Frame(rgb, depth, class_mask, instance_mask, objects, K, T_cam_world, {"light": light, "camera": camera_info})
+        return Frame(
+            rgb, depth, class_mask, instance_mask, objects, K, T_cam_world, {"light": light, "camera": camera_info}
+        )
 
 
 def choose_scene(

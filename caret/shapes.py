@@ -39,9 +39,10 @@ import hashlib
 import json
 import math
 import warnings
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -198,7 +199,9 @@ def _hull(points: np.ndarray, margin: float = 2e-4) -> _Part:
     return _Part(mesh, inside)
 
 
-def _revolve(profile: Sequence[Sequence[float]], transform: np.ndarray | None = None, sections: int = _SECTIONS) -> _Part:
+def _revolve(
+    profile: Sequence[Sequence[float]], transform: np.ndarray | None = None, sections: int = _SECTIONS
+) -> _Part:
     """A solid of revolution about the local z axis, then ``transform`` (any affine ``(4, 4)``).
 
     Args:
@@ -259,7 +262,9 @@ def _superellipse(a: float, b: float, power: float, count: int = 20) -> np.ndarr
     return np.stack([a * np.sign(c) * np.abs(c) ** e, b * np.sign(s) * np.abs(s) ** e], axis=1)
 
 
-def _section(axis: str, at: float, u0: float, v0: float, a: float, b: float, power: float, count: int = 20) -> np.ndarray:
+def _section(
+    axis: str, at: float, u0: float, v0: float, a: float, b: float, power: float, count: int = 20
+) -> np.ndarray:
     """A superellipse cross-section, ``(count, 3)``, in the plane normal to ``axis`` ("x" or "z") at ``at``.
 
     For ``axis="x"`` the section lies in (y, z) centred at ``(y, z) = (u0, v0)``, half-sizes ``a`` (y) and
@@ -298,22 +303,43 @@ def _drill(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
     """Pistol-grip cordless drill: battery pack, raked handle, motor housing, gear body, trigger, chuck."""
     u = functools.partial(_uniform, rng)
     p: dict[str, Any] = {
-        "battery_length": u(0.085, 0.125), "battery_width": u(0.055, 0.08), "battery_height": u(0.03, 0.06),
+        "battery_length": u(0.085, 0.125),
+        "battery_width": u(0.055, 0.08),
+        "battery_height": u(0.03, 0.06),
         "battery_round": u(0.004, 0.012),
-        "handle_length": u(0.075, 0.105), "handle_depth": u(0.032, 0.046), "handle_width": u(0.026, 0.036),
-        "handle_rake": math.radians(u(4.0, 22.0)), "handle_power": u(2.2, 3.5), "handle_x": u(-0.012, 0.012),
-        "motor_radius": u(0.026, 0.037), "motor_length": u(0.055, 0.09), "motor_rear": u(0.02, 0.045),
-        "motor_power": u(2.0, 3.2), "body_length": u(0.03, 0.06), "body_taper": u(0.62, 0.86),
-        "clutch": bool(rng.random() < 0.6), "clutch_length": u(0.008, 0.018),
-        "chuck_radius": u(0.013, 0.021), "chuck_length": u(0.035, 0.06), "chuck_grooves": int(rng.integers(2, 5)),
-        "trigger_depth": u(0.012, 0.02), "trigger_height": u(0.018, 0.03), "trigger_width": u(0.011, 0.017),
-        "bit": bool(rng.random() < 0.4), "bit_length": u(0.03, 0.065), "bit_radius": u(0.0018, 0.0035),
+        "handle_length": u(0.075, 0.105),
+        "handle_depth": u(0.032, 0.046),
+        "handle_width": u(0.026, 0.036),
+        "handle_rake": math.radians(u(4.0, 22.0)),
+        "handle_power": u(2.2, 3.5),
+        "handle_x": u(-0.012, 0.012),
+        "motor_radius": u(0.026, 0.037),
+        "motor_length": u(0.055, 0.09),
+        "motor_rear": u(0.02, 0.045),
+        "motor_power": u(2.0, 3.2),
+        "body_length": u(0.03, 0.06),
+        "body_taper": u(0.62, 0.86),
+        "clutch": bool(rng.random() < 0.6),
+        "clutch_length": u(0.008, 0.018),
+        "chuck_radius": u(0.013, 0.021),
+        "chuck_length": u(0.035, 0.06),
+        "chuck_grooves": int(rng.integers(2, 5)),
+        "trigger_depth": u(0.012, 0.02),
+        "trigger_height": u(0.018, 0.03),
+        "trigger_width": u(0.011, 0.017),
+        "bit": bool(rng.random() < 0.4),
+        "bit_length": u(0.03, 0.065),
+        "bit_radius": u(0.0018, 0.0035),
     }
     parts: list[_Part] = []
     bl, bw, bh = p["battery_length"], p["battery_width"], p["battery_height"]
     parts.append(_rounded_box((bl, bw, bh), p["battery_round"], (0.0, 0.0, bh / 2)))
     latch_h = 0.25 * bh
-    parts.append(_rounded_box((0.8 * bl, 0.85 * bw, latch_h), 0.5 * p["battery_round"], (0.02 * bl, 0.0, bh + latch_h / 2 - 0.002)))
+    parts.append(
+        _rounded_box(
+            (0.8 * bl, 0.85 * bw, latch_h), 0.5 * p["battery_round"], (0.02 * bl, 0.0, bh + latch_h / 2 - 0.002)
+        )
+    )
 
     hl, hd, hw, rake = p["handle_length"], p["handle_depth"], p["handle_width"], p["handle_rake"]
     r_m = p["motor_radius"]
@@ -360,13 +386,22 @@ def _drill(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
     parts.append(_revolve(prof, _translate(_z_to_x(), (x_front - 0.003, 0.0, z_axis)), sections=24))
     tip = x_front - 0.003 + l_c
     if p["bit"]:
-        parts.append(_cylinder(p["bit_radius"], (tip - 0.005, 0, z_axis), (tip + p["bit_length"], 0, z_axis), sections=10))
+        parts.append(
+            _cylinder(p["bit_radius"], (tip - 0.005, 0, z_axis), (tip + p["bit_length"], 0, z_axis), sections=10)
+        )
 
     td, th, tw = p["trigger_depth"], p["trigger_height"], p["trigger_width"]
     z_bottom = z_axis - 0.9 * r_m
     parts.append(_rounded_box((td, tw, th), 0.35 * td, (x1 + 0.5 * hd + 0.4 * td, 0.0, z_bottom - 0.4 * th), detail=1))
     # forward / reverse switch: a small button across the body above the trigger
-    parts.append(_cylinder(0.005, (x1 + 0.5 * hd, -0.55 * r_m, z_bottom + 0.2 * r_m), (x1 + 0.5 * hd, 0.55 * r_m, z_bottom + 0.2 * r_m), sections=12))
+    parts.append(
+        _cylinder(
+            0.005,
+            (x1 + 0.5 * hd, -0.55 * r_m, z_bottom + 0.2 * r_m),
+            (x1 + 0.5 * hd, 0.55 * r_m, z_bottom + 0.2 * r_m),
+            sections=12,
+        )
+    )
     return parts, p
 
 
@@ -393,7 +428,11 @@ def _bottle_profile(p: Mapping[str, Any]) -> list[list[float]]:
         prof.append([r, hb + s * hs])
     z = hb + hs
     if p["neck_ring"]:
-        prof += [[rn, z + 0.35 * hn], [rn + 0.6 * p["cap_overhang"] + 0.002, z + 0.35 * hn], [rn + 0.6 * p["cap_overhang"] + 0.002, z + 0.45 * hn]]
+        prof += [
+            [rn, z + 0.35 * hn],
+            [rn + 0.6 * p["cap_overhang"] + 0.002, z + 0.35 * hn],
+            [rn + 0.6 * p["cap_overhang"] + 0.002, z + 0.45 * hn],
+        ]
     prof += [[rn, z + 0.45 * hn if p["neck_ring"] else z + 0.5 * hn], [rn, z + hn]]
     z += hn
     prof += [[rc, z], [rc, z + 0.85 * hc], [0.9 * rc, z + hc], [0.0, z + hc]]
@@ -412,10 +451,17 @@ def _bottle(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
     shoulder = u(0.08, 0.28)
     body = 1.0 - shoulder - (neck_height + cap_height) / height
     p: dict[str, Any] = {
-        "height": height, "radius": radius, "neck_radius": neck_radius, "cap_height": cap_height,
-        "cap_overhang": u(0.001, 0.004), "neck_height": neck_height, "shoulder_fraction": shoulder,
-        "body_fraction": body, "shoulder_power": u(1.2, 3.0),
-        "style": str(rng.choice(["straight", "waist", "bulge", "taper"])), "style_depth": u(0.06, 0.16),
+        "height": height,
+        "radius": radius,
+        "neck_radius": neck_radius,
+        "cap_height": cap_height,
+        "cap_overhang": u(0.001, 0.004),
+        "neck_height": neck_height,
+        "shoulder_fraction": shoulder,
+        "body_fraction": body,
+        "shoulder_power": u(1.2, 3.0),
+        "style": str(rng.choice(["straight", "waist", "bulge", "taper"])),
+        "style_depth": u(0.06, 0.16),
         "neck_ring": bool(rng.random() < 0.5),
     }
     return [_revolve(_bottle_profile(p))], p
@@ -425,13 +471,25 @@ def _camera(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
     """A camera: rounded body, grip (on the -y side), lens barrel along +x, viewfinder hump, dial, buttons."""
     u = functools.partial(_uniform, rng)
     p: dict[str, Any] = {
-        "width": u(0.102, 0.155), "height": u(0.058, 0.095), "depth": u(0.032, 0.055), "round": u(0.004, 0.013),
-        "grip": str(rng.choice(["deep", "deep", "slim"])), "grip_width": u(0.022, 0.036), "grip_depth": u(0.008, 0.028),
-        "lens_radius": u(0.021, 0.036), "lens_length": u(0.015, 0.09), "lens_y": u(-0.05, 0.12),
-        "lens_z": u(0.46, 0.56), "lens_rings": int(rng.integers(1, 4)),
-        "hump": str(rng.choice(["prism", "prism", "evf", "none"])), "hump_width": u(0.032, 0.052),
-        "hump_height": u(0.012, 0.026), "dial_radius": u(0.008, 0.012), "dial_height": u(0.004, 0.008),
-        "shutter_radius": u(0.0035, 0.006), "back_buttons": int(rng.integers(1, 4)),
+        "width": u(0.102, 0.155),
+        "height": u(0.058, 0.095),
+        "depth": u(0.032, 0.055),
+        "round": u(0.004, 0.013),
+        "grip": str(rng.choice(["deep", "deep", "slim"])),
+        "grip_width": u(0.022, 0.036),
+        "grip_depth": u(0.008, 0.028),
+        "lens_radius": u(0.021, 0.036),
+        "lens_length": u(0.015, 0.09),
+        "lens_y": u(-0.05, 0.12),
+        "lens_z": u(0.46, 0.56),
+        "lens_rings": int(rng.integers(1, 4)),
+        "hump": str(rng.choice(["prism", "prism", "evf", "none"])),
+        "hump_width": u(0.032, 0.052),
+        "hump_height": u(0.012, 0.026),
+        "dial_radius": u(0.008, 0.012),
+        "dial_height": u(0.004, 0.008),
+        "shutter_radius": u(0.0035, 0.006),
+        "back_buttons": int(rng.integers(1, 4)),
     }
     W, H, D = p["width"], p["height"], p["depth"]
     parts = [_rounded_box((D, W, H), p["round"], (0.0, 0.0, H / 2), detail=2)]
@@ -439,7 +497,14 @@ def _camera(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
     gw = p["grip_width"]
     gd = p["grip_depth"] if p["grip"] == "deep" else 0.3 * p["grip_depth"]
     gh = 0.96 * H
-    parts.append(_rounded_box((D * 0.7 + gd, gw, gh), 0.4 * min(gw, D * 0.7 + gd) * 0.8, (0.15 * D + gd / 2, -W / 2 + gw / 2, gh / 2 + 0.005 * H), detail=1))
+    parts.append(
+        _rounded_box(
+            (D * 0.7 + gd, gw, gh),
+            0.4 * min(gw, D * 0.7 + gd) * 0.8,
+            (0.15 * D + gd / 2, -W / 2 + gw / 2, gh / 2 + 0.005 * H),
+            detail=1,
+        )
+    )
 
     z_l = p["lens_z"] * H
     r_l = min(p["lens_radius"], (z_l - 0.003) / 1.12, (H - z_l) / 1.05)
@@ -451,7 +516,13 @@ def _camera(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
         a = 0.1 * L + (k + 0.2) / n_r * 0.75 * L
         b = a + 0.45 / n_r * 0.75 * L
         prof += [[r_l, a], [1.05 * r_l, a + 0.0015], [1.05 * r_l, b], [r_l, b + 0.0015]]
-    prof += [[1.06 * r_l, 0.008 + L], [1.06 * r_l, 0.012 + L], [0.8 * r_l, 0.012 + L], [0.75 * r_l, 0.009 + L], [0.0, 0.009 + L]]
+    prof += [
+        [1.06 * r_l, 0.008 + L],
+        [1.06 * r_l, 0.012 + L],
+        [0.8 * r_l, 0.012 + L],
+        [0.75 * r_l, 0.009 + L],
+        [0.0, 0.009 + L],
+    ]
     parts.append(_revolve(prof, _translate(_z_to_x(), (D / 2 - 0.002, y_l, z_l)), sections=32))
 
     hw, hh = p["hump_width"], p["hump_height"]
@@ -461,16 +532,41 @@ def _camera(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
         parts.append(_hull(np.concatenate([base, top]) + (0.0, y_l, 0.0)))
         parts.append(_box((0.4 * D, 0.4 * hw, 0.003), (-0.25 * D, y_l, H + hh + 0.0012)))  # hot shoe
     elif p["hump"] == "evf":
-        parts.append(_rounded_box((0.8 * D, 0.7 * hw, 0.6 * hh + 0.004), 0.003, (-0.05 * D, W / 2 - 0.45 * hw, H + 0.3 * hh - 0.002), detail=1))
+        parts.append(
+            _rounded_box(
+                (0.8 * D, 0.7 * hw, 0.6 * hh + 0.004),
+                0.003,
+                (-0.05 * D, W / 2 - 0.45 * hw, H + 0.3 * hh - 0.002),
+                detail=1,
+            )
+        )
     # mode dial at +y, shutter button on the grip, buttons on the back (-x)
     y_dial = W / 2 - 0.07 * W - p["dial_radius"]
     if p["hump"] == "evf":
         y_dial = min(y_dial, W / 2 - 0.9 * hw - p["dial_radius"])
-    parts.append(_cylinder(p["dial_radius"], (-0.1 * D, y_dial, H - 0.003), (-0.1 * D, y_dial, H + p["dial_height"]), sections=20))
-    parts.append(_cylinder(p["shutter_radius"], (0.2 * D + gd / 2, -W / 2 + gw / 2, gh - 0.002), (0.2 * D + gd / 2, -W / 2 + gw / 2, gh + 0.005 * H + 0.003), sections=14))
+    parts.append(
+        _cylinder(
+            p["dial_radius"], (-0.1 * D, y_dial, H - 0.003), (-0.1 * D, y_dial, H + p["dial_height"]), sections=20
+        )
+    )
+    parts.append(
+        _cylinder(
+            p["shutter_radius"],
+            (0.2 * D + gd / 2, -W / 2 + gw / 2, gh - 0.002),
+            (0.2 * D + gd / 2, -W / 2 + gw / 2, gh + 0.005 * H + 0.003),
+            sections=14,
+        )
+    )
     for k in range(p["back_buttons"]):
         y_b = W / 2 - 0.015 - 0.012 * k
-        parts.append(_cylinder(0.0035, (-D / 2 + 0.003, y_b, 0.75 * H - 0.012 * k), (-D / 2 - 0.0025, y_b, 0.75 * H - 0.012 * k), sections=10))
+        parts.append(
+            _cylinder(
+                0.0035,
+                (-D / 2 + 0.003, y_b, 0.75 * H - 0.012 * k),
+                (-D / 2 - 0.0025, y_b, 0.75 * H - 0.012 * k),
+                sections=10,
+            )
+        )
     return parts, p
 
 
@@ -478,12 +574,24 @@ def _sprayer(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
     """A trigger sprayer: an oval bottle (profile of revolution, squashed in y), closure, head, nozzle, trigger."""
     u = functools.partial(_uniform, rng)
     p: dict[str, Any] = {
-        "body_height": u(0.11, 0.175), "radius": u(0.03, 0.046), "oval": u(0.62, 1.0), "neck_radius": u(0.013, 0.017),
-        "shoulder": u(0.025, 0.05), "waist": bool(rng.random() < 0.5), "waist_depth": u(0.05, 0.14),
-        "closure_height": u(0.012, 0.02), "head_rear": u(0.016, 0.026), "head_front": u(0.045, 0.075),
-        "head_height": u(0.035, 0.055), "head_width": u(0.022, 0.032), "head_slope": u(0.2, 0.55),
-        "nozzle_size": u(0.011, 0.017), "nozzle_length": u(0.008, 0.02),
-        "trigger_length": u(0.035, 0.06), "trigger_width": u(0.012, 0.018), "trigger_thickness": u(0.007, 0.012),
+        "body_height": u(0.11, 0.175),
+        "radius": u(0.03, 0.046),
+        "oval": u(0.62, 1.0),
+        "neck_radius": u(0.013, 0.017),
+        "shoulder": u(0.025, 0.05),
+        "waist": bool(rng.random() < 0.5),
+        "waist_depth": u(0.05, 0.14),
+        "closure_height": u(0.012, 0.02),
+        "head_rear": u(0.016, 0.026),
+        "head_front": u(0.045, 0.075),
+        "head_height": u(0.035, 0.055),
+        "head_width": u(0.022, 0.032),
+        "head_slope": u(0.2, 0.55),
+        "nozzle_size": u(0.011, 0.017),
+        "nozzle_length": u(0.008, 0.02),
+        "trigger_length": u(0.035, 0.06),
+        "trigger_width": u(0.012, 0.018),
+        "trigger_thickness": u(0.007, 0.012),
         "trigger_angle": math.radians(u(8.0, 25.0)),
     }
     R, hb, rn = p["radius"], p["body_height"], p["neck_radius"]
@@ -499,14 +607,23 @@ def _sprayer(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
     parts = [_revolve(prof, squash, sections=32)]
     ch = p["closure_height"]
     rc = rn + 0.004
-    parts.append(_revolve([[0, 0], [rc, 0], [rc + 0.0015, 0.3 * ch], [rc + 0.0015, 0.7 * ch], [rc, ch], [0, ch]], _translate(np.eye(4), (0, 0, z_n - 0.002)), sections=24))
+    parts.append(
+        _revolve(
+            [[0, 0], [rc, 0], [rc + 0.0015, 0.3 * ch], [rc + 0.0015, 0.7 * ch], [rc, ch], [0, ch]],
+            _translate(np.eye(4), (0, 0, z_n - 0.002)),
+            sections=24,
+        )
+    )
 
     z_h = z_n - 0.002 + ch  # head base
     hr, hf, hh, hw, slope = p["head_rear"], p["head_front"], p["head_height"], p["head_width"], p["head_slope"]
     xs = np.array([-hr, -0.4 * hr, 0.35 * hf, hf])
     tops = np.array([hh, hh, hh * (1.0 - 0.5 * slope), hh * (1.0 - slope)])
     bottoms = np.array([0.0, -0.003, 0.25 * hh, 0.35 * hh * (1 - slope) + 0.2 * hh])
-    head = [_section("x", x, 0.0, z_h + 0.5 * (t + b), (0.5 if i else 0.42) * hw, 0.5 * (t - b), 3.0) for i, (x, t, b) in enumerate(zip(xs, tops, bottoms))]
+    head = [
+        _section("x", x, 0.0, z_h + 0.5 * (t + b), (0.5 if i else 0.42) * hw, 0.5 * (t - b), 3.0)
+        for i, (x, t, b) in enumerate(zip(xs, tops, bottoms))
+    ]
     parts.append(_hull(np.concatenate(head)))
     ns, nl = p["nozzle_size"], p["nozzle_length"]
     z_noz = z_h + 0.5 * (tops[-1] + bottoms[-1])
@@ -521,14 +638,19 @@ def _sprayer(rng: np.random.Generator) -> tuple[list[_Part], dict[str, Any]]:
     bend = np.array([math.sin(2 * ang), 0.0, -math.cos(2 * ang)])
     end = mid + 0.45 * tl * bend
     upper = [_section("z", c[2], c[0], 0.0, 0.5 * tt, 0.5 * tw, 3.0, count=12) for c in (top, mid)]
-    lower = [_section("z", c[2], c[0], 0.0, 0.5 * tt * s, 0.5 * tw * s, 3.0, count=12) for c, s in ((mid, 1.0), (end, 0.85))]
+    lower = [
+        _section("z", c[2], c[0], 0.0, 0.5 * tt * s, 0.5 * tw * s, 3.0, count=12) for c, s in ((mid, 1.0), (end, 0.85))
+    ]
     parts.append(_hull(np.concatenate(upper)))
     parts.append(_hull(np.concatenate(lower)))
     return parts, p
 
 
 _FAMILIES: dict[str, Callable[[np.random.Generator], tuple[list[_Part], dict[str, Any]]]] = {
-    "drill": _drill, "bottle": _bottle, "camera": _camera, "sprayer": _sprayer,
+    "drill": _drill,
+    "bottle": _bottle,
+    "camera": _camera,
+    "sprayer": _sprayer,
 }
 
 
@@ -647,7 +769,9 @@ def _design_shape(category: str, index: int, seed: int) -> tuple[trimesh.Trimesh
     return mesh, _apply(T, samples), params
 
 
-def make_instance(category: str, index: int, *, seed: int = 0, frames: str = "prealigned", num_points: int = 1024) -> Instance:
+def make_instance(
+    category: str, index: int, *, seed: int = 0, frames: str = "prealigned", num_points: int = 1024
+) -> Instance:
     """Instance ``index`` of ``category``'s family, in its authoring frame. Deterministic and memoised.
 
     Args:
@@ -782,7 +906,13 @@ class Catalog:
 
 
 def build_catalog(
-    *, seed: int = 0, n_train: int = 16, n_val: int = 4, n_test: int = 4, frames: str = "prealigned", num_points: int = 1024,
+    *,
+    seed: int = 0,
+    n_train: int = 16,
+    n_val: int = 4,
+    n_test: int = 4,
+    frames: str = "prealigned",
+    num_points: int = 1024,
     meshes: str | Path | None = None,
 ) -> Catalog:
     """A :class:`Catalog` (checked arguments; instances are built lazily and memoised).
@@ -804,10 +934,19 @@ def build_catalog(
 
 @functools.lru_cache(maxsize=64)
 def split_instances(
-    split: str, *, seed: int = 0, n_train: int = 16, n_val: int = 4, n_test: int = 4, frames: str = "prealigned", num_points: int = 1024
+    split: str,
+    *,
+    seed: int = 0,
+    n_train: int = 16,
+    n_val: int = 4,
+    n_test: int = 4,
+    frames: str = "prealigned",
+    num_points: int = 1024,
 ) -> tuple[Instance, ...]:
     """All four categories' instances of one split of :func:`build_catalog`'s catalog (memoised)."""
-    catalog = build_catalog(seed=seed, n_train=n_train, n_val=n_val, n_test=n_test, frames=frames, num_points=num_points)
+    catalog = build_catalog(
+        seed=seed, n_train=n_train, n_val=n_val, n_test=n_test, frames=frames, num_points=num_points
+    )
     return tuple(catalog.instances(split))
 
 
@@ -872,7 +1011,9 @@ def _load_one(folder: Path, entry: Mapping[str, Any], max_faces: int) -> trimesh
     try:
         mesh = trimesh.load(path, force="mesh", process=False)
     except Exception as err:  # trimesh raises many kinds for corrupt files
-        raise MeshError(f"{path}: unreadable mesh ({type(err).__name__}: {err}); re-export it as OBJ, PLY, STL or GLB") from err
+        raise MeshError(
+            f"{path}: unreadable mesh ({type(err).__name__}: {err}); re-export it as OBJ, PLY, STL or GLB"
+        ) from err
     if not isinstance(mesh, trimesh.Trimesh):
         raise MeshError(f"{path}: unreadable mesh (trimesh found no triangles); re-export it as OBJ, PLY, STL or GLB")
     if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
@@ -893,11 +1034,11 @@ def _load_one(folder: Path, entry: Mapping[str, Any], max_faces: int) -> trimesh
         hint = ""
         for unit, factor in (("millimetres", 0.001), ("centimetres", 0.01), ("inches", 0.0254)):
             if lo <= diameter * factor <= hi:
-                hint = f" (if the file is in {unit}, \"scale\": {factor})"
+                hint = f' (if the file is in {unit}, "scale": {factor})'
                 break
         raise MeshError(
             f"{path}: absurd size, diameter {diameter:.4g} m after scale {scale} (expected {lo}-{hi} m); "
-            f"set \"scale\" in {MANIFEST} to convert the file's unit to metres{hint}"
+            f'set "scale" in {MANIFEST} to convert the file\'s unit to metres{hint}'
         )
     if len(mesh.faces) > max_faces:
         try:
@@ -911,7 +1052,9 @@ def _load_one(folder: Path, entry: Mapping[str, Any], max_faces: int) -> trimesh
     return mesh
 
 
-def load_mesh_folder(folder: str | Path, *, num_points: int = 1024, max_faces: int = MAX_FACES, seed: int = 0) -> list[Instance]:
+def load_mesh_folder(
+    folder: str | Path, *, num_points: int = 1024, max_faces: int = MAX_FACES, seed: int = 0
+) -> list[Instance]:
     """Real meshes (OBJ / PLY / STL / GLB) listed in ``folder/manifest.json``, as instances.
 
     The manifest is a JSON list with one object per mesh::
@@ -955,10 +1098,14 @@ def load_mesh_folder(folder: str | Path, *, num_points: int = 1024, max_faces: i
         if symmetric:
             axis = np.asarray(entry.get("symmetry_axis", [0.0, 0.0, 1.0]), dtype=np.float64)
             if axis.shape != (3,) or not np.isfinite(axis).all() or np.linalg.norm(axis) < 1e-9:
-                raise MeshError(f"{folder / str(entry['file'])}: 'symmetry_axis' must be a non-zero [x, y, z], got {entry['symmetry_axis']!r}")
+                raise MeshError(
+                    f"{folder / str(entry['file'])}: 'symmetry_axis' must be a non-zero [x, y, z], got {entry['symmetry_axis']!r}"
+                )
             axis = _readonly(axis / np.linalg.norm(axis))
         rng = np.random.default_rng(np.random.SeedSequence([int(seed), k]))
-        samples = np.asarray(trimesh.sample.sample_surface(mesh, max(_MIN_SAMPLES, _SAMPLES_PER_POINT * num_points), seed=rng)[0])
+        samples = np.asarray(
+            trimesh.sample.sample_surface(mesh, max(_MIN_SAMPLES, _SAMPLES_PER_POINT * num_points), seed=rng)[0]
+        )
         points = samples[farthest_point_sampling(samples, min(num_points, len(samples)))].astype(np.float32)
         out.append(
             Instance(
@@ -1003,5 +1150,7 @@ def _mesh_catalog(folder: str, sha1: str, num_points: int, seed: int) -> tuple[t
     splits = [str(entry.get("split", "train")) for entry in entries]
     for entry, split in zip(entries, splits):
         if split not in SPLITS:
-            raise MeshError(f"{Path(folder) / MANIFEST}: {entry['file']}: 'split' must be one of {SPLITS}, got {split!r}")
+            raise MeshError(
+                f"{Path(folder) / MANIFEST}: {entry['file']}: 'split' must be one of {SPLITS}, got {split!r}"
+            )
     return tuple(zip(load_mesh_folder(folder, num_points=num_points, seed=seed), splits))

@@ -42,17 +42,17 @@ from torch.nn.parallel import DistributedDataParallel
 from tqdm.auto import tqdm
 
 from caret.augment import camera_noise, rotate_points_noise
-from caret.dataset import PoseDataset, TargetSizes, dense_targets, resize_labels
-from caret.instances import candidate_labels, centre_targets, centroid_offsets, match_to_truth
 from caret.crop_rotation import CropRotationConfig, branch_loss
 from caret.crops import encode_translation, object_extent
+from caret.dataset import PoseDataset, TargetSizes, dense_targets, resize_labels
 from caret.errors import CaretError
 from caret.geometry import apply_transform, invert_transform, make_transform, rotation_of, translation_of
+from caret.instances import candidate_labels, centre_targets, centroid_offsets, match_to_truth
 from caret.io import write_bytes
 from caret.losses import canonical_loss, focal_loss, origin_surface_penalty, scene_loss
 from caret.models import CaRET, CaretConfig, crop_inputs
-from caret.runtime import device as default_device
 from caret.runtime import autocast, check_precision, epoch_generator, evaluating, seeded, uses_bf16
+from caret.runtime import device as default_device
 
 LOSS_TERMS = ("seg", "offset", "centre", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total")
 
@@ -151,61 +151,124 @@ class TrainConfig:
         if self.rotation_loss not in ("scene", "diameter"):
             raise ValueError(f"rotation_loss must be 'scene' or 'diameter', not {self.rotation_loss!r}")
         if self.rotation_loss == "diameter" and self.model.rotation_input != "crop":
-            raise ValueError("rotation_loss='diameter' trains the crop branch's hypotheses: set model.rotation_input='crop'")
+            raise ValueError(
+                "rotation_loss='diameter' trains the crop branch's hypotheses: set model.rotation_input='crop'"
+            )
         if self.model.translation_input == "crop" and self.rotation_loss != "diameter":
-            raise ValueError("model.translation_input='crop' is trained with the crop branch's loss: set rotation_loss='diameter'")
+            raise ValueError(
+                "model.translation_input='crop' is trained with the crop branch's loss: set rotation_loss='diameter'"
+            )
         check_precision(self.precision)
         if self.channels_last and self.model.width == 8:
             # torch 2.13's CPU backward of the 1x1 stride-2 shortcut with 8 channels aborts on channels-last input
-            raise ValueError("channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width")
+            raise ValueError(
+                "channels_last=True with model.width=8 crashes torch 2.13 on the CPU (docs/training.md): use channels_last=False or another width"
+            )
         if self.crop_masks not in ("true", "predicted", "matched"):
             raise ValueError(f"crop_masks must be 'true', 'predicted' or 'matched', not {self.crop_masks!r}")
         if self.model.segmentation == "foreground" and self.rotation_loss != "diameter":
-            raise ValueError("segmentation='foreground' trains its classifier with the crop branch's loss: set rotation_loss='diameter'")
+            raise ValueError(
+                "segmentation='foreground' trains its classifier with the crop branch's loss: set rotation_loss='diameter'"
+            )
         if self.crop_masks == "matched" and self.model.segmentation != "foreground":
-            raise ValueError("crop_masks='matched' matches the foreground's objects: set model.segmentation='foreground'")
+            raise ValueError(
+                "crop_masks='matched' matches the foreground's objects: set model.segmentation='foreground'"
+            )
         if self.true_crop_epochs and self.crop_masks == "true":
-            raise ValueError(f"true_crop_epochs={self.true_crop_epochs} comes before crop_masks 'predicted' or 'matched'; with 'true' set it to 0")
+            raise ValueError(
+                f"true_crop_epochs={self.true_crop_epochs} comes before crop_masks 'predicted' or 'matched'; with 'true' set it to 0"
+            )
         if self.model.crop.reject and self.crop_masks != "matched":
-            raise ValueError("model.crop.reject learns 'no object' from the unmatched candidates: set crop_masks='matched'")
+            raise ValueError(
+                "model.crop.reject learns 'no object' from the unmatched candidates: set crop_masks='matched'"
+            )
         if not 0 <= self.offset_weight < math.inf:
             raise ValueError(f"offset_weight is a loss weight, a finite number at least 0; got {self.offset_weight}")
         if self.offset_weight != 1.0 and self.model.segmentation != "foreground":
-            raise ValueError("offset_weight weighs the foreground's centre offsets: set model.segmentation='foreground' too")
-        if not (math.isfinite(self.lr) and self.lr > 0 and math.isfinite(self.metric_loss_scale) and self.metric_loss_scale > 0):
+            raise ValueError(
+                "offset_weight weighs the foreground's centre offsets: set model.segmentation='foreground' too"
+            )
+        if not (
+            math.isfinite(self.lr)
+            and self.lr > 0
+            and math.isfinite(self.metric_loss_scale)
+            and self.metric_loss_scale > 0
+        ):
             raise ValueError(f"lr and metric_loss_scale must be finite and > 0: {self.lr}, {self.metric_loss_scale}")
         if not all(math.isfinite(w) and w >= 0 for w in (self.alpha, self.beta, self.gamma, self.reg_threshold)):
-            raise ValueError(f"alpha, beta, gamma and reg_threshold must be finite and >= 0: {self.alpha}, {self.beta}, {self.gamma}, {self.reg_threshold}")
+            raise ValueError(
+                f"alpha, beta, gamma and reg_threshold must be finite and >= 0: {self.alpha}, {self.beta}, {self.gamma}, {self.reg_threshold}"
+            )
         if not 0 <= self.point_noise_deg <= 180:
             raise ValueError(f"point_noise_deg must be 0 to 180 degrees, not {self.point_noise_deg}")
-        if not 0 <= self.seed < 2**32 or min(self.workers, self.first_stage_epochs, self.true_crop_epochs, self.freeze_canonical_after or 0) < 0:
-            values = (self.seed, self.workers, self.first_stage_epochs, self.true_crop_epochs, self.freeze_canonical_after)
-            raise ValueError(f"seed (0 to 2^32 - 1), workers, first_stage_epochs, true_crop_epochs and freeze_canonical_after must be >= 0: {values}")
+        if (
+            not 0 <= self.seed < 2**32
+            or min(self.workers, self.first_stage_epochs, self.true_crop_epochs, self.freeze_canonical_after or 0) < 0
+        ):
+            values = (
+                self.seed,
+                self.workers,
+                self.first_stage_epochs,
+                self.true_crop_epochs,
+                self.freeze_canonical_after,
+            )
+            raise ValueError(
+                f"seed (0 to 2^32 - 1), workers, first_stage_epochs, true_crop_epochs and freeze_canonical_after must be >= 0: {values}"
+            )
         if not 0 <= self.naming_epochs <= self.epochs or not (math.isfinite(self.naming_lr) and self.naming_lr > 0):
-            raise ValueError(f"naming_epochs must be 0 to epochs ({self.epochs}) and naming_lr finite and > 0: {self.naming_epochs}, {self.naming_lr}")
+            raise ValueError(
+                f"naming_epochs must be 0 to epochs ({self.epochs}) and naming_lr finite and > 0: {self.naming_epochs}, {self.naming_lr}"
+            )
         if self.naming_epochs and not self.model.crop.namer:
-            raise ValueError("naming_epochs train the namer of the foreground's candidates: set model.crop.namer=true too")
+            raise ValueError(
+                "naming_epochs train the namer of the foreground's candidates: set model.crop.namer=true too"
+            )
         if self.model.crop.namer and not self.naming_epochs:
-            raise ValueError("model.crop.namer is trained in the naming epochs only: set naming_epochs too (or drop the namer)")
+            raise ValueError(
+                "model.crop.namer is trained in the naming epochs only: set naming_epochs too (or drop the namer)"
+            )
         if self.branch_epochs:
             if self.model.rotation_input != "crop":
-                raise ValueError("branch_epochs train the crop branches alone: set model.rotation_input='crop' (or branch_epochs=0)")
+                raise ValueError(
+                    "branch_epochs train the crop branches alone: set model.rotation_input='crop' (or branch_epochs=0)"
+                )
             if self.first_stage_epochs:
                 raise ValueError("branch_epochs and first_stage_epochs are both the first epochs of a run: set one of them to 0 "
                                  "(fine-tune the first stage and the branches in two runs, each --init the one before)")  # fmt: skip
             if not 0 <= self.branch_epochs <= self.epochs - self.naming_epochs:
-                raise ValueError(f"branch_epochs must be 0 to epochs - naming_epochs ({self.epochs - self.naming_epochs}), not {self.branch_epochs}")
+                raise ValueError(
+                    f"branch_epochs must be 0 to epochs - naming_epochs ({self.epochs - self.naming_epochs}), not {self.branch_epochs}"
+                )
         if self.warmup_steps < 0 or not self.weight_decay >= 0:
             raise ValueError(f"warmup_steps and weight_decay must be >= 0: {self.warmup_steps}, {self.weight_decay}")
-        if min(self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats) < 1:
-            counts = (self.epochs, self.frames_per_epoch, self.batch_size, self.num_points, self.canonical_points, self.crop_repeats)
-            raise ValueError(f"epochs, frames_per_epoch, batch_size, num_points, canonical_points and crop_repeats must be >= 1: {counts}")
+        if (
+            min(
+                self.epochs,
+                self.frames_per_epoch,
+                self.batch_size,
+                self.num_points,
+                self.canonical_points,
+                self.crop_repeats,
+            )
+            < 1
+        ):
+            counts = (
+                self.epochs,
+                self.frames_per_epoch,
+                self.batch_size,
+                self.num_points,
+                self.canonical_points,
+                self.crop_repeats,
+            )
+            raise ValueError(
+                f"epochs, frames_per_epoch, batch_size, num_points, canonical_points and crop_repeats must be >= 1: {counts}"
+            )
 
     def to_json(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
     @classmethod
-    def from_json(cls, record: dict[str, Any]) -> "TrainConfig":
+    def from_json(cls, record: dict[str, Any]) -> TrainConfig:
         return cls(**{**record, "model": CaretConfig(**record["model"])})  # CaretConfig reads its nested crop dict
 
 
@@ -229,7 +292,9 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
             hints = typing.get_type_hints(kind)
             fields = [f.name for f in dataclasses.fields(kind)]
             if name not in fields:
-                raise CaretError(f"--set {dotted}: {kind.__name__} has no field {name!r}; its fields: {', '.join(fields)}")
+                raise CaretError(
+                    f"--set {dotted}: {kind.__name__} has no field {name!r}; its fields: {', '.join(fields)}"
+                )
             hint = hints[name]
             if depth < len(names) - 1:
                 if not dataclasses.is_dataclass(hint):
@@ -237,7 +302,9 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
                 node, kind = node[name], hint
             elif dataclasses.is_dataclass(hint):
                 first = dataclasses.fields(hint)[0].name
-                raise CaretError(f"--set {dotted}: {name!r} is a group of fields: set them one by one, e.g. --set {dotted}.{first}=...")
+                raise CaretError(
+                    f"--set {dotted}: {name!r} is a group of fields: set them one by one, e.g. --set {dotted}.{first}=..."
+                )
             else:
                 node[name] = _of_type(value, hint, dotted)
     try:
@@ -246,8 +313,14 @@ def override(config: TrainConfig, *settings: str) -> TrainConfig:
         raise CaretError(f"--set {' '.join(settings)}: {error}") from None
 
 
-INFERENCE_FIELDS = ("model.heat_naming", "model.test_rolls", "model.foreground_opening", "model.zmap_depth",
-                    "model.split_merged", "model.refine_masks")
+INFERENCE_FIELDS = (
+    "model.heat_naming",
+    "model.test_rolls",
+    "model.foreground_opening",
+    "model.zmap_depth",
+    "model.split_merged",
+    "model.refine_masks",
+)
 """Config fields that change how a trained network's outputs are read, not what its weights are: ``evaluate`` and
 ``export`` take them in ``--set`` (:func:`inference_override`). Where training reads them too, a run does not
 resume across them (:data:`_RESUMABLE_ACROSS`)."""
@@ -272,7 +345,9 @@ def inference_override(config: TrainConfig, *settings: str) -> TrainConfig:
             raise CaretError(f"--set {name}: a trained network's {name} is fixed by its weights; after training only "
                              f"{', '.join(INFERENCE_FIELDS)} can change (train again for the others)")  # fmt: skip
         if name in _FOREGROUND_FIELDS and config.model.segmentation != "foreground":
-            _of_type(_parse_setting(setting)[1], _FOREGROUND_FIELDS[name], name)  # a value of the wrong kind: its own message first
+            _of_type(
+                _parse_setting(setting)[1], _FOREGROUND_FIELDS[name], name
+            )  # a value of the wrong kind: its own message first
             raise CaretError(f"--set {name}: this network finds its objects by its category segmentation "
                              f"(model.segmentation={config.model.segmentation!r}); {name.split('.')[-1]} applies to foreground models only")  # fmt: skip
     return override(config, *settings)
@@ -293,7 +368,9 @@ def config_of(state: dict, path: str | Path) -> TrainConfig:
 def foreign_checkpoint(path: str | Path, err: Exception) -> CheckpointError:
     """The error for a checkpoint whose config fields or weights are another caret version's."""
     detail = " ".join(str(err).split())[:200]
-    return CheckpointError(f"{path} was written by another version of caret ({type(err).__name__}: {detail}); train it again with this one")
+    return CheckpointError(
+        f"{path} was written by another version of caret ({type(err).__name__}: {detail}); train it again with this one"
+    )
 
 
 def _parse_setting(setting: str) -> tuple[str, Any]:
@@ -333,7 +410,11 @@ def _is_json_number(value: Any) -> bool:
 def _of_type(value: Any, hint: Any, name: str) -> Any:
     """``value`` as the declared type ``hint`` (``float``, ``int``, ``bool``, ``str``, ``tuple[float, ...]`` from a
     JSON list, or a union of them with ``None``), or a :class:`CaretError`."""
-    kinds = typing.get_args(hint) if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union else (hint,)
+    kinds = (
+        typing.get_args(hint)
+        if isinstance(hint, types.UnionType) or typing.get_origin(hint) is typing.Union
+        else (hint,)
+    )
     if value is None and type(None) in kinds:
         return None
     for kind in kinds:
@@ -343,7 +424,10 @@ def _of_type(value: Any, hint: Any, name: str) -> Any:
             return value
         if typing.get_origin(kind) is tuple and isinstance(value, list) and all(_is_json_number(v) for v in value):
             return tuple(float(v) for v in value)
-    wanted = " or ".join("null" if k is type(None) else "a list of numbers" if typing.get_origin(k) is tuple else k.__name__ for k in kinds)
+    wanted = " or ".join(
+        "null" if k is type(None) else "a list of numbers" if typing.get_origin(k) is tuple else k.__name__
+        for k in kinds
+    )
     raise CaretError(f"--set {name}: expected {wanted}, got {json.dumps(value)}")
 
 
@@ -462,10 +546,14 @@ def training_step(
     device = batch["image"].device
     images = _step_images(batch, config, generator)
     index, present = category_slots(batch["category"], N)
-    points = _subsample(gather_slots(batch["points"], index), config.num_points, generator)  # (B, N, P, 3), object frames
+    points = _subsample(
+        gather_slots(batch["points"], index), config.num_points, generator
+    )  # (B, N, P, 3), object frames
     T_cam_obj = gather_slots(batch["T_cam_obj"], index)  # (B, N, 4, 4)
     if config.point_noise_deg > 0:
-        noisy, T_noise_obj = rotate_points_noise(points.cpu(), max_angle_deg=config.point_noise_deg, generator=generator)
+        noisy, T_noise_obj = rotate_points_noise(
+            points.cpu(), max_angle_deg=config.point_noise_deg, generator=generator
+        )
         noisy, T_noise_obj = noisy.to(device), T_noise_obj.to(device)
     else:
         noisy, T_noise_obj = points, torch.eye(4, device=device).expand(*points.shape[:2], 4, 4)
@@ -476,7 +564,9 @@ def training_step(
         if crop_masks == "predicted":  # the crops the branches will see at test time
             first = _first_stage_outputs(net, images, config)
             with torch.no_grad(), autocast(device, config.precision):  # named as at test time
-                owner = net.object_masks(images.float(), first, batch["K"], N) & present[..., None, None]  # (B, N, H/2, W/2)
+                owner = (
+                    net.object_masks(images.float(), first, batch["K"], N) & present[..., None, None]
+                )  # (B, N, H/2, W/2)
         elif crop_masks == "matched":  # the model's own objects, each with the labels of the truth it covers
             first = _first_stage_outputs(net, images, config)
             candidates, valid = net.candidates(first, N)
@@ -484,22 +574,41 @@ def training_step(
             owner, _, claimed = match_to_truth(candidates, truth)  # (B, N, H/2, W/2)
             if net.config.crop.reject:  # the candidates on no annotated object at all
                 every = _annotation_masks(batch, candidates.shape[-1])  # (B, M, H/2, W/2)
-                unclaimed = valid & ~claimed & ~match_to_truth(candidates, every)[2]  # (B, N + 2): distractors, fragments, duplicates
+                unclaimed = (
+                    valid & ~claimed & ~match_to_truth(candidates, every)[2]
+                )  # (B, N + 2): distractors, fragments, duplicates
                 if bool(unclaimed.any()):
-                    reject_crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator)[0][unclaimed]
+                    reject_crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator)[0][
+                        unclaimed
+                    ]
         crops = crop_inputs(images.float(), owner, batch["K"], net.config.crop, generator, repeats=config.crop_repeats)
     with autocast(device, config.precision):
-        out = model(images, noisy, crops=crops, reject_crops=reject_crops, first_stage_only=first_stage_only, branches_only=branches_only)
+        out = model(
+            images,
+            noisy,
+            crops=crops,
+            reject_crops=reject_crops,
+            first_stage_only=first_stage_only,
+            branches_only=branches_only,
+        )
     out = {k: v.float() for k, v in out.items()}
 
     # eq. 4.6-4.7: targets follow the predicted canonical origin (the prediction itself is not trained by them)
     T_canon_noise = out["T_canon_obj"]
     T_cam_canon_true = T_cam_obj @ invert_transform(T_canon_noise.detach() @ T_noise_obj)  # (B, N, 4, 4)
     zero = (out["R_crop_canon"] if branches_only else out["zmap"]).sum() * 0
-    terms = {"seg": zero, "z": zero, "heat": zero} if branches_only else _first_stage_terms(out, batch, T_cam_canon_true, index, present, N)
-    terms["offset"] = terms["centre"] = terms["category"] = terms["translation"] = zero  # the foreground's and the crop branch's
+    terms = (
+        {"seg": zero, "z": zero, "heat": zero}
+        if branches_only
+        else _first_stage_terms(out, batch, T_cam_canon_true, index, present, N)
+    )
+    terms["offset"] = terms["centre"] = terms["category"] = terms["translation"] = (
+        zero  # the foreground's and the crop branch's
+    )
     if "offsets" in out:  # L1 on the offsets to the centre of each object's visible pixels
-        instance = resize_labels(batch["instance_mask"].long(), batch["image"].shape[-2] // 2)  # the segmentation's size
+        instance = resize_labels(
+            batch["instance_mask"].long(), batch["image"].shape[-2] // 2
+        )  # the segmentation's size
         offsets, on_object = centroid_offsets(instance)
         if bool(on_object.any()):
             terms["offset"] = (out["offsets"] - offsets).abs().sum(1)[on_object].mean()
@@ -529,10 +638,24 @@ def training_step(
                     logits = torch.cat((logits, out["reject_logits"]))
                     labels = torch.cat((labels, labels.new_full(out["reject_logits"].shape[:1], N)))
                 terms["category"] = F.cross_entropy(logits, labels)
-            terms["scene"] = branch_loss(net.crop_branch, hypotheses, R_crop_canon_true[s], canon_points[s], each(diameter)[s], each(symmetric)[s], each(axis)[s])
+            terms["scene"] = branch_loss(
+                net.crop_branch,
+                hypotheses,
+                R_crop_canon_true[s],
+                canon_points[s],
+                each(diameter)[s],
+                each(symmetric)[s],
+                each(axis)[s],
+            )
             if "t_code" in out:  # L1 on (du, dv, log rho) of the canonical origin in each crop
                 extent = each(object_extent(noisy))
-                code_true = encode_translation(each(translation_of(T_cam_canon_true)), out["R_crop_cam"], out["K_crop"], extent, net.config.crop.crop_size)
+                code_true = encode_translation(
+                    each(translation_of(T_cam_canon_true)),
+                    out["R_crop_cam"],
+                    out["K_crop"],
+                    extent,
+                    net.config.crop.crop_size,
+                )
                 # an object almost wholly outside the image can have its origin beside or behind the crop's camera
                 # (no finite log-depth): such crops teach no translation
                 usable = s & torch.isfinite(code_true).all(-1) & (code_true[..., :2].abs() <= 1).all(-1)
@@ -546,16 +669,28 @@ def training_step(
             terms["canonical"] = terms["reg"] = zero
         else:
             terms["canonical"] = canonical_loss(canon_points[sel], T_canon_noise[sel], categories[sel])
-            terms["reg"] = origin_surface_penalty(apply_transform(T_canon_noise[sel], canon_points[sel]), config.reg_threshold).mean()
+            terms["reg"] = origin_surface_penalty(
+                apply_transform(T_canon_noise[sel], canon_points[sel]), config.reg_threshold
+            ).mean()
     metric = terms["z"] + config.beta * terms["canonical"] + config.gamma * terms["reg"]  # m^2
     rotation = config.alpha * terms["scene"] + terms["translation"]
     if config.rotation_loss == "scene":
         metric, rotation = metric + rotation, 0.0  # SceneLoss is in m^2 too
-    loss = terms["seg"] + config.offset_weight * terms["offset"] + terms["centre"] + terms["category"] + terms["heat"] + rotation + config.metric_loss_scale * metric
+    loss = (
+        terms["seg"]
+        + config.offset_weight * terms["offset"]
+        + terms["centre"]
+        + terms["category"]
+        + terms["heat"]
+        + rotation
+        + config.metric_loss_scale * metric
+    )
     return StepResult(loss, {**{k: float(v.detach()) for k, v in terms.items()}, "total": float(loss.detach())})
 
 
-def _first_stage_terms(out: dict[str, Tensor], batch: dict[str, Tensor], T_cam_canon_true: Tensor, index: Tensor, present: Tensor, N: int) -> dict[str, Tensor]:
+def _first_stage_terms(
+    out: dict[str, Tensor], batch: dict[str, Tensor], T_cam_canon_true: Tensor, index: Tensor, present: Tensor, N: int
+) -> dict[str, Tensor]:
     """The segmentation, z-map and heatmap losses; the heatmap and z-map targets follow each slot's canonical origin
     in ``T_cam_canon_true`` (B, N, 4, 4) (eq. 4.6-4.7)."""
     origins = translation_of(batch["T_cam_obj"]).clone()  # (B, M, 3): other objects keep their own origin
@@ -563,9 +698,13 @@ def _first_stage_terms(out: dict[str, Tensor], batch: dict[str, Tensor], T_cam_c
     origins[b, index[b, n]] = translation_of(T_cam_canon_true)[b, n]
     H, W = batch["image"].shape[-2:]  # the heads' output sizes follow the image (256 -> 128 / 64 / 32)
     sizes = TargetSizes(seg=H // 2, zmap=H // 4, heatmap=H // 8)
-    targets = dense_targets(batch["instance_mask"].long(), batch["category"], origins, batch["K"], num_categories=N, sizes=sizes)
+    targets = dense_targets(
+        batch["instance_mask"].long(), batch["category"], origins, batch["K"], num_categories=N, sizes=sizes
+    )
     return {
-        "seg": F.cross_entropy(out["seg_logits"], targets["seg"].clamp_max(out["seg_logits"].shape[1] - 1)),  # foreground: 0 / 1
+        "seg": F.cross_entropy(
+            out["seg_logits"], targets["seg"].clamp_max(out["seg_logits"].shape[1] - 1)
+        ),  # foreground: 0 / 1
         "z": (((out["zmap"] - targets["zmap"]) ** 2) * targets["zmask"]).sum() / targets["zmask"].sum().clamp_min(1),
         "heat": focal_loss(out["heatmap_logits"], targets["heatmap"]),
     }
@@ -609,14 +748,20 @@ def naming_step(model: CaRET, batch: dict[str, Tensor], config: TrainConfig, gen
     images = _step_images(batch, config, generator)
     first = _first_stage_outputs(net, images, config)
     candidates, valid = net.candidates(first, N)  # (B, N + 2, H/2, W/2)
-    labels = candidate_labels(candidates, valid, _annotation_masks(batch, candidates.shape[-1]), batch["category"], N)  # (B, N + 2)
+    labels = candidate_labels(
+        candidates, valid, _annotation_masks(batch, candidates.shape[-1]), batch["category"], N
+    )  # (B, N + 2)
     namer = net.crop_branch.namer
-    if not bool(valid.any()):  # nothing found in these frames: no gradient (weight decay and momentum still move the namer)
+    if not bool(
+        valid.any()
+    ):  # nothing found in these frames: no gradient (weight decay and momentum still move the namer)
         loss = sum(p.sum() for p in namer.parameters()) * 0.0
     else:
         k = config.crop_repeats
         chosen = valid.repeat_interleave(k, 1)  # (B, (N + 2) * k), candidate-major as the crops
-        crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator, repeats=k)[0][chosen]  # (C, 4, S, S)
+        crops = crop_inputs(images.float(), candidates, batch["K"], net.config.crop, generator, repeats=k)[0][
+            chosen
+        ]  # (C, 4, S, S)
         if config.channels_last:
             crops = crops.contiguous(memory_format=torch.channels_last)
         with autocast(device, config.precision):
@@ -667,7 +812,14 @@ def _epoch_indices(n: int, config: TrainConfig, epoch: int) -> list[int]:
 
 
 def save_checkpoint(
-    path: Path, model, optimizer, scheduler, epoch: int, config: TrainConfig, log: list[dict], earlier_logs: list[list[dict]] = (),
+    path: Path,
+    model,
+    optimizer,
+    scheduler,
+    epoch: int,
+    config: TrainConfig,
+    log: list[dict],
+    earlier_logs: list[list[dict]] = (),
     extra: dict[str, Any] | None = None,
 ) -> None:
     """Write everything needed to continue after ``epoch`` epochs, atomically (loadable with weights_only).
@@ -689,7 +841,9 @@ def save_checkpoint(
     write_bytes(path, buffer.getvalue())
 
 
-def export_weights(checkpoint: str | Path, out: str | Path, metadata: dict | None = None, config: TrainConfig | None = None) -> Path:
+def export_weights(
+    checkpoint: str | Path, out: str | Path, metadata: dict | None = None, config: TrainConfig | None = None
+) -> Path:
     """A small file to ship from a training checkpoint: the weights in bfloat16 (half the bytes; the
     network trains under bf16 autocast anyway), the config, the log, the logs of the runs it started from
     (``earlier_logs``, :func:`training_history`; both lzma-packed, as each ``train`` run adds some 200 kB of canonical
@@ -723,8 +877,15 @@ def _pack_bf16(weights: dict[str, Tensor], codec: str = "lzma") -> dict[str, Any
     each compressed (the shipped model's 25.5 MB of bf16 weights pack to 17.6 MB with lzma, 18.1 with zlib; row F6b's
     33 MB, whose namer is a lightly trained copy of an encoder, to 21.2 and 23.6)."""
     compress = _CODECS[codec][0]
-    flat = torch.cat([v.detach().cpu().contiguous().view(torch.int16).flatten() for v in weights.values()]).numpy().view(np.uint8)
-    planes = {name: torch.frombuffer(bytearray(compress(flat[i::2].tobytes())), dtype=torch.uint8) for i, name in enumerate(("low", "high"))}
+    flat = (
+        torch.cat([v.detach().cpu().contiguous().view(torch.int16).flatten() for v in weights.values()])
+        .numpy()
+        .view(np.uint8)
+    )
+    planes = {
+        name: torch.frombuffer(bytearray(compress(flat[i::2].tobytes())), dtype=torch.uint8)
+        for i, name in enumerate(("low", "high"))
+    }
     return {"names": list(weights), "shapes": [list(v.shape) for v in weights.values()], "codec": codec, **planes}
 
 
@@ -820,13 +981,19 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
         CheckpointError: for a missing, corrupt or mismatched checkpoint, with what to do.
     """
     if Path(path).is_dir():
-        raise CheckpointError(f"{path} is a folder: give the checkpoint file in it (a run's is {Path(path) / 'last.pt'})")
+        raise CheckpointError(
+            f"{path} is a folder: give the checkpoint file in it (a run's is {Path(path) / 'last.pt'})"
+        )
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
-        raise CheckpointError(f"{path} does not exist: give a checkpoint file (a run's last.pt, or data/checkpoints/caret_cpu.pt), or train first") from None
+        raise CheckpointError(
+            f"{path} does not exist: give a checkpoint file (a run's last.pt, or data/checkpoints/caret_cpu.pt), or train first"
+        ) from None
     except Exception as err:  # torch raises several types for a damaged file
-        raise CheckpointError(f"{path} is not a readable checkpoint ({type(err).__name__}: {err}); delete it, or restore a copy") from None
+        raise CheckpointError(
+            f"{path} is not a readable checkpoint ({type(err).__name__}: {err}); delete it, or restore a copy"
+        ) from None
     if not isinstance(state, dict) or state.get("format") != 1:
         raise CheckpointError(f"{path} is not a caret checkpoint of this version")
     if "packed_weights" in state:  # an exported file (export_weights)
@@ -835,12 +1002,21 @@ def load_checkpoint(path: Path, config: TrainConfig | None = None) -> dict:
             if "packed_logs" in state:  # files exported before d097254 hold the logs as plain strings
                 state["log"], state["earlier_logs"] = _unpack_logs(state.pop("packed_logs"))
         except (KeyError, TypeError, ValueError, AttributeError, RuntimeError, zlib.error, lzma.LZMAError) as err:
-            raise CheckpointError(f"{path}: its packed weights or logs do not read ({type(err).__name__}); export it again") from None
+            raise CheckpointError(
+                f"{path}: its packed weights or logs do not read ({type(err).__name__}); export it again"
+            ) from None
     if config is not None:
-        found, asked = _dotted(_normalised(json.loads(state["config"]))), _dotted(json.loads(json.dumps(config.to_json())))
-        keys = sorted(k for k in set(found) | set(asked) if found.get(k) != asked.get(k) and k not in _resumable_across(config))
+        found, asked = (
+            _dotted(_normalised(json.loads(state["config"]))),
+            _dotted(json.loads(json.dumps(config.to_json()))),
+        )
+        keys = sorted(
+            k for k in set(found) | set(asked) if found.get(k) != asked.get(k) and k not in _resumable_across(config)
+        )
         if keys:
-            raise CheckpointError(f"{path} was written for another configuration (differs in {keys}): use the same settings to resume, or another --out")
+            raise CheckpointError(
+                f"{path} was written for another configuration (differs in {keys}): use the same settings to resume, or another --out"
+            )
     return state
 
 
@@ -892,20 +1068,32 @@ def train(
     if config.channels_last:
         model.to(memory_format=torch.channels_last)
     optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)  # wd 0: Adam
-    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(config.epochs - config.naming_epochs, 1))
+    scheduler = torch.optim.lr_scheduler.CosineAnnealingLR(
+        optimizer, T_max=max(config.epochs - config.naming_epochs, 1)
+    )
     log: list[dict] = []
     earlier_logs: list[list[dict]] = []  # of the runs this one started from (init), oldest first
     start_epoch = 0
     checkpoint = out / "last.pt"
     if init is not None and resume:
-        raise CheckpointError("init starts a new run from a model's weights and resume continues a run: give one of them")
+        raise CheckpointError(
+            "init starts a new run from a model's weights and resume continues a run: give one of them"
+        )
     if resume:
         if not checkpoint.exists():
-            orphan = " (move its log.jsonl away first: it holds an earlier run's log)" if (out / "log.jsonl").exists() else ""
-            raise CheckpointError(f"{checkpoint} does not exist, so there is nothing to resume: drop --resume to start the run{orphan}")
+            orphan = (
+                " (move its log.jsonl away first: it holds an earlier run's log)"
+                if (out / "log.jsonl").exists()
+                else ""
+            )
+            raise CheckpointError(
+                f"{checkpoint} does not exist, so there is nothing to resume: drop --resume to start the run{orphan}"
+            )
         state = load_checkpoint(checkpoint, config)
         if "branch_training" in state:
-            raise CheckpointError(f"{checkpoint} was written by train-branches: resume it with `python -m caret train-branches --resume`")
+            raise CheckpointError(
+                f"{checkpoint} was written by train-branches: resume it with `python -m caret train-branches --resume`"
+            )
         if state.get("kind") == "weights":
             raise CheckpointError(f"{checkpoint} holds exported weights without the optimizer: it cannot be resumed")
         model.load_state_dict(state["model"])
@@ -933,16 +1121,22 @@ def train(
     runner = model
     if world > 1:
         # find_unused_parameters: the first stage and a frozen canonical module leave parameters without gradients
-        runner = DistributedDataParallel(model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True)
+        runner = DistributedDataParallel(
+            model, device_ids=[device.index] if device.type == "cuda" else None, find_unused_parameters=True
+        )
     for epoch in range(start_epoch, min(config.epochs, stop_after or config.epochs)):
-        row = _train_epoch(runner, model, optimizer, dataset, config, epoch, device, progress and rank == 0, rank, world)
+        row = _train_epoch(
+            runner, model, optimizer, dataset, config, epoch, device, progress and rank == 0, rank, world
+        )
         row.setdefault("lr", optimizer.param_groups[0]["lr"])
         origin = str(init) if init is not None else log[0].get("init") if log else None
         if origin:
             row["init"] = origin
         row["bf16"] = uses_bf16(config.precision, device)  # what precision="auto" chose on this machine
         if not all(bool(torch.isfinite(v).all()) for v in model.state_dict().values() if v.is_floating_point()):
-            raise TrainingError(f"the weights became non-finite in epoch {epoch + 1}; {checkpoint} is kept as it was: lower the learning rate")
+            raise TrainingError(
+                f"the weights became non-finite in epoch {epoch + 1}; {checkpoint} is kept as it was: lower the learning rate"
+            )
         row["canonical_poses"] = canonical_poses(model, known, config.num_points)
         scheduler.step()
         log.append(row)
@@ -962,7 +1156,9 @@ def _load_initial_weights(model: CaRET, path: str | Path) -> list[list[dict]]:
     state = load_checkpoint(Path(path))
     weights = state["model"]
     ours = model.state_dict()
-    differ = [k for k in ours if k not in weights and not k.startswith(("crop_branch.namer", "centre_head.", "fine_head."))]
+    differ = [
+        k for k in ours if k not in weights and not k.startswith(("crop_branch.namer", "centre_head.", "fine_head."))
+    ]
     differ += [k for k, v in weights.items() if k not in ours or ours[k].shape != v.shape]
     if differ:
         names = ", ".join(differ[:4]) + (", ..." if len(differ) > 4 else "")
@@ -994,7 +1190,18 @@ def canonical_poses(model: CaRET, points: dict[int, Tensor], num_points: int) ->
     return {str(k): [[round(float(x), 5) for x in row] for row in T[i]] for i, k in enumerate(ids)}
 
 
-def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: int, device, progress: bool, rank: int = 0, world: int = 1) -> dict:
+def _train_epoch(
+    runner,
+    model,
+    optimizer,
+    dataset,
+    config: TrainConfig,
+    epoch: int,
+    device,
+    progress: bool,
+    rank: int = 0,
+    world: int = 1,
+) -> dict:
     """One epoch; ``runner`` is ``model`` or its DistributedDataParallel wrapper."""
     naming = epoch >= config.epochs - config.naming_epochs
     if naming:  # the namer alone; the rest as at test time
@@ -1016,7 +1223,9 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
     branches_only = not naming and epoch < config.branch_epochs
     crop_masks = "true" if epoch < config.true_crop_epochs else config.crop_masks
     subset = torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch)[rank::world])
-    loader = torch.utils.data.DataLoader(subset, batch_size=config.batch_size, shuffle=False, num_workers=config.workers, drop_last=False)
+    loader = torch.utils.data.DataLoader(
+        subset, batch_size=config.batch_size, shuffle=False, num_workers=config.workers, drop_last=False
+    )
     generator = epoch_generator(config.seed, epoch, 1 + 2 * rank)
     sums = {k: 0.0 for k in LOSS_TERMS}
     steps, frames, began = 0, 0, time.perf_counter()
@@ -1031,7 +1240,11 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
             warm = min(1.0, (epoch * len(loader) + steps + 1) / config.warmup_steps)
             for group, lr in zip(optimizer.param_groups, epoch_lr):
                 group["lr"] = lr * warm
-        result = naming_step(runner, batch, config, generator) if naming else training_step(runner, batch, config, generator, first_stage_only, crop_masks, branches_only)
+        result = (
+            naming_step(runner, batch, config, generator)
+            if naming
+            else training_step(runner, batch, config, generator, first_stage_only, crop_masks, branches_only)
+        )
         finite = math.isfinite(result.terms["total"])
         if world > 1:  # every process stops at the same step (alone, one would leave the others waiting)
             flag = torch.tensor([0.0 if finite else 1.0], device=device)
@@ -1073,5 +1286,7 @@ def _train_epoch(runner, model, optimizer, dataset, config: TrainConfig, epoch: 
         "world_size": world,
     }
     if naming:
-        row["lr"] = _naming_lr(config, epoch, 0, len(loader))  # the epoch's first step's (the naming epochs set their own)
+        row["lr"] = _naming_lr(
+            config, epoch, 0, len(loader)
+        )  # the epoch's first step's (the naming epochs set their own)
     return row

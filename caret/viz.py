@@ -96,6 +96,8 @@ def _finish_point_axes(ax, point_sets: list, elev: float, azim: float, title: st
     ax.tick_params(labelsize=6)
     if title:
         ax.set_title(title, fontsize=9)
+
+
 # Category meshes in their object or design frames: matplotlib (static, headless), trimesh's HTML viewer
 # (self-contained, no server, no browser needed to write it) and meshcat (interactive, JupyterLab).
 # trimesh and meshcat are imported inside the functions.
@@ -124,8 +126,11 @@ def _instance_vertices(instance, frame: str) -> np.ndarray:
 def _set_equal_3d(ax, points: np.ndarray, pad: float = 0.05) -> None:
     lo, hi = points.min(0), points.max(0)
     centre, half = (lo + hi) / 2, max(float((hi - lo).max()) / 2, 1e-6) * (1 + pad)
-    ax.set(xlim=(centre[0] - half, centre[0] + half), ylim=(centre[1] - half, centre[1] + half),
-           zlim=(centre[2] - half, centre[2] + half))
+    ax.set(
+        xlim=(centre[0] - half, centre[0] + half),
+        ylim=(centre[1] - half, centre[1] + half),
+        zlim=(centre[2] - half, centre[2] + half),
+    )
     ax.set_box_aspect((1, 1, 1))
 
 
@@ -204,7 +209,11 @@ def plot_meshes(
         _set_equal_3d(ax, np.vstack([vertices, np.zeros((1, 3))]))
         ax.view_init(elev=elev, azim=azim)
         ax.set_axis_off()
-        title = titles[k] if titles is not None else f"{inst.instance_id}\n{len(inst.mesh.faces)} faces, d = {inst.diameter * 100:.0f} cm"
+        title = (
+            titles[k]
+            if titles is not None
+            else f"{inst.instance_id}\n{len(inst.mesh.faces)} faces, d = {inst.diameter * 100:.0f} cm"
+        )
         ax.set_title(title, fontsize=8)
     fig.tight_layout()
     return fig
@@ -264,7 +273,9 @@ def _scene(instances: Sequence, frame: str, spacing: float | None):
     poses = []
     for k, inst in enumerate(instances):
         mesh = inst.mesh.copy()
-        mesh.visual.face_colors = (np.array(to_rgba(CATEGORY_COLOURS.get(inst.category, "tab:gray"))) * 255).astype(np.uint8)
+        mesh.visual.face_colors = (np.array(to_rgba(CATEGORY_COLOURS.get(inst.category, "tab:gray"))) * 255).astype(
+            np.uint8
+        )
         T = np.eye(4) if frame == "object" else np.array(inst.T_design_obj, dtype=np.float64)
         if frame not in ("object", "design") or T is None:
             raise ValueError(f"frame must be 'object' or 'design' (a loaded mesh has only 'object'), got {frame!r}")
@@ -274,7 +285,9 @@ def _scene(instances: Sequence, frame: str, spacing: float | None):
     return scene, poses
 
 
-def mesh_scene_html(instances: Sequence, *, frame: str = "design", spacing: float | None = None, height: int = 420) -> str:
+def mesh_scene_html(
+    instances: Sequence, *, frame: str = "design", spacing: float | None = None, height: int = 420
+) -> str:
     """A self-contained interactive 3D view (trimesh's three.js viewer) as an ``<iframe>`` string.
 
     Needs neither a server nor a browser to make (show it with ``IPython.display.HTML``, or write it to a
@@ -316,7 +329,9 @@ def show_meshcat(instances: Sequence, *, frame: str = "design", spacing: float |
     scene, poses = _scene(instances, frame, spacing)
     for inst, T in zip(instances, poses):
         colour = int(to_hex(CATEGORY_COLOURS.get(inst.category, "tab:gray"))[1:], 16)
-        geometry = g.TriangularMeshGeometry(np.asarray(inst.mesh.vertices, dtype=np.float32), np.asarray(inst.mesh.faces, dtype=np.uint32))
+        geometry = g.TriangularMeshGeometry(
+            np.asarray(inst.mesh.vertices, dtype=np.float32), np.asarray(inst.mesh.faces, dtype=np.uint32)
+        )
         node = vis["caret"][inst.instance_id]
         node.set_object(geometry, g.MeshLambertMaterial(color=colour))
         node.set_transform(T)  # meshcat takes 4x4 matrices directly (no quaternion order to convert)
@@ -354,7 +369,9 @@ def interactive_3d_available() -> bool:
 # ---- scenes and datasets (notebook 03) ----
 
 
-def draw_pose_axes(rgb: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, length: float = 0.05, thickness: int = 1) -> np.ndarray:
+def draw_pose_axes(
+    rgb: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, length: float = 0.05, thickness: int = 1
+) -> np.ndarray:
     """A copy of ``rgb`` with the object frame's axes drawn (x red, y green, z blue) at pose ``T_cam_obj``.
 
     Args:
@@ -376,7 +393,14 @@ def draw_pose_axes(rgb: np.ndarray, T_cam_obj: np.ndarray, K: np.ndarray, length
     return out
 
 
-def overlay_predictions(rgb: np.ndarray, K: np.ndarray, T_est: np.ndarray, points: np.ndarray, categories: Sequence[str], T_gt: np.ndarray | None = None) -> np.ndarray:
+def overlay_predictions(
+    rgb: np.ndarray,
+    K: np.ndarray,
+    T_est: np.ndarray,
+    points: np.ndarray,
+    categories: Sequence[str],
+    T_gt: np.ndarray | None = None,
+) -> np.ndarray:
     """A copy of ``rgb`` with each object's model points projected under its *estimated* pose, in its
     category's colour, the estimated frame's axes, and (when ``T_gt`` is given) a white cross on the true origin.
 
@@ -406,7 +430,9 @@ def overlay_predictions(rgb: np.ndarray, K: np.ndarray, T_est: np.ndarray, point
     return out
 
 
-def plot_rotation_histograms(histograms: dict[str, Sequence[int]], bins: Sequence[float], *, ax=None, title: str = "rotation error") -> plt.Figure:
+def plot_rotation_histograms(
+    histograms: dict[str, Sequence[int]], bins: Sequence[float], *, ax=None, title: str = "rotation error"
+) -> plt.Figure:
     """Rotation-error histograms side by side (the thesis's Fig. 5.14-5.15: flips pile up near 180 degrees).
 
     Args:
@@ -419,7 +445,13 @@ def plot_rotation_histograms(histograms: dict[str, Sequence[int]], bins: Sequenc
     width = np.diff(edges) / (len(histograms) + 1)
     for k, (label, counts) in enumerate(histograms.items()):
         counts = np.asarray(counts, float)
-        ax.bar(edges[:-1] + (k + 0.5) * width, counts / max(counts.sum(), 1), width=width, align="edge", label=f"{label} (n={int(counts.sum())})")
+        ax.bar(
+            edges[:-1] + (k + 0.5) * width,
+            counts / max(counts.sum(), 1),
+            width=width,
+            align="edge",
+            label=f"{label} (n={int(counts.sum())})",
+        )
     ax.set(xlabel="rotation error (degrees)", ylabel="fraction of objects", title=title, xticks=edges[::3])
     ax.grid(True, axis="y", alpha=0.3)
     ax.legend(fontsize=8)
@@ -451,7 +483,9 @@ def plot_frame(frame) -> plt.Figure:
     fig.colorbar(im, ax=axes[1], fraction=0.046, label="z (m)")
     axes[2].imshow(_labels(frame.class_mask, background=0), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
     axes[3].imshow(_labels(frame.instance_mask, background=-1), cmap="tab10", vmin=0, vmax=9, interpolation="nearest")
-    for ax, title in zip(axes, ("RGB, visible boxes, object axes", "depth", "class segmentation", "instance segmentation")):
+    for ax, title in zip(
+        axes, ("RGB, visible boxes, object axes", "depth", "class segmentation", "instance segmentation")
+    ):
         ax.set_title(title)
         ax.axis("off")
     fig.tight_layout()
@@ -505,15 +539,28 @@ def plot_training_log(log: list[dict]) -> plt.Figure:
     have) are left out, epochs that do not train a term (e.g. first-stage epochs) leave a gap in its line, and a
     dotted line marks where a run started from the one before (``run``)."""
     epochs = [row["epoch"] for row in log]
-    terms = sorted({k for row in log for k in row if k.startswith("loss_") and row[k]})  # over every row: runs may differ
+    terms = sorted(
+        {k for row in log for k in row if k.startswith("loss_") and row[k]}
+    )  # over every row: runs may differ
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for key in terms:
-        values = [row[key] if row.get(key, 0) > 0 else float("nan") for row in log]  # a term an epoch does not train: a gap
-        ax.plot(epochs, values, label=key[5:], lw=2.5 if key == "loss_total" else 1.2, marker=".", ms=3)  # a lone epoch shows
+        values = [
+            row[key] if row.get(key, 0) > 0 else float("nan") for row in log
+        ]  # a term an epoch does not train: a gap
+        ax.plot(
+            epochs, values, label=key[5:], lw=2.5 if key == "loss_total" else 1.2, marker=".", ms=3
+        )  # a lone epoch shows
     for before, row in zip(log, log[1:]):
         if row.get("run", 0) != before.get("run", 0):
             ax.axvline(before["epoch"] + 0.5, color="0.4", ls=":", lw=1)
-            ax.annotate(f"run {row['run'] + 1}", (before["epoch"] + 0.5, 1), xycoords=("data", "axes fraction"), fontsize=7, va="top", ha="left")
+            ax.annotate(
+                f"run {row['run'] + 1}",
+                (before["epoch"] + 0.5, 1),
+                xycoords=("data", "axes fraction"),
+                fontsize=7,
+                va="top",
+                ha="left",
+            )
     ax.set(xlabel="epoch", ylabel="loss (mean over the epoch)", yscale="log", title="training")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8, ncol=2)
@@ -560,7 +607,9 @@ def plot_point_sets(
     return ax.figure
 
 
-def plot_curves(curves: dict, *, ax=None, xlabel: str = "step", ylabel: str = "", title: str = "", log: bool = False) -> plt.Figure:
+def plot_curves(
+    curves: dict, *, ax=None, xlabel: str = "step", ylabel: str = "", title: str = "", log: bool = False
+) -> plt.Figure:
     """Named curves over steps: ``{label: y}`` or ``{label: (x, y)}``; ``log`` for a log y axis."""
     if ax is None:
         _, ax = plt.subplots(figsize=(5.5, 3.2))
@@ -579,7 +628,9 @@ def plot_curves(curves: dict, *, ax=None, xlabel: str = "step", ylabel: str = ""
 # ---- notebook 05 ----
 
 
-def plot_pixel_accuracy(thresholds, curves: dict, *, ax=None, cell: float | None = None, title: str = "heatmap pixel accuracy") -> plt.Figure:
+def plot_pixel_accuracy(
+    thresholds, curves: dict, *, ax=None, cell: float | None = None, title: str = "heatmap pixel accuracy"
+) -> plt.Figure:
     """Heatmap pixel accuracy against the pixel-distance threshold (thesis Fig. 5.12).
 
     Args:
@@ -598,7 +649,9 @@ def plot_pixel_accuracy(thresholds, curves: dict, *, ax=None, cell: float | None
         ax.plot(x, 100 * np.asarray(y, float), label=label if n is None else f"{label} (n={n})")
     if cell is not None:
         ax.axvline(cell, color="k", ls=":", lw=1, label=f"one heatmap pixel ({cell:g} px)")
-    ax.set(xlabel="threshold (image pixels)", ylabel="accuracy (%)", title=title, ylim=(0, 102), xlim=(x.min(), x.max()))
+    ax.set(
+        xlabel="threshold (image pixels)", ylabel="accuracy (%)", title=title, ylim=(0, 102), xlim=(x.min(), x.max())
+    )
     ax.grid(True, alpha=0.3)
     ax.legend(fontsize=8, loc="lower right")
     ax.figure.tight_layout()

@@ -15,7 +15,9 @@ def ring_cylinder(n_around: int = 36, n_along: int = 5, radius: float = 0.03, he
     return torch.cat((xy, z[:, None, None].expand(-1, n_around, 1)), -1).reshape(-1, 3)
 
 
-def small_dataset(root, frames: int, seed: int, split: str = "train", instances: str = "train", distractors: int = 1, size: int = 128):
+def small_dataset(
+    root, frames: int, seed: int, split: str = "train", instances: str = "train", distractors: int = 1, size: int = 128
+):
     """Render a tiny dataset (2 training instances per category, ``size`` x ``size`` frames) into ``root``."""
     from caret.dataset import SplitSpec, generate
     from caret.scenes import SceneConfig

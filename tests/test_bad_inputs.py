@@ -34,7 +34,12 @@ def world(tmp_path_factory):
     root = tmp_path_factory.mktemp("world")
     data = small_dataset(root / "data", frames=4, seed=5)
     run = root / "run"
-    train(data, run, dataclasses.replace(PRESETS["smoke"], epochs=1, frames_per_epoch=4, camera_noise=False), progress=False)
+    train(
+        data,
+        run,
+        dataclasses.replace(PRESETS["smoke"], epochs=1, frames_per_epoch=4, camera_noise=False),
+        progress=False,
+    )
     export_weights(run / "last.pt", root / "exported.pt", {"code_version": "test"})
     (root / "exported.json").write_text(json.dumps({"code_version": "test"}))
     (root / "user").mkdir()
@@ -46,7 +51,10 @@ def world(tmp_path_factory):
     (root / "truncated.pt").write_bytes((run / "last.pt").read_bytes()[:2000])
     import torch
 
-    torch.save({"format": 1, "kind": "weights", "model": {}, "config": "{}", "payload": _Payload(str(root / "PWNED"))}, root / "malicious.pt")
+    torch.save(
+        {"format": 1, "kind": "weights", "model": {}, "config": "{}", "payload": _Payload(str(root / "PWNED"))},
+        root / "malicious.pt",
+    )
     (root / "orphan_log").mkdir()  # a run whose damaged last.pt was deleted as advised
     shutil.copy(run / "log.jsonl", root / "orphan_log" / "log.jsonl")
     (root / "evil_run").mkdir()
@@ -69,7 +77,9 @@ def _edit_json(path: Path, change) -> None:
 
 
 def _nan_pose(root):
-    _edit_json(_scene_json(root, "scene_gt.json"), lambda r: r["0"][0].__setitem__("cam_t_m2c", [float("nan"), 0.0, 700.0]))
+    _edit_json(
+        _scene_json(root, "scene_gt.json"), lambda r: r["0"][0].__setitem__("cam_t_m2c", [float("nan"), 0.0, 700.0])
+    )
 
 
 def _negative_focal(root):
@@ -78,19 +88,29 @@ def _negative_focal(root):
 
 CORRUPTIONS = {
     "nan_pose": _nan_pose,
-    "flung_pose": lambda root: _edit_json(_scene_json(root, "scene_gt.json"), lambda r: r["0"][0].__setitem__("cam_t_m2c", [4.7e94, 2.9e95, -3.0e96])),
+    "flung_pose": lambda root: _edit_json(
+        _scene_json(root, "scene_gt.json"), lambda r: r["0"][0].__setitem__("cam_t_m2c", [4.7e94, 2.9e95, -3.0e96])
+    ),
     "negative_focal": _negative_focal,
-    "zero_depth_scale": lambda root: _edit_json(_scene_json(root, "scene_camera.json"), lambda r: r["1"].__setitem__("depth_scale", 0)),
+    "zero_depth_scale": lambda root: _edit_json(
+        _scene_json(root, "scene_camera.json"), lambda r: r["1"].__setitem__("depth_scale", 0)
+    ),
     "gt_wrong_shape": lambda root: _scene_json(root, "scene_gt.json").write_text(json.dumps([1, 2, 3])),
     "gt_missing_key": lambda root: _edit_json(_scene_json(root, "scene_gt.json"), lambda r: r["0"][0].pop("cam_R_m2c")),
-    "gt_truncated": lambda root: _scene_json(root, "scene_gt.json").write_bytes(_scene_json(root, "scene_gt.json").read_bytes()[:50]),
-    "unknown_object": lambda root: _edit_json(_scene_json(root, "scene_gt.json"), lambda r: r["0"][0].__setitem__("obj_id", 999)),
+    "gt_truncated": lambda root: _scene_json(root, "scene_gt.json").write_bytes(
+        _scene_json(root, "scene_gt.json").read_bytes()[:50]
+    ),
+    "unknown_object": lambda root: _edit_json(
+        _scene_json(root, "scene_gt.json"), lambda r: r["0"][0].__setitem__("obj_id", 999)
+    ),
     "info_shorter": lambda root: _edit_json(_scene_json(root, "scene_gt_info.json"), lambda r: r["0"].pop()),
     "no_models_info": lambda root: (root / "models" / "models_info.json").unlink(),
     "broken_points": lambda root: next((root / "models_points").glob("*.npy")).write_bytes(b"not numpy"),
     "no_split_json": lambda root: (root / "train" / "split.json").unlink(),
     "split_json_a_list": lambda root: (root / "train" / "split.json").write_text("[]"),
-    "friction_true": lambda root: _edit_json(root / "train" / "split.json", lambda r: r["scene"].__setitem__("distractor_rolling_friction", True)),
+    "friction_true": lambda root: _edit_json(
+        root / "train" / "split.json", lambda r: r["scene"].__setitem__("distractor_rolling_friction", True)
+    ),
     "no_scene_camera": lambda root: _scene_json(root, "scene_camera.json").unlink(),
 }
 
@@ -200,7 +220,11 @@ CASES = [
 
 
 def _snapshot(root: Path) -> dict[str, str]:
-    return {str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest() for p in sorted(root.rglob("*")) if p.is_file()}
+    return {
+        str(p.relative_to(root)): hashlib.sha1(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
 
 
 @pytest.mark.parametrize("name, arguments", CASES, ids=[c[0] for c in CASES])
@@ -213,7 +237,9 @@ def test_bad_input_gets_one_error_line_and_changes_nothing(world, capsys, name, 
     assert len(lines) == 1 and lines[0].startswith("error: "), err
     assert "Traceback" not in out + err
     after = _snapshot(world)
-    assert after == before, {k: (before.get(k), after.get(k)) for k in set(before) | set(after) if before.get(k) != after.get(k)}
+    assert after == before, {
+        k: (before.get(k), after.get(k)) for k in set(before) | set(after) if before.get(k) != after.get(k)
+    }
 
 
 def test_there_are_at_least_fifty_cases():

@@ -6,7 +6,14 @@ from dataclasses import replace
 import pytest
 import torch
 
-from caret.branch_training import BranchTrainingConfig, measure_branches, own_candidates, train_branches, with_mask_head, with_unmasked_crops
+from caret.branch_training import (
+    BranchTrainingConfig,
+    measure_branches,
+    own_candidates,
+    train_branches,
+    with_mask_head,
+    with_unmasked_crops,
+)
 from caret.crop_rotation import CropRotationConfig, make_crops
 from caret.dataset import PoseDataset
 from caret.evaluate import load_model, predict
@@ -25,7 +32,9 @@ def trained(tmp_path_factory):
     data = small_dataset(root / "data", frames=4, seed=33)
     model = replace(PRESETS["smoke"].model, rotation_input="crop", translation_input="crop", segmentation="foreground",
                     crop=CropRotationConfig(crop_size=32, width=8, hidden=32))  # fmt: skip
-    config = replace(PRESETS["smoke"], model=model, rotation_loss="diameter", epochs=1, frames_per_epoch=4, batch_size=2)
+    config = replace(
+        PRESETS["smoke"], model=model, rotation_loss="diameter", epochs=1, frames_per_epoch=4, batch_size=2
+    )
     train(data, root / "init", config, progress=False)
     return data, root / "init" / "last.pt"
 
@@ -42,7 +51,11 @@ def test_own_candidates_are_matched_objects_of_the_frame(trained):
     objects = load_objects(data, "train", 10**9, 0.1)
     own, matched = own_candidates(model, objects)
     assert bool(matched.any()), "the one-epoch model finds none of the objects: the test would check nothing"
-    assert own.owners.shape == objects.owners.shape and torch.equal(own.images, objects.images) and matched.shape == (len(objects),)
+    assert (
+        own.owners.shape == objects.owners.shape
+        and torch.equal(own.images, objects.images)
+        and matched.shape == (len(objects),)
+    )
     for o in range(len(objects)):
         pixels = own.owners[objects.frame[o]] == objects.gt[o]
         assert bool(pixels.any()) == bool(matched[o])
@@ -68,7 +81,11 @@ def test_branches_learn_alone_and_the_rest_keeps_its_weights(trained, tmp_path):
     moved = [k for k, v in after["model"].items() if k.startswith(BRANCHES) and not torch.equal(before["model"][k], v)]
     assert any(k.startswith("crop_translation.") for k in moved) and any(k.startswith("crop_branch.") for k in moved)
     assert any(k.endswith("running_mean") for k in moved)
-    assert after["epoch"] == before["epoch"] and after["config"] == before["config"] and run_logs(after) == run_logs(before)
+    assert (
+        after["epoch"] == before["epoch"]
+        and after["config"] == before["config"]
+        and run_logs(after) == run_logs(before)
+    )
     assert json.loads((tmp_path / "run" / "log.json").read_text())["log"] == json.loads(json.dumps(log))
 
 
@@ -76,7 +93,9 @@ def test_an_interrupted_run_resumes_to_the_same_weights_and_log(trained, tmp_pat
     """A run stopped after some steps and resumed ends bit for bit where the uninterrupted run does, with the same
     log; a resume with other settings, a second run into the same folder, or `train --resume` there is refused."""
     data, init = trained
-    config = BranchTrainingConfig(crops=8 * 12, batch_size=8, warmup_steps=3, own_masks=0.5, eval_every=8 * 5, checkpoint_every=5)
+    config = BranchTrainingConfig(
+        crops=8 * 12, batch_size=8, warmup_steps=3, own_masks=0.5, eval_every=8 * 5, checkpoint_every=5
+    )
     go = dict(eval_split="train", progress=False, device=CPU)
     whole_log = train_branches(init, data, tmp_path / "whole", config, **go)
     train_branches(init, data, tmp_path / "split", config, stop_after=7, **go)
@@ -86,14 +105,22 @@ def test_an_interrupted_run_resumes_to_the_same_weights_and_log(trained, tmp_pat
     with pytest.raises(CheckpointError, match="--resume"):
         train_branches(init, data, tmp_path / "split", config, **go)
     with pytest.raises(CheckpointError, match="train-branches --resume"):
-        train(data, tmp_path / "split", TrainConfig.from_json(json.loads(load_checkpoint(init)["config"])), resume=True, progress=False)
+        train(
+            data,
+            tmp_path / "split",
+            TrainConfig.from_json(json.loads(load_checkpoint(init)["config"])),
+            resume=True,
+            progress=False,
+        )
     split_log = train_branches(init, data, tmp_path / "split", replace(config, checkpoint_every=3), resume=True, **go)
     strip = lambda log: [{k: v for k, v in row.items() if k != "seconds"} for row in log]  # noqa: E731
     assert strip(split_log) == strip(whole_log) and [row["steps"] for row in whole_log] == [0, 5, 10, 12]
     whole, split = _weights(tmp_path / "whole" / "last.pt"), _weights(tmp_path / "split" / "last.pt")
     assert all(torch.equal(whole[k], split[k]) for k in whole)
     assert not all(torch.equal(whole[k], v) for k, v in _weights(init).items())
-    assert train_branches(init, data, tmp_path / "split", config, resume=True, **go) == split_log  # finished: nothing to do
+    assert (
+        train_branches(init, data, tmp_path / "split", config, resume=True, **go) == split_log
+    )  # finished: nothing to do
 
 
 def test_a_resumed_run_reads_its_candidates_and_finds_them_again_if_the_file_is_broken(trained, tmp_path, monkeypatch):
@@ -103,7 +130,9 @@ def test_a_resumed_run_reads_its_candidates_and_finds_them_again_if_the_file_is_
     import caret.branch_training as branch_training
 
     data, init = trained
-    config = BranchTrainingConfig(crops=8 * 6, batch_size=8, warmup_steps=1, own_masks=0.5, eval_every=8 * 3, checkpoint_every=2)
+    config = BranchTrainingConfig(
+        crops=8 * 6, batch_size=8, warmup_steps=1, own_masks=0.5, eval_every=8 * 3, checkpoint_every=2
+    )
     go = dict(eval_split="train", progress=False, device=CPU)
     whole_log = train_branches(init, data, tmp_path / "whole", config, **go)
     for name in ("kept", "truncated", "foreign"):
@@ -158,7 +187,9 @@ def test_unmasked_crops_start_where_the_model_was_and_learn_from_the_image(train
     wide_crops, _, _ = make_crops(*args, wide.config.crop)
     assert wide_crops.shape[1] == 7 and torch.equal(wide_crops[:, :4], narrow_crops)
     mask = narrow_crops[:, 3:4]
-    assert torch.equal(wide_crops[:, 4:] * mask, narrow_crops[:, :3]) and bool((wide_crops[:, 4:] * (1 - mask)).abs().sum() > 0)
+    assert torch.equal(wide_crops[:, 4:] * mask, narrow_crops[:, :3]) and bool(
+        (wide_crops[:, 4:] * (1 - mask)).abs().sum() > 0
+    )
 
     config = BranchTrainingConfig(crops=8 * 6, batch_size=8, warmup_steps=2, own_masks=0.5, unmasked=True)
     train_branches(init, data, tmp_path / "u", config, eval_split=None, progress=False, device=CPU)
@@ -171,8 +202,28 @@ def test_unmasked_crops_start_where_the_model_was_and_learn_from_the_image(train
 def test_the_command_line_reaches_the_config():
     from caret.cli import build_parser
 
-    args = build_parser().parse_args(["train-branches", "--init", "m.pt", "--out", "r", "--crops", "640", "--own-masks", "0.5", "--parts", "rotation"])
-    assert (args.crops, args.own_masks, args.parts, args.eval_split, args.unmasked) == (640, 0.5, "rotation", "val_known", False)
+    args = build_parser().parse_args(
+        [
+            "train-branches",
+            "--init",
+            "m.pt",
+            "--out",
+            "r",
+            "--crops",
+            "640",
+            "--own-masks",
+            "0.5",
+            "--parts",
+            "rotation",
+        ]
+    )
+    assert (args.crops, args.own_masks, args.parts, args.eval_split, args.unmasked) == (
+        640,
+        0.5,
+        "rotation",
+        "val_known",
+        False,
+    )
     assert build_parser().parse_args(["train-branches", "--init", "m.pt", "--out", "r", "--unmasked"]).unmasked
 
 
@@ -191,28 +242,40 @@ def test_a_mask_head_starts_where_the_model_was_and_learns_the_true_masks(traine
     data, init = trained
     model, train_config, _ = load_model(init, CPU)
     grown, grown_config = with_mask_head(model, train_config)
-    assert grown_config.model.crop.mask_head and grown.crop_translation.mask_head is not None and grown_config.model == grown.config
+    assert (
+        grown_config.model.crop.mask_head
+        and grown.crop_translation.mask_head is not None
+        and grown_config.model == grown.config
+    )
     split = PoseDataset(data, "train", sizes=None)
     before, after = (predict(m, split, num_points=train_config.num_points, limit=2) for m in (model, grown))
     torch.testing.assert_close(after["T_est"], before["T_est"])
     with pytest.raises(ValueError, match="mask head"):
         replace(model.config, refine_masks=True)
 
-    config = BranchTrainingConfig(crops=8 * 30, batch_size=8, lr=3e-3, warmup_steps=2, own_masks=0.5, eval_every=8 * 15, mask_head=True)
+    config = BranchTrainingConfig(
+        crops=8 * 30, batch_size=8, lr=3e-3, warmup_steps=2, own_masks=0.5, eval_every=8 * 15, mask_head=True
+    )
     log = train_branches(init, data, tmp_path / "m", config, progress=False, device=CPU, eval_split="train")
     assert 0 < log[-1]["mask"] < log[1]["mask"]  # log[0]: the measurement before the first step
     assert all("mask_iou" in row for row in log[-1]["eval"].values())
     trained_model, trained_config, _ = load_model(tmp_path / "m" / "last.pt", CPU, ["model.refine_masks=true"])
     assert trained_config.model.crop.mask_head and trained_config.model.refine_masks
-    refined = predict(trained_model, split, num_points=train_config.num_points, limit=2)  # the whole reading, masks taken again
+    refined = predict(
+        trained_model, split, num_points=train_config.num_points, limit=2
+    )  # the whole reading, masks taken again
     assert refined["T_est"].shape == before["T_est"].shape and bool(torch.isfinite(refined["T_est"]).all())
 
-    objects = load_objects(data, "train", 10**9, 0.1)  # the head is scored against the truth, also at the own candidates
+    objects = load_objects(
+        data, "train", 10**9, 0.1
+    )  # the head is scored against the truth, also at the own candidates
     own, matched = own_candidates(trained_model, objects)
     at_own = matched.nonzero()[:, 0]
     against_own = measure_branches(trained_model, own, at_own)
     against_truth = measure_branches(trained_model, own, at_own, true_owners=objects.owners)
-    assert all(row["cut_mask_iou"] == 1.0 for row in against_own.values())  # its own mask channel, scored against itself
+    assert all(
+        row["cut_mask_iou"] == 1.0 for row in against_own.values()
+    )  # its own mask channel, scored against itself
     assert any(row["cut_mask_iou"] < 1.0 for row in against_truth.values())
     with pytest.raises(ValueError, match="translation"):
         BranchTrainingConfig(mask_head=True, parts=("rotation",))
@@ -240,7 +303,9 @@ def test_refined_masks_follow_the_mask_head(trained):
         blind = grown.refined_masks(batch["image"], masks, batch["K"], signature)
     assert torch.equal(blind, masks)
     found = masks.flatten(2).any(-1)
-    assert bool((sure >= masks).all()) and bool((sure.flatten(2).sum(-1)[found] > masks.flatten(2).sum(-1)[found]).all())
+    assert bool((sure >= masks).all()) and bool(
+        (sure.flatten(2).sum(-1)[found] > masks.flatten(2).sum(-1)[found]).all()
+    )
     assert not bool(sure[~found].any())
 
 
@@ -264,5 +329,9 @@ def test_a_pixel_two_refined_masks_claim_goes_to_the_likelier_slot(trained, monk
     monkeypatch.setattr(grown.crop_translation, "code_and_mask", code_and_mask)
     refined = grown.refined_masks(batch["image"], masks, batch["K"], torch.zeros(1, N, grown.config.point_features))
     assert not bool((refined[0, 0] & refined[0, 1]).any())
-    assert bool(refined[0, 0, 12:18, 12:18].all()) and bool(refined[0, 1].any()) and not bool(refined[0, 1, 12:18, 12:18].any())
+    assert (
+        bool(refined[0, 0, 12:18, 12:18].all())
+        and bool(refined[0, 1].any())
+        and not bool(refined[0, 1, 12:18, 12:18].any())
+    )
     assert not bool(refined[0, 2:].any())

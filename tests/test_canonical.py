@@ -28,7 +28,9 @@ def one_thread():
 
 def _points(category, indices, frames="prealigned", n=128):
     insts = [shapes.make_instance(category, i, frames=frames) for i in indices]
-    return torch.tensor(np.stack([i.points[:n] for i in insts])), torch.tensor(np.stack([i.T_design_obj for i in insts]))
+    return torch.tensor(np.stack([i.points[:n] for i in insts])), torch.tensor(
+        np.stack([i.T_design_obj for i in insts])
+    )
 
 
 @pytest.fixture(scope="module")
@@ -53,8 +55,7 @@ def test_cube_rotations_are_the_24_proper_ones():
 def test_fit_recovers_known_transforms_up_to_the_gauge(copies):
     points, T_shape_obj = copies
     cats = torch.zeros(4, dtype=torch.long)
-    fit = fit_canonical_transforms(points, cats, steps=150, lr=0.01, starts=24, seed=0,
-                                   T_ref_obj=T_shape_obj)
+    fit = fit_canonical_transforms(points, cats, steps=150, lr=0.01, starts=24, seed=0, T_ref_obj=T_shape_obj)
     assert torch.equal(fit.T_canon_obj[0], torch.eye(4))  # the gauge: instance 0's authoring frame
     # with T_canon_obj[0] = I, the canonical frame is obj_0: T_canon_obj[i] = T_shape_obj[0]^-1 @ T_shape_obj[i]
     expected = compose(invert_transform(T_shape_obj[0]).expand(4, 4, 4), T_shape_obj)
@@ -68,8 +69,7 @@ def test_fit_recovers_known_transforms_up_to_the_gauge(copies):
 
 def test_loss_curve_falls_on_scattered_instances():
     points, T_design_obj = _points("drill", range(4), frames="scattered")
-    fit = fit_canonical_transforms(points, torch.zeros(4, dtype=torch.long), steps=60, seed=0,
-                                   T_ref_obj=T_design_obj)
+    fit = fit_canonical_transforms(points, torch.zeros(4, dtype=torch.long), steps=60, seed=0, T_ref_obj=T_design_obj)
     identity = float(canonical_loss(points, torch.eye(4).expand(4, 4, 4), torch.zeros(4, dtype=torch.long)))
     assert fit.loss[-1] < fit.loss[0] and fit.final_loss < 0.2 * identity
     assert fit.alignment_error[-1] < 0.03  # within 3 cm of the design frame's alignment, up to the gauge

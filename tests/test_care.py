@@ -47,7 +47,11 @@ def tiny_train(**overrides) -> care.CareTrainConfig:
 def mask_hits(masks: torch.Tensor, T_cam_obj: torch.Tensor, data: care.CareData) -> torch.Tensor:
     """Per frame, the fraction of the object's points that project onto its mask grown by one pixel."""
     grown = torch.nn.functional.max_pool2d(masks[:, None].float(), 3, stride=1, padding=1)[:, 0] > 0
-    uv = project(apply_transform(T_cam_obj.double(), data.points[data.instance].double()), data.K.double()).round().long()
+    uv = (
+        project(apply_transform(T_cam_obj.double(), data.points[data.instance].double()), data.K.double())
+        .round()
+        .long()
+    )
     H, W = masks.shape[-2:]
     inside = (uv[..., 0] >= 0) & (uv[..., 0] < W) & (uv[..., 1] >= 0) & (uv[..., 1] < H)
     frame = torch.arange(len(masks))[:, None].expand_as(uv[..., 0])
@@ -65,7 +69,9 @@ def test_poses_match_the_render(data):
     torch.testing.assert_close(centres_cam, data.position.expand_as(centres_cam), atol=1e-5, rtol=0)
     assert (data.images[~data.masks] == 255).all() and data.masks.any((1, 2)).all()
     R = data.R_cam_obj.double()
-    torch.testing.assert_close(R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(R), atol=1e-5, rtol=0)
+    torch.testing.assert_close(
+        R @ R.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand_as(R), atol=1e-5, rtol=0
+    )
 
 
 def test_dataset_is_deterministic_frame_by_frame(data, folder, tmp_path):
@@ -159,7 +165,11 @@ def test_short_training_lowers_the_ploss_and_logs_the_canonical_loss_at_beta_0(d
 def test_run_or_load_trains_once_then_loads(data, tmp_path):
     config = tiny_train(epochs=1)
     first = care.run_or_load("tiny", config, data, data, root=tmp_path)
-    assert first.status == "trained" and (tmp_path / "tiny" / "result.pt").is_file() and (tmp_path / "tiny" / "log.json").is_file()
+    assert (
+        first.status == "trained"
+        and (tmp_path / "tiny" / "result.pt").is_file()
+        and (tmp_path / "tiny" / "log.json").is_file()
+    )
     second = care.run_or_load("tiny", config, data, data, root=tmp_path)
     assert second.status == "loaded" and second.log == first.log
     for (k, a), b in zip(first.model.state_dict().items(), second.model.state_dict().values()):

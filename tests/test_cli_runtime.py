@@ -47,7 +47,9 @@ def test_quickstart_smoke_end_to_end(tmp_path, train):
     if not train and not SHIPPED_CHECKPOINT.exists():
         pytest.fail(f"{SHIPPED_CHECKPOINT} is missing: it is committed with the repository")
     env = dict(os.environ, CARET_SMOKE="1")
-    args = [sys.executable, "-m", "caret", "quickstart", "--quiet", "--out", str(tmp_path)] + (["--train"] if train else [])
+    args = [sys.executable, "-m", "caret", "quickstart", "--quiet", "--out", str(tmp_path)] + (
+        ["--train"] if train else []
+    )
     done = subprocess.run(args, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     assert "ADD-S AUC" in done.stdout and "test_known" in done.stdout and "test (unknown" in done.stdout
@@ -79,9 +81,15 @@ def test_generate_offers_the_physics_settings_the_scenes_take():
     defaults = {a.dest: a.default for a in generate._actions}
     assert defaults["physics_hz"] == SceneConfig().physics_hz
     friction = next(a for a in generate._actions if a.dest == "distractor_rolling_friction")
-    assert friction.default is None and f"else {SceneConfig().distractor_rolling_friction}," in friction.help  # a split's own, else
+    assert (
+        friction.default is None and f"else {SceneConfig().distractor_rolling_friction}," in friction.help
+    )  # a split's own, else
     stored = SceneConfig(distractor_rolling_friction=-0.0).distractor_rolling_friction  # "-0" on the command line
-    assert stored == 0 and math.copysign(1.0, stored) == 1.0 and isinstance(SceneConfig(distractor_rolling_friction=0).distractor_rolling_friction, float)
+    assert (
+        stored == 0
+        and math.copysign(1.0, stored) == 1.0
+        and isinstance(SceneConfig(distractor_rolling_friction=0).distractor_rolling_friction, float)
+    )
 
 
 def test_generate_profile_finds_where_a_frames_time_goes(monkeypatch):
@@ -90,10 +98,16 @@ def test_generate_profile_finds_where_a_frames_time_goes(monkeypatch):
 
     monkeypatch.setattr(scenes, "_BODY_PARTS", {})  # as in a fresh process: earlier tests split these meshes already
 
-    report = bench.bench_generate_profile(frames=2, size=64, warmup=1, catalog=build_catalog(n_train=2, n_val=1, n_test=1))
+    report = bench.bench_generate_profile(
+        frames=2, size=64, warmup=1, catalog=build_catalog(n_train=2, n_val=1, n_test=1)
+    )
     rows = {line[:66].strip(): float(line[66:75]) for line in report.splitlines()[2:]}
     per_frame = float(report.split(" ms a frame")[0].rsplit(" ", 1)[1])
-    assert rows["settling the pile (physics)"] > 0 and rows["rendering and annotating"] > 0 and rows["writing the files, the JSON record too (fsync each)"] > 0
+    assert (
+        rows["settling the pile (physics)"] > 0
+        and rows["rendering and annotating"] > 0
+        and rows["writing the files, the JSON record too (fsync each)"] > 0
+    )
     assert rows["of which silhouettes (px_count_all, mask/)"] <= rows["rendering and annotating"]
     assert 0 < rows["of which convex parts (once per mesh and process: made or read)"] <= rows["building the bodies"]
     rest = rows["the rest (scene choice, poses, annotations, start-up)"]
@@ -180,7 +194,10 @@ def test_generate_command_writes_resumes_and_refuses_other_settings(tmp_path, ca
     assert "--instances" in capsys.readouterr().err
     assert main(["stats", "--data", str(tmp_path)]) == 0
     assert "3 frames, 12 annotated objects" in capsys.readouterr().out
-    assert main(["mosaic", "--data", str(tmp_path), "--count", "3", "--columns", "2", "--out", str(tmp_path / "m.png")]) == 0
+    assert (
+        main(["mosaic", "--data", str(tmp_path), "--count", "3", "--columns", "2", "--out", str(tmp_path / "m.png")])
+        == 0
+    )
     import cv2
 
     assert cv2.imread(str(tmp_path / "m.png")).shape == (128, 128, 3)
@@ -202,7 +219,25 @@ def test_atomic_writes_have_ordinary_permissions(tmp_path):
 
 
 def test_train_command_trains_and_resumes(tmp_path, capsys):
-    assert main(["generate", "--out", str(tmp_path / "d"), "--scenes", "4", "--workers", "1", "--catalog", "1", "1", "1", "--quiet"]) == 0
+    assert (
+        main(
+            [
+                "generate",
+                "--out",
+                str(tmp_path / "d"),
+                "--scenes",
+                "4",
+                "--workers",
+                "1",
+                "--catalog",
+                "1",
+                "1",
+                "1",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     args = ["train", "--data", str(tmp_path / "d"), "--out", str(tmp_path / "run"), "--preset", "smoke", "--quiet"]
     assert main(args + ["--stop-after", "1"]) == 0
     assert "epoch    1" in capsys.readouterr().out
@@ -210,8 +245,9 @@ def test_train_command_trains_and_resumes(tmp_path, capsys):
     assert main(args + ["--resume"]) == 0
     out = capsys.readouterr().out
     assert "epoch    2" in out and "total" in out
-    from caret.viz import plot_training_log
     import json as _json
+
+    from caret.viz import plot_training_log
 
     log = [_json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert len(plot_training_log(log).axes[0].lines) == 7
@@ -237,9 +273,12 @@ def test_own_meshes_generate_train_and_evaluate(tmp_path, capsys):
     assert main(["generate", "--split", "test_known", "--instances", "train", "--seed", "1000", *common]) == 0
     assert main(["generate", "--split", "test", "--seed", "2000", *common]) == 0
     categories = _json.loads((data / "categories.json").read_text())
-    assert sorted((c["instance_id"], c["split"]) for c in categories.values()) == [("real_my_bottle", "train"), ("real_my_camera", "test")]
+    assert sorted((c["instance_id"], c["split"]) for c in categories.values()) == [
+        ("real_my_bottle", "train"),
+        ("real_my_camera", "test"),
+    ]
     assert main(["generate", "--split", "val", *common]) == 1
-    assert "no mesh with \"split\": \"val\"" in capsys.readouterr().err
+    assert 'no mesh with "split": "val"' in capsys.readouterr().err
     assert main(["train", "--data", str(data), "--out", str(run), "--preset", "smoke", "--quiet"]) == 0
     assert main(["evaluate", "--checkpoint", str(run / "last.pt"), "--data", str(data), "--quiet"]) == 0
     report = _json.loads((run / "evaluation.json").read_text())
@@ -248,7 +287,9 @@ def test_own_meshes_generate_train_and_evaluate(tmp_path, capsys):
     import shutil
 
     moved = shutil.copytree(meshes, tmp_path / "elsewhere")  # the same meshes in another folder (another machine)
-    assert main(["generate", "--split", "train", *common[:2], "--meshes", str(moved), "--scenes", "4", *common[6:]]) == 0
+    assert (
+        main(["generate", "--split", "train", *common[:2], "--meshes", str(moved), "--scenes", "4", *common[6:]]) == 0
+    )
     assert "wrote 1 frame(s), 3 already there" in capsys.readouterr().out
     (meshes / "my_bottle.stl").write_bytes(trimesh.creation.icosphere(radius=40).export(file_type="stl"))
     assert main(["generate", "--split", "train", *common[:4], "--scenes", "5", *common[6:]]) == 1  # changed meshes

@@ -48,8 +48,12 @@ def test_caret_with_the_crop_branch_outputs_camera_rotations():
         model(images, points)
     out = model(images, points, K=K)
     assert out["R_cam_canon"].shape == (B, N, 3, 3) and out["R_crop_canon"].shape == (B, N, 1, 3, 3)
-    assert torch.allclose(out["R_cam_canon"], crop_to_camera(out["R_crop_canon"][:, :, 0], out["R_crop_cam"]), atol=1e-6)
-    assert torch.allclose(out["R_cam_canon"] @ out["R_cam_canon"].transpose(-1, -2), torch.eye(3).expand(B, N, 3, 3), atol=1e-5)
+    assert torch.allclose(
+        out["R_cam_canon"], crop_to_camera(out["R_crop_canon"][:, :, 0], out["R_crop_cam"]), atol=1e-6
+    )
+    assert torch.allclose(
+        out["R_cam_canon"] @ out["R_cam_canon"].transpose(-1, -2), torch.eye(3).expand(B, N, 3, 3), atol=1e-5
+    )
     # crops given by the caller are used as they are
     masks = torch.zeros(B, N, 128, 128, dtype=torch.bool)
     masks[:, :, 40:80, 30:90] = True
@@ -64,10 +68,21 @@ def test_crop_inputs_cut_at_given_boxes_keep_the_masks_channel():
     masks = torch.zeros(2, CONFIG.num_categories, 64, 64, dtype=torch.bool)  # at half the image's resolution
     masks[:, :, 20:40, 15:45] = True
     own = crop_inputs(images, masks, K, SMALL_CROP, repeats=2)
-    given = crop_inputs(images, masks, K, SMALL_CROP, repeats=2, boxes=torch.tensor([30.0, 40.0, 89.0, 79.0]).expand(2, CONFIG.num_categories, 4))
+    given = crop_inputs(
+        images,
+        masks,
+        K,
+        SMALL_CROP,
+        repeats=2,
+        boxes=torch.tensor([30.0, 40.0, 89.0, 79.0]).expand(2, CONFIG.num_categories, 4),
+    )
     assert all(torch.allclose(a, b) for a, b in zip(own, given))  # the masks' own boxes, in image pixels
-    away = crop_inputs(images, masks, K, SMALL_CROP, boxes=torch.tensor([0.0, 0.0, 19.0, 19.0]).expand(2, CONFIG.num_categories, 4))
-    assert not torch.allclose(away[1], own[1][:, ::2]) and away[0][:, :, 3].sum() == 0  # another place; the mask is not in it
+    away = crop_inputs(
+        images, masks, K, SMALL_CROP, boxes=torch.tensor([0.0, 0.0, 19.0, 19.0]).expand(2, CONFIG.num_categories, 4)
+    )
+    assert (
+        not torch.allclose(away[1], own[1][:, ::2]) and away[0][:, :, 3].sum() == 0
+    )  # another place; the mask is not in it
 
 
 def test_crop_config_round_trips_through_json():
@@ -98,10 +113,14 @@ def test_hypothesis_loss_follows_the_best_hypothesis():
     out = {"R": torch.stack((far, R_true), 1), "score": torch.zeros(8, 2)}
     diameter, symmetric = torch.ones(8), torch.zeros(8, dtype=torch.bool)
     loss = hypothesis_loss(out, R_true, points, diameter, symmetric, epsilon=0.0)
-    assert torch.isclose(loss, torch.tensor(2.0).log(), atol=1e-5)  # the exact hypothesis costs 0; only the scores' cross-entropy remains
+    assert torch.isclose(
+        loss, torch.tensor(2.0).log(), atol=1e-5
+    )  # the exact hypothesis costs 0; only the scores' cross-entropy remains
     assert (point_distance(far, R_true, points, diameter, symmetric) > 0.1).all()
     # symmetric objects: a turn about the symmetry axis costs (almost) nothing
-    ring = torch.stack((torch.cos(torch.arange(360.0).deg2rad()), torch.sin(torch.arange(360.0).deg2rad()), torch.zeros(360)), -1)
+    ring = torch.stack(
+        (torch.cos(torch.arange(360.0).deg2rad()), torch.sin(torch.arange(360.0).deg2rad()), torch.zeros(360)), -1
+    )
     turn = torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
     assert point_distance(turn, torch.eye(3), ring, torch.tensor(2.0), torch.tensor(True)) < 1e-3
     assert point_distance(turn, torch.eye(3), ring, torch.tensor(2.0), torch.tensor(False)) > 0.5
@@ -110,7 +129,16 @@ def test_hypothesis_loss_follows_the_best_hypothesis():
 def test_a_short_run_fits_a_tiny_set(tiny):
     """Overfitting: a few hundred steps on a dozen objects cut their median rotation error by a lot."""
     branch = CropRotationConfig(crop_size=32, width=8, hidden=64, jitter=False, inplane_deg=0.0)
-    config = LadderConfig(branch=branch, seconds=600, max_steps=250, batch_size=16, lr=3e-3, warmup_steps=20, train_frames=4, eval_every_s=1e9)
+    config = LadderConfig(
+        branch=branch,
+        seconds=600,
+        max_steps=250,
+        batch_size=16,
+        lr=3e-3,
+        warmup_steps=20,
+        train_frames=4,
+        eval_every_s=1e9,
+    )
     result = run_ladder(tiny, config, train_split="train", test_split="train", progress=False)
     objects = load_objects(tiny, "train", 4)
     assert len(objects) >= 8
@@ -167,7 +195,10 @@ def test_several_crops_per_object(tiny):
     assert crops.shape[:2] == (2, 3 * CONFIG.num_categories)
     assert not torch.allclose(R_crop_cam[:, 0], R_crop_cam[:, 1])  # each crop its own roll
     out = model.eval()(images, torch.randn(2, CONFIG.num_categories, 64, 3) * 0.05, crops=(crops, R_crop_cam, K_crop))
-    assert out["R_cam_canon"].shape == (2, CONFIG.num_categories, 3, 3) and out["R_crop_canon"].shape[1] == 3 * CONFIG.num_categories
+    assert (
+        out["R_cam_canon"].shape == (2, CONFIG.num_categories, 3, 3)
+        and out["R_crop_canon"].shape[1] == 3 * CONFIG.num_categories
+    )
 
 
 def test_crop_translation_is_decoded_and_fits_a_tiny_set(tiny):
@@ -178,7 +209,9 @@ def test_crop_translation_is_decoded_and_fits_a_tiny_set(tiny):
     model_config = replace(CONFIG, translation_input="crop")
     with pytest.raises(ValueError, match="rotation_input='crop'"):
         replace(PRESETS["smoke"].model, translation_input="crop")
-    config = replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter", lr=3e-3, point_noise_deg=0.0, camera_noise=False)
+    config = replace(
+        PRESETS["smoke"], model=model_config, rotation_loss="diameter", lr=3e-3, point_noise_deg=0.0, camera_noise=False
+    )
     batch = first_batch(tiny)
     torch.manual_seed(0)
     model = CaRET(model_config)
@@ -186,10 +219,14 @@ def test_crop_translation_is_decoded_and_fits_a_tiny_set(tiny):
     assert losses[0] > 0 and sum(losses[-10:]) / 10 < 0.5 * losses[0], losses
     points = torch.randn(2, model_config.num_categories, 64, 3) * 0.05
     out = model.eval()(batch["image"], points, K=batch["K"])
-    expected = decode_translation(out["t_code"], out["R_crop_cam"], out["K_crop"], object_extent(points), SMALL_CROP.crop_size)
+    expected = decode_translation(
+        out["t_code"], out["R_crop_cam"], out["K_crop"], object_extent(points), SMALL_CROP.crop_size
+    )
     assert torch.allclose(out["t_cam_canon"], expected, atol=1e-6)
     decoded = decode(out, batch["K"], tuple(batch["image"].shape[-2:]))
-    assert torch.equal(decoded["t_cam_canon"], out["t_cam_canon"]) and torch.allclose(decoded["depth"], out["t_cam_canon"][..., 2])
+    assert torch.equal(decoded["t_cam_canon"], out["t_cam_canon"]) and torch.allclose(
+        decoded["depth"], out["t_cam_canon"][..., 2]
+    )
     # evaluation with the crops cut at the true masks, not at the (untrained) predicted segmentation
     from caret.dataset import PoseDataset
     from caret.evaluate import predict
@@ -210,14 +247,18 @@ def test_training_crops_from_the_predicted_segmentation(tiny, monkeypatch):
     batch = first_batch(tiny)
     seen = []
     real = train_module.crop_inputs
-    monkeypatch.setattr(train_module, "crop_inputs", lambda images, masks, *a, **k: seen.append(masks) or real(images, masks, *a, **k))
+    monkeypatch.setattr(
+        train_module, "crop_inputs", lambda images, masks, *a, **k: seen.append(masks) or real(images, masks, *a, **k)
+    )
     torch.manual_seed(0)
     model = CaRET(CONFIG)
     for masks in ("true", "predicted"):
         config = replace(PRESETS["smoke"], model=CONFIG, rotation_loss="diameter", crop_masks=masks)
         assert torch.isfinite(training_step(model, batch, config, torch.Generator().manual_seed(0)).loss)
     true, predicted = seen
-    assert true.shape[-1] == batch["image"].shape[-1] and predicted.shape[-1] == batch["image"].shape[-1] // 2  # the segmentation's grid
+    assert (
+        true.shape[-1] == batch["image"].shape[-1] and predicted.shape[-1] == batch["image"].shape[-1] // 2
+    )  # the segmentation's grid
     assert not torch.equal(true[..., ::2, ::2], predicted)
 
 
@@ -226,7 +267,9 @@ def test_foreground_segmentation_finds_and_names_its_objects(tiny):
     each crop's category, and at test time every slot gets an object of its own (no pixel in two slots)."""
     with pytest.raises(ValueError, match="rotation_input='crop'"):
         CaretConfig(segmentation="foreground")
-    config = replace(PRESETS["smoke"], model=replace(CONFIG, segmentation="foreground"), rotation_loss="diameter", lr=3e-3)
+    config = replace(
+        PRESETS["smoke"], model=replace(CONFIG, segmentation="foreground"), rotation_loss="diameter", lr=3e-3
+    )
     torch.manual_seed(0)
     model = CaRET(config.model)
     batch = first_batch(tiny)
@@ -244,7 +287,11 @@ def test_foreground_segmentation_finds_and_names_its_objects(tiny):
     with torch.no_grad():
         out = model(batch["image"], batch["points"][:, : CONFIG.num_categories], K=batch["K"])
     for masks in ("matched", "predicted"):  # the model's own objects (labels from the truth, or from its classifier)
-        assert torch.isfinite(training_step(model.train(), batch, replace(config, crop_masks=masks), torch.Generator().manual_seed(0)).loss)
+        assert torch.isfinite(
+            training_step(
+                model.train(), batch, replace(config, crop_masks=masks), torch.Generator().manual_seed(0)
+            ).loss
+        )
     with pytest.raises(ValueError, match="segmentation='foreground'"):
         replace(PRESETS["smoke"], model=CONFIG, rotation_loss="diameter", crop_masks="matched")
     model.eval()
@@ -276,7 +323,9 @@ def test_a_no_object_class_learns_the_candidates_that_are_no_object(tiny, monkey
     candidates = torch.zeros(B, N + 2, h, w, dtype=torch.bool)
     candidates[:, 0] = labels == 0
     for b in range(B):
-        empty = F.max_pool2d((labels[b] >= 0).float()[None, None], 9, stride=1, padding=4)[0, 0] == 0  # 9 x 9 of background
+        empty = (
+            F.max_pool2d((labels[b] >= 0).float()[None, None], 9, stride=1, padding=4)[0, 0] == 0
+        )  # 9 x 9 of background
         v, u = [int(x) for x in empty.nonzero()[0]]
         candidates[b, 1, max(v - 3, 0) : v + 4, max(u - 3, 0) : u + 4] = True
     valid = candidates.flatten(2).any(-1)
@@ -317,7 +366,10 @@ def test_heat_naming_lets_the_heatmap_name_the_candidates(tiny, monkeypatch):
     logits = torch.zeros(B, N + 2, N)
     logits[:, 0, 1], logits[:, 1, 0] = 3.0, 3.0  # the classifier: candidate 0 is category 1, candidate 1 category 0
     heat = torch.full((B, N, h // 4, w // 4), -8.0)
-    heat[:, 0, 1, 1], heat[:, 1, -2, -2] = 4.0, 4.0  # the heatmap: category 0 lies in candidate 0, category 1 in candidate 1
+    heat[:, 0, 1, 1], heat[:, 1, -2, -2] = (
+        4.0,
+        4.0,
+    )  # the heatmap: category 0 lies in candidate 0, category 1 in candidate 1
     slots = {}
     for weight in (0.0, 2.0):
         model = CaRET(replace(CONFIG, segmentation="foreground", heat_naming=weight)).eval()
@@ -325,7 +377,9 @@ def test_heat_naming_lets_the_heatmap_name_the_candidates(tiny, monkeypatch):
         monkeypatch.setattr(model.crop_branch, "classify", lambda crops: logits.flatten(0, 1))
         with torch.no_grad():
             masks = model.object_masks(batch["image"], {"heatmap_logits": heat}, batch["K"], N)
-        slots[weight] = [int(masks[0, n].flatten().float().argmax()) for n in (0, 1)]  # the first pixel of each slot's mask
+        slots[weight] = [
+            int(masks[0, n].flatten().float().argmax()) for n in (0, 1)
+        ]  # the first pixel of each slot's mask
     corner, far = 2 * w + 2, (h - 10) * w + w - 10
     assert slots[0.0] == [far, corner] and slots[2.0] == [corner, far]
 
@@ -341,7 +395,11 @@ def test_split_merged_parts_two_objects_whose_votes_fused_into_one_candidate(tin
     assert N == 4
     h = w = batch["image"].shape[-1] // 2
     labels = torch.full((3, h, w), -1)
-    pairs = {0: [(0, 1)], 1: [(0, 1), (2, 3)], 2: []}  # image 0: one pair and two squares; 1: two pairs; 2: four squares
+    pairs = {
+        0: [(0, 1)],
+        1: [(0, 1), (2, 3)],
+        2: [],
+    }  # image 0: one pair and two squares; 1: two pairs; 2: four squares
     for b, fused in pairs.items():
         for n in range(N):
             if any(n in pair for pair in fused):
@@ -404,9 +462,16 @@ def test_offset_weight_scales_the_offset_loss_alone(tiny):
     for weight in (1.0, 3.0):
         torch.manual_seed(0)
         model = CaRET(config.model).train()
-        results[weight] = training_step(model, batch, replace(config, offset_weight=weight), torch.Generator().manual_seed(0))
-    assert results[1.0].terms["offset"] > 0 and results[1.0].terms == {**results[3.0].terms, "total": results[1.0].terms["total"]}
-    assert results[3.0].loss.item() - results[1.0].loss.item() == pytest.approx(2 * results[1.0].terms["offset"], rel=1e-4)
+        results[weight] = training_step(
+            model, batch, replace(config, offset_weight=weight), torch.Generator().manual_seed(0)
+        )
+    assert results[1.0].terms["offset"] > 0 and results[1.0].terms == {
+        **results[3.0].terms,
+        "total": results[1.0].terms["total"],
+    }
+    assert results[3.0].loss.item() - results[1.0].loss.item() == pytest.approx(
+        2 * results[1.0].terms["offset"], rel=1e-4
+    )
 
 
 def test_first_stage_steps_leave_the_branches_statistics_alone(tiny):
@@ -421,10 +486,17 @@ def test_first_stage_steps_leave_the_branches_statistics_alone(tiny):
     branches, first = buffers(model.crop_branch) + buffers(model.crop_translation), buffers(model.backbone)
     result = training_step(model, first_batch(tiny), config, torch.Generator().manual_seed(0), first_stage_only=True)
     result.loss.backward()
-    assert result.terms["scene"] == result.terms["translation"] == result.terms["category"] == 0 and result.terms["offset"] > 0
-    assert all(torch.equal(a, b) for a, b in zip(branches, buffers(model.crop_branch) + buffers(model.crop_translation)))
+    assert (
+        result.terms["scene"] == result.terms["translation"] == result.terms["category"] == 0
+        and result.terms["offset"] > 0
+    )
+    assert all(
+        torch.equal(a, b) for a, b in zip(branches, buffers(model.crop_branch) + buffers(model.crop_translation))
+    )
     assert not all(torch.equal(a, b) for a, b in zip(first, buffers(model.backbone)))
-    assert all(p.grad is None for p in model.crop_branch.parameters()) and model.seg_head[-1].weight.grad.abs().sum() > 0
+    assert (
+        all(p.grad is None for p in model.crop_branch.parameters()) and model.seg_head[-1].weight.grad.abs().sum() > 0
+    )
 
 
 def test_branch_steps_train_the_crop_branches_alone(tiny):
@@ -436,10 +508,23 @@ def test_branch_steps_train_the_crop_branches_alone(tiny):
     model = CaRET(model_config).train()
     result = training_step(model, first_batch(tiny), config, torch.Generator().manual_seed(0), branches_only=True)
     result.loss.backward()
-    assert result.terms["seg"] == result.terms["offset"] == result.terms["heat"] == result.terms["z"] == result.terms["canonical"] == 0
+    assert (
+        result.terms["seg"]
+        == result.terms["offset"]
+        == result.terms["heat"]
+        == result.terms["z"]
+        == result.terms["canonical"]
+        == 0
+    )
     assert min(result.terms["scene"], result.terms["translation"], result.terms["category"]) > 0
-    assert all(p.grad is None for module in (model.backbone, model.seg_head, model.pointnet, model.canonical) for p in module.parameters())
-    assert model.crop_branch.classifier.weight.grad.abs().sum() > 0 and all(p.grad is not None for p in model.crop_translation.parameters())
+    assert all(
+        p.grad is None
+        for module in (model.backbone, model.seg_head, model.pointnet, model.canonical)
+        for p in module.parameters()
+    )
+    assert model.crop_branch.classifier.weight.grad.abs().sum() > 0 and all(
+        p.grad is not None for p in model.crop_translation.parameters()
+    )
 
 
 def test_branch_epochs_keep_the_first_stage_and_the_canonical_frame(tiny, tmp_path):
@@ -452,7 +537,9 @@ def test_branch_epochs_keep_the_first_stage_and_the_canonical_frame(tiny, tmp_pa
     with pytest.raises(ValueError, match="rotation_input"):
         replace(PRESETS["smoke"], branch_epochs=1)
     model_config = replace(CONFIG, segmentation="foreground", translation_input="crop")
-    config = replace(PRESETS["smoke"], model=model_config, rotation_loss="diameter", epochs=1, frames_per_epoch=4, batch_size=2)
+    config = replace(
+        PRESETS["smoke"], model=model_config, rotation_loss="diameter", epochs=1, frames_per_epoch=4, batch_size=2
+    )
     train(tiny, tmp_path / "a", config, progress=False)
     fine_tune = replace(config, epochs=2, branch_epochs=2, true_crop_epochs=1, crop_masks="matched")
     with pytest.raises(TrainingError, match="--init"):  # a random first stage and canonical frame would stay random
@@ -473,7 +560,16 @@ def test_true_crop_epochs_come_before_the_models_own_crops(tiny, tmp_path):
     with pytest.raises(ValueError, match="true_crop_epochs"):
         replace(PRESETS["smoke"], true_crop_epochs=1)
     model = replace(CONFIG, segmentation="foreground")
-    config = replace(PRESETS["smoke"], model=model, rotation_loss="diameter", crop_masks="matched", true_crop_epochs=1, epochs=3, frames_per_epoch=2, batch_size=2)
+    config = replace(
+        PRESETS["smoke"],
+        model=model,
+        rotation_loss="diameter",
+        crop_masks="matched",
+        true_crop_epochs=1,
+        epochs=3,
+        frames_per_epoch=2,
+        batch_size=2,
+    )
     log = list(train(tiny, tmp_path / "run", config, progress=False))
     assert [row["crop_masks"] for row in log] == ["true", "matched", "matched"]
 
@@ -515,14 +611,24 @@ def test_test_rolls_read_the_medoid_rotation_and_the_mean_translation(monkeypatc
     assert out["R_crop_canon"].shape[1] == N * 4 and out["R_cam_canon"].shape == (B, N, 3, 3)
     assert torch.allclose(out["R_cam_canon"], rotation_medoid(each), atol=1e-6)
     assert ((out["R_cam_canon"][:, :, None] - each).abs().flatten(-2).amax(-1) < 1e-6).any(-1).all()  # one of them
-    t = decode_translation(out["t_code"].float(), out["R_crop_cam"], out["K_crop"], object_extent(points).repeat_interleave(4, 1), config.crop.crop_size)
+    t = decode_translation(
+        out["t_code"].float(),
+        out["R_crop_cam"],
+        out["K_crop"],
+        object_extent(points).repeat_interleave(4, 1),
+        config.crop.crop_size,
+    )
     assert torch.allclose(out["t_cam_canon"], t.unflatten(1, (N, 4)).mean(2), atol=1e-5)
     masks = torch.zeros(B, N, 128, 128, dtype=torch.bool)
     masks[:, :, 40:80, 30:90] = True
     given_crops = crop_inputs(images, masks, K, config.crop, repeats=4)
     with torch.no_grad():
         evaluated = model(images, points, crops=given_crops)
-        given = model.train()(images, points, crops=crop_inputs(images, masks, K, config.crop, torch.Generator().manual_seed(0), repeats=2))
+        given = model.train()(
+            images,
+            points,
+            crops=crop_inputs(images, masks, K, config.crop, torch.Generator().manual_seed(0), repeats=2),
+        )
     assert torch.allclose(evaluated["R_cam_canon"], rotation_medoid(_each_crop_rotation(evaluated, B, N, 4)), atol=1e-6)
     assert torch.allclose(given["R_cam_canon"], _each_crop_rotation(given, B, N, 2)[:, :, 0], atol=1e-6)
 
@@ -541,7 +647,9 @@ def test_foreground_opening_keeps_specks_out_of_the_candidates():
     labels = torch.full((1, 64, 64), -1)
     labels[0, 20:36, 20:36] = 0
     offsets, _ = centroid_offsets(labels)
-    offsets[0, :, 40:43, 40:43] = offsets[0, :, 35:36, 35:36]  # its votes land near the object's centre (too few for a candidate of its own)
+    offsets[0, :, 40:43, 40:43] = offsets[
+        0, :, 35:36, 35:36
+    ]  # its votes land near the object's centre (too few for a candidate of its own)
     out = {"seg_logits": seg, "offsets": offsets}
     found = {}
     for opening in (3, 5):
@@ -557,7 +665,9 @@ def test_rotation_medoid_ignores_a_flipped_estimate():
     base = random_rotations(6, generator=3).reshape(2, 3, 3, 3)  # (2, 3) sets' centres
     from caret.rotations import axis_angle_to_matrix
 
-    small = axis_angle_to_matrix(torch.tensor([[0.05, 0, 0], [0, 0.04, 0], [0, 0, -0.03], [3.0, 0, 0]]))  # three near, one flip
+    small = axis_angle_to_matrix(
+        torch.tensor([[0.05, 0, 0], [0, 0.04, 0], [0, 0, -0.03], [3.0, 0, 0]])
+    )  # three near, one flip
     sets = base[..., None, :, :] @ small  # (2, 3, 4, 3, 3)
     medoid = rotation_medoid(sets)
     assert medoid.shape == (2, 3, 3, 3)
@@ -575,8 +685,16 @@ def test_zmap_depth_per_category_gives_each_slot_its_own_weight():
         replace(CONFIG, translation_input="crop", zmap_depth=weights[:-1])
     with pytest.raises(ValueError, match="0 to 1"):
         replace(CONFIG, translation_input="crop", zmap_depth=(0.5,) * (N - 1) + (1.5,))
-    assert CaretConfig(**{**replace(CONFIG, translation_input="crop").__dict__, "zmap_depth": list(weights)}).zmap_depth == weights
-    assert override(PRESETS["cpu"], "model.zmap_depth=[0.5, 0.25, 0.5, 0.25]").model.zmap_depth == (0.5, 0.25, 0.5, 0.25)
+    assert (
+        CaretConfig(**{**replace(CONFIG, translation_input="crop").__dict__, "zmap_depth": list(weights)}).zmap_depth
+        == weights
+    )
+    assert override(PRESETS["cpu"], "model.zmap_depth=[0.5, 0.25, 0.5, 0.25]").model.zmap_depth == (
+        0.5,
+        0.25,
+        0.5,
+        0.25,
+    )
     torch.manual_seed(0)
     images, points, K = _random_inputs(2, N)
     masks = torch.zeros(2, N, 64, 64, dtype=torch.bool)
@@ -588,7 +706,9 @@ def test_zmap_depth_per_category_gives_each_slot_its_own_weight():
         for n, w in enumerate(weights):
             one = CaRET(replace(CONFIG, translation_input="crop", zmap_depth=w)).eval()
             one.load_state_dict(per_slot.state_dict())
-            assert torch.allclose(t[:, n], one(images, points, crops=crops, masks=masks)["t_cam_canon"][:, n], atol=1e-6)
+            assert torch.allclose(
+                t[:, n], one(images, points, crops=crops, masks=masks)["t_cam_canon"][:, n], atol=1e-6
+            )
 
 
 def test_zmap_depth_puts_the_origin_at_the_zmaps_depth_over_the_mask():
@@ -613,7 +733,9 @@ def test_zmap_depth_puts_the_origin_at_the_zmaps_depth_over_the_mask():
         b = blended(images, points, crops=crops, masks=masks)
         c = blended(images, points, crops=crops)
     assert torch.allclose(b["t_cam_canon"][..., 2], mean_depth(a["zmap"], masks), rtol=1e-5)
-    assert torch.allclose(b["t_cam_canon"] / b["t_cam_canon"][..., 2:], a["t_cam_canon"] / a["t_cam_canon"][..., 2:], atol=1e-5)
+    assert torch.allclose(
+        b["t_cam_canon"] / b["t_cam_canon"][..., 2:], a["t_cam_canon"] / a["t_cam_canon"][..., 2:], atol=1e-5
+    )
     assert torch.equal(c["t_cam_canon"], a["t_cam_canon"])
     with torch.no_grad():  # the model's own objects: their masks, found by the model, are read too
         own = blended(images, points, K=K)

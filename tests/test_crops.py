@@ -8,6 +8,7 @@ import torch
 import trimesh
 from scipy.spatial import cKDTree
 
+from caret.crop_rotation import crop_mask_target
 from caret.crops import (
     boxes_to_centres,
     camera_to_crop,
@@ -27,7 +28,6 @@ from caret.crops import (
     sample_at,
     sample_frames,
 )
-from caret.crop_rotation import crop_mask_target
 from caret.dataset import FrameStore
 from caret.geometry import apply_transform, intrinsics_matrix, project
 from caret.rotations import random_rotations
@@ -49,23 +49,37 @@ def test_ray_to_axis_takes_the_ray_to_the_optical_axis():
     R = ray_to_axis(centre, Ks)
     ray = torch.cat(((centre - 127.5) / 280.0, torch.ones(64, 1, dtype=torch.float64)), -1)
     ray = ray / ray.norm(dim=-1, keepdim=True)
-    assert torch.allclose((R @ ray[..., None])[..., 0], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(64, 3), atol=1e-12)
+    assert torch.allclose(
+        (R @ ray[..., None])[..., 0], torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(64, 3), atol=1e-12
+    )
     assert torch.allclose(R.transpose(-1, -2) @ R, torch.eye(3, dtype=torch.float64).expand(64, 3, 3), atol=1e-12)
     assert torch.allclose(torch.linalg.det(R), torch.ones(64, dtype=torch.float64))
-    assert torch.allclose(ray_to_axis(torch.tensor([127.5, 127.5], dtype=torch.float64), K), torch.eye(3, dtype=torch.float64))
+    assert torch.allclose(
+        ray_to_axis(torch.tensor([127.5, 127.5], dtype=torch.float64), K), torch.eye(3, dtype=torch.float64)
+    )
 
 
 def test_crop_translation_round_trips_and_is_scale_invariant():
     centre, side, theta, Ks = random_setup(128)
     R_crop_cam, K_crop = crop_camera(centre, side, Ks, 64, theta)
     gen = torch.Generator().manual_seed(3)
-    t = torch.cat((torch.randn(128, 2, generator=gen, dtype=torch.float64) * 0.1, 0.4 + torch.rand(128, 1, generator=gen, dtype=torch.float64)), -1)
+    t = torch.cat(
+        (
+            torch.randn(128, 2, generator=gen, dtype=torch.float64) * 0.1,
+            0.4 + torch.rand(128, 1, generator=gen, dtype=torch.float64),
+        ),
+        -1,
+    )
     extent = 0.05 + torch.rand(128, generator=gen, dtype=torch.float64) * 0.2
     code = encode_translation(t, R_crop_cam, K_crop, extent, 64)
     assert torch.allclose(decode_translation(code, R_crop_cam, K_crop, extent, 64), t, atol=1e-12)
     # a point on the crop's axis sits at the centre; twice as far, twice as big an object: the same code
     on_axis = R_crop_cam.transpose(-1, -2) @ torch.tensor([0.0, 0.0, 0.7], dtype=torch.float64)[:, None]
-    assert torch.allclose(encode_translation(on_axis[..., 0], R_crop_cam, K_crop, extent, 64)[:, :2], torch.zeros(128, 2, dtype=torch.float64), atol=1e-12)
+    assert torch.allclose(
+        encode_translation(on_axis[..., 0], R_crop_cam, K_crop, extent, 64)[:, :2],
+        torch.zeros(128, 2, dtype=torch.float64),
+        atol=1e-12,
+    )
     assert torch.allclose(encode_translation(2 * t, R_crop_cam, K_crop, 2 * extent, 64), code, atol=1e-12)
     # the offset is where the point projects in the crop, in units of the crop's side
     uv = project(((R_crop_cam @ t[..., None])[..., 0])[:, None], K_crop)[:, 0]
@@ -98,7 +112,9 @@ def test_the_crop_shows_points_where_its_camera_projects_them():
     gen = torch.Generator().manual_seed(3)
     ij = torch.randint(0, S, (n, 2), generator=gen)
     depth = 0.3 + torch.rand(n, generator=gen, dtype=torch.float64)
-    ray_crop = torch.cat(((ij.flip(-1) - (S - 1) / 2) / K_crop[:, 0, 0, None], torch.ones(n, 1, dtype=torch.float64)), -1)
+    ray_crop = torch.cat(
+        ((ij.flip(-1) - (S - 1) / 2) / K_crop[:, 0, 0, None], torch.ones(n, 1, dtype=torch.float64)), -1
+    )
     x_cam = (R_crop_cam.transpose(-1, -2) @ (ray_crop * depth[:, None])[..., None])[..., 0]
     seen = project(x_cam[:, None], Ks)[:, 0]
     looked = crop_pixels(R_crop_cam, K_crop, Ks, S)[torch.arange(n), ij[:, 0], ij[:, 1]]
@@ -115,7 +131,9 @@ def test_roll_turns_the_crop_image():
     centre = torch.tensor([[127.5, 127.5]], dtype=torch.float64)
     side = torch.tensor([64.0], dtype=torch.float64)
     plain = crop_images(image, *crop_camera(centre, side, K[None], 64), K[None], 64)
-    turned = crop_images(image, *crop_camera(centre, side, K[None], 64, torch.tensor([math.pi / 2], dtype=torch.float64)), K[None], 64)
+    turned = crop_images(
+        image, *crop_camera(centre, side, K[None], 64, torch.tensor([math.pi / 2], dtype=torch.float64)), K[None], 64
+    )
     # the crop shows the image turned by -theta: its pixel (i, j) is the plain crop's (j, S-1-i)
     assert torch.allclose(turned[0], plain[0].transpose(-1, -2).flip(-2), atol=1e-9)
     assert torch.allclose(roll(torch.tensor(math.pi / 2, dtype=torch.float64)) @ torch.tensor([1.0, 0, 0], dtype=torch.float64),
@@ -126,11 +144,15 @@ def test_sample_frames_agrees_with_grid_sample():
     gen = torch.Generator().manual_seed(6)
     bank = torch.randint(0, 256, (5, 40, 50, 3), generator=gen, dtype=torch.uint8)
     frame = torch.tensor([4, 0, 2])
-    pixels = torch.rand(3, 7, 9, 2, generator=gen, dtype=torch.float64) * torch.tensor([60.0, 50.0], dtype=torch.float64) - 5
+    pixels = (
+        torch.rand(3, 7, 9, 2, generator=gen, dtype=torch.float64) * torch.tensor([60.0, 50.0], dtype=torch.float64) - 5
+    )
     expected = sample_at(bank[frame].permute(0, 3, 1, 2).double(), pixels)
     assert torch.allclose(sample_frames(bank, frame, pixels).double(), expected, atol=1e-3)
     nearest = sample_frames(bank, frame, pixels, mode="nearest")
-    assert nearest.dtype == torch.uint8 and torch.equal(nearest.double(), sample_at(bank[frame].permute(0, 3, 1, 2).double(), pixels.round(), mode="nearest"))
+    assert nearest.dtype == torch.uint8 and torch.equal(
+        nearest.double(), sample_at(bank[frame].permute(0, 3, 1, 2).double(), pixels.round(), mode="nearest")
+    )
 
 
 def test_boxes_and_jitter():
@@ -183,11 +205,16 @@ def test_make_crops_centre_on_the_box_in_both_modes():
 
     n = 8
     gen = torch.Generator().manual_seed(5)
-    boxes = torch.tensor([[40.0, 60.0, 79.0, 89.0]], dtype=torch.float64).expand(n, 4) + torch.rand(n, 1, generator=gen, dtype=torch.float64) * 120
+    boxes = (
+        torch.tensor([[40.0, 60.0, 79.0, 89.0]], dtype=torch.float64).expand(n, 4)
+        + torch.rand(n, 1, generator=gen, dtype=torch.float64) * 120
+    )
     centre, _ = boxes_to_centres(boxes)
     rows = torch.arange(256, dtype=torch.float64)
     # channel 0 holds u, channel 1 holds v (a float bank: make_crops keeps its values): a crop shows where it looks
-    images = torch.stack((rows[None, :].expand(256, 256), rows[:, None].expand(256, 256), torch.zeros(256, 256, dtype=torch.float64)), -1)[None]
+    images = torch.stack(
+        (rows[None, :].expand(256, 256), rows[:, None].expand(256, 256), torch.zeros(256, 256, dtype=torch.float64)), -1
+    )[None]
     owners = torch.zeros(1, 256, 256, dtype=torch.int8)
     frame, gt = torch.zeros(n, dtype=torch.long), torch.zeros(n, dtype=torch.long)
     for allocentric in (True, False):
@@ -196,7 +223,9 @@ def test_make_crops_centre_on_the_box_in_both_modes():
             crops, R_crop_cam, _ = make_crops(images, owners, frame, gt, boxes, K.expand(n, 3, 3), config, generator)
             looked = crops[:, :2, 7:9, 7:9].mean((-1, -2))  # the four pixels around the crop's centre
             assert torch.allclose(looked, centre, atol=0.05), (allocentric, generator, looked - centre)
-            assert torch.allclose(R_crop_cam @ R_crop_cam.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(n, 3, 3), atol=1e-12)
+            assert torch.allclose(
+                R_crop_cam @ R_crop_cam.transpose(-1, -2), torch.eye(3, dtype=torch.float64).expand(n, 3, 3), atol=1e-12
+            )
 
 
 def test_a_crop_mask_pasted_back_lies_on_the_object_it_was_cut_from():
@@ -209,7 +238,9 @@ def test_a_crop_mask_pasted_back_lies_on_the_object_it_was_cut_from():
     owners[0, 50:80, 40:90] = 1
     K = intrinsics_matrix(120.0, 120.0, (W - 1) / 2, (H - 1) / 2, dtype=torch.float64)[None].expand(2, 3, 3)
     centre = torch.tensor([[16.5, 24.5], [64.5, 64.5]], dtype=torch.float64)
-    R_crop_cam, K_crop = crop_camera(centre, torch.tensor([56.0, 64.0], dtype=torch.float64), K, 32, torch.tensor([0.7, -2.0], dtype=torch.float64))
+    R_crop_cam, K_crop = crop_camera(
+        centre, torch.tensor([56.0, 64.0], dtype=torch.float64), K, 32, torch.tensor([0.7, -2.0], dtype=torch.float64)
+    )
 
     pixels = crop_pixels(R_crop_cam, K_crop, K, 32).reshape(2, -1, 2)
     back, ahead = image_to_crop(pixels, R_crop_cam, K_crop, K)  # the inverse of crop_pixels
@@ -217,8 +248,12 @@ def test_a_crop_mask_pasted_back_lies_on_the_object_it_was_cut_from():
     torch.testing.assert_close(back, torch.stack((u, v), -1).reshape(1, -1, 2).double().expand(2, -1, -1))
     assert bool(ahead.all())
 
-    target = crop_mask_target(owners, torch.tensor([0, 0]), torch.tensor([0, 1]), R_crop_cam, K_crop, K, 32)  # (2, 8, 8)
-    outside = (crop_pixels(R_crop_cam, K_crop, K, 32)[0, ..., 0] < -0.5).reshape(8, 4, 8, 4).all(3).all(1)  # cells wholly left of the image
+    target = crop_mask_target(
+        owners, torch.tensor([0, 0]), torch.tensor([0, 1]), R_crop_cam, K_crop, K, 32
+    )  # (2, 8, 8)
+    outside = (
+        (crop_pixels(R_crop_cam, K_crop, K, 32)[0, ..., 0] < -0.5).reshape(8, 4, 8, 4).all(3).all(1)
+    )  # cells wholly left of the image
     assert bool(outside.any()) and float(target[0][outside].abs().max()) == 0.0
     assert 0.1 < float(target[0].mean()) < 0.9 and 0.1 < float(target[1].mean()) < 0.9
 
@@ -228,6 +263,10 @@ def test_a_crop_mask_pasted_back_lies_on_the_object_it_was_cut_from():
         seen = inside[a]
         agree = ((pasted[a] > 0.5) == truth[a])[seen].double().mean()
         assert float(agree) > 0.93, (a, float(agree))
-    ones, inside = paste_crop_maps(torch.ones(2, 8, 8, dtype=torch.float64), R_crop_cam, K_crop, K, 32, (H, W), (H // 2, W // 2))
+    ones, inside = paste_crop_maps(
+        torch.ones(2, 8, 8, dtype=torch.float64), R_crop_cam, K_crop, K, 32, (H, W), (H // 2, W // 2)
+    )
     assert bool(inside.any())
-    torch.testing.assert_close(ones, inside.double(), atol=1e-6, rtol=0)  # a crop's edge cells reach its border undiluted
+    torch.testing.assert_close(
+        ones, inside.double(), atol=1e-6, rtol=0
+    )  # a crop's edge cells reach its border undiluted

@@ -13,11 +13,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-import trimesh
 import torch
+import trimesh
 
 from caret.dataset import (
-    resumed_scene,
     DatasetError,
     FrameStore,
     MixedDataset,
@@ -29,6 +28,7 @@ from caret.dataset import (
     dense_targets,
     generate,
     repair,
+    resumed_scene,
     stale_scene_files,
 )
 from caret.io import read_json, write_json
@@ -71,7 +71,9 @@ def test_bop_layout(reference):
     assert {"obj_id", "cam_R_m2c", "cam_t_m2c"} <= set(gt["0"][0])
     info = json.loads((reference / "models" / "models_info.json").read_text())
     assert len(info) == 16 and all(v["diameter"] > 20 for v in info.values())  # millimetres
-    bottles = [k for k, c in json.loads((reference / "categories.json").read_text()).items() if c["category"] == "bottle"]
+    bottles = [
+        k for k, c in json.loads((reference / "categories.json").read_text()).items() if c["category"] == "bottle"
+    ]
     assert all("symmetries_continuous" in info[k] for k in bottles)
     assert (reference / "models" / "obj_000001.ply").stat().st_size > 1000
     camera = json.loads((reference / "camera.json").read_text())
@@ -158,7 +160,9 @@ def test_other_settings_are_refused(reference, tmp_path):
     with pytest.raises(DatasetError, match="seed: 3 on disk, 4 asked for"):
         generate(tmp_path / "d", other, N, catalog=CATALOG, workers=1, progress=False)
     with pytest.raises(DatasetError, match="catalog.n_train"):
-        generate(tmp_path / "d", SPEC, N, catalog=build_catalog(n_train=3, n_val=1, n_test=1), workers=1, progress=False)
+        generate(
+            tmp_path / "d", SPEC, N, catalog=build_catalog(n_train=3, n_val=1, n_test=1), workers=1, progress=False
+        )
     with pytest.raises(DatasetError, match="scene.width: 96 on disk, 256 asked for"):
         FrameStore(tmp_path / "d", "train", expect={"scene": {"width": 256}})
     assert len(FrameStore(tmp_path / "d", "train", expect={"scene": {"width": 96}, "seed": 3})) == N  # partial is fine
@@ -178,7 +182,9 @@ def test_a_split_written_before_later_scene_fields_still_resumes(reference, tmp_
     old = SplitSpec.from_json(record)
     assert old.scene.physics_hz == 240 and old.scene.distractor_rolling_friction == 0.005
     assert generate(tmp_path / "d", old, N, catalog=CATALOG, workers=1, progress=False).skipped == N
-    faster = SplitSpec("train", "train", seed=3, frames_per_scene=4, scene=dataclasses.replace(old.scene, physics_hz=120))
+    faster = SplitSpec(
+        "train", "train", seed=3, frames_per_scene=4, scene=dataclasses.replace(old.scene, physics_hz=120)
+    )
     with pytest.raises(DatasetError, match="scene.physics_hz: 240 on disk, 120 asked for"):
         generate(tmp_path / "d", faster, N, catalog=CATALOG, workers=1, progress=False)
     with pytest.raises(DatasetError, match="scene.distractor_rolling_friction: 0.005 on disk, 0.02 asked for"):
@@ -253,7 +259,9 @@ def test_an_object_the_physics_flung_away_is_refused_on_reading(reference, tmp_p
     gt = json.loads(path.read_text())
     gt["0"][0]["cam_t_m2c"] = [4.7e94, 2.9e95, -3.0e96]  # millimetres, as BOP writes them
     path.write_text(json.dumps(gt))
-    with pytest.raises(DatasetError, match=r"000000, frame 0: .*lies 3\.01e\+93 m from the camera.*delete this frame's frame_gt"):
+    with pytest.raises(
+        DatasetError, match=r"000000, frame 0: .*lies 3\.01e\+93 m from the camera.*delete this frame's frame_gt"
+    ):
         FrameStore(root, "train")
 
 
@@ -317,7 +325,9 @@ def test_read_back_poses_and_masks_agree(reference):
             uv = x[:, :2] / x[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
             in_image = (uv > -0.5).all(1) & (uv[:, 0] < 95.5) & (uv[:, 1] < 95.5)  # objects may be cut by the border
             bx, by, bw, bh = a.bbox_visib
-            inside = (uv[:, 0] > bx - 1.5) & (uv[:, 0] < bx + bw + 1.5) & (uv[:, 1] > by - 1.5) & (uv[:, 1] < by + bh + 1.5)
+            inside = (
+                (uv[:, 0] > bx - 1.5) & (uv[:, 0] < bx + bw + 1.5) & (uv[:, 1] > by - 1.5) & (uv[:, 1] < by + bh + 1.5)
+            )
             assert inside[in_image].mean() > 0.98
             checked += 1
     assert checked >= 3
@@ -328,7 +338,11 @@ def test_read_back_poses_and_masks_agree(reference):
 def test_pose_dataset_sample(reference):
     ds = PoseDataset(reference, "train")
     s = ds[1]
-    assert s["image"].shape == (3, 96, 96) and s["image"].dtype == torch.float32 and 0 <= s["image"].min() <= s["image"].max() <= 1
+    assert (
+        s["image"].shape == (3, 96, 96)
+        and s["image"].dtype == torch.float32
+        and 0 <= s["image"].min() <= s["image"].max() <= 1
+    )
     assert s["seg"].shape == (128, 128) and s["zmap"].shape == (4, 64, 64) and s["heatmap"].shape == (4, 32, 32)
     assert s["valid"].sum() == 4 and sorted(s["category"].tolist()) == [1, 2, 3, 4]
     assert s["points"].shape[:2] == (4, 1024)
@@ -404,7 +418,9 @@ def _stall_once(marker: Path, frame: int):
 def test_a_stalled_worker_is_replaced_and_the_frames_are_the_same(reference, tmp_path, monkeypatch):
     from caret import dataset
 
-    monkeypatch.setattr(dataset, "render_frame_k", _stall_once(tmp_path / "stalled", frame=2))  # forked workers inherit it
+    monkeypatch.setattr(
+        dataset, "render_frame_k", _stall_once(tmp_path / "stalled", frame=2)
+    )  # forked workers inherit it
     out = tmp_path / "d"
     report = generate(out, SPEC, N, catalog=CATALOG, workers=2, progress=False, frame_timeout=8)
     assert (tmp_path / "stalled").exists() and report.restarts == 1 and report.written == N

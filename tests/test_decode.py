@@ -1,7 +1,5 @@
 """caret.decode on synthetic network outputs with known answers."""
 
-import math
-
 import pytest
 import torch
 

@@ -10,13 +10,13 @@ import torch.nn.functional as F
 
 from caret.cli import main
 from caret.dataset import PoseDataset, SplitSpec, TargetSizes, dense_targets, generate
+from caret.errors import CaretError
 from caret.evaluate import ROTATION_BINS, evaluate, format_report, predict, rows_from_outputs, summarise
 from caret.geometry import invert_transform, make_transform, translation_of
 from caret.rotations import random_rotations
 from caret.scenes import SceneConfig
 from caret.shapes import CATEGORIES, build_catalog
-from caret.errors import CaretError
-from caret.train import PRESETS, CheckpointError, gather_slots, category_slots, train
+from caret.train import PRESETS, CheckpointError, category_slots, gather_slots, train
 
 N = len(CATEGORIES)
 
@@ -24,7 +24,13 @@ N = len(CATEGORIES)
 @pytest.fixture(scope="module")
 def data(tmp_path_factory):
     root = tmp_path_factory.mktemp("evaluate_data")
-    spec = SplitSpec("test_known", "train", seed=7, frames_per_scene=100, scene=SceneConfig(width=128, height=128, focal=140.0, distractors=0))
+    spec = SplitSpec(
+        "test_known",
+        "train",
+        seed=7,
+        frames_per_scene=100,
+        scene=SceneConfig(width=128, height=128, focal=140.0, distractors=0),
+    )
     generate(root, spec, 4, catalog=build_catalog(n_train=2, n_val=1, n_test=1), workers=1, progress=False)
     return root
 
@@ -42,7 +48,14 @@ def _oracle_outputs(batch, T_canon_obj):
     origins = translation_of(batch["T_cam_obj"]).double().clone()
     origins.scatter_(1, index[..., None].expand(-1, -1, 3), translation_of(T_cam_canon))
     H = batch["image"].shape[-1]
-    targets = dense_targets(batch["instance_mask"].long(), batch["category"], origins, batch["K"].double(), num_categories=N, sizes=TargetSizes(H // 2, H // 4, H // 8))
+    targets = dense_targets(
+        batch["instance_mask"].long(),
+        batch["category"],
+        origins,
+        batch["K"].double(),
+        num_categories=N,
+        sizes=TargetSizes(H // 2, H // 4, H // 8),
+    )
     return {
         "seg_logits": F.one_hot(targets["seg"], N + 1).permute(0, 3, 1, 2).float() * 10,
         "zmap": targets["zmap"].float(),
@@ -57,7 +70,10 @@ def test_oracle_outputs_give_the_true_poses(data):
     B = batch["image"].shape[0]
     generator = torch.Generator().manual_seed(0)
     # a known canonical transform per (frame, category): a rotation and a 2 cm shift of the origin
-    T_canon_obj = make_transform(random_rotations(B * N, generator=generator, dtype=torch.float64).reshape(B, N, 3, 3), torch.full((B, N, 3), 0.02, dtype=torch.float64))
+    T_canon_obj = make_transform(
+        random_rotations(B * N, generator=generator, dtype=torch.float64).reshape(B, N, 3, 3),
+        torch.full((B, N, 3), 0.02, dtype=torch.float64),
+    )
     rows = rows_from_outputs(_oracle_outputs(batch, T_canon_obj), batch, N)
     assert len(rows["category"]) == int(category_slots(batch["category"], N)[1].sum()) > 0
     # rotation and the substituted translation are exact
@@ -131,8 +147,32 @@ def test_evaluate_checkpoint_and_cli(data, tmp_path, capsys):
 
     out = tmp_path / "report.json"
     figures = tmp_path / "figures"
-    assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "test_known", "--out", str(out), "--quiet", "--figures", str(figures), "--figure-prefix", "m_"]) == 0
-    assert sorted(p.name for p in figures.iterdir()) == ["m_pixel_accuracy.png", "m_rotation_errors.png", "m_training_log.png"]
+    assert (
+        main(
+            [
+                "evaluate",
+                "--checkpoint",
+                str(checkpoint),
+                "--data",
+                str(data),
+                "--splits",
+                "test_known",
+                "--out",
+                str(out),
+                "--quiet",
+                "--figures",
+                str(figures),
+                "--figure-prefix",
+                "m_",
+            ]
+        )
+        == 0
+    )
+    assert sorted(p.name for p in figures.iterdir()) == [
+        "m_pixel_accuracy.png",
+        "m_rotation_errors.png",
+        "m_training_log.png",
+    ]
     stored = json.loads(out.read_text())
     assert stored["splits"]["test_known"]["all"]["n"] == split["all"]["n"]
     stored["splits"]["test_known"]["all"]["median_axis_deg"] = None  # strict JSON's NaN
@@ -140,14 +180,30 @@ def test_evaluate_checkpoint_and_cli(data, tmp_path, capsys):
     assert "ADD-S AUC" in capsys.readouterr().out
     assert main(["evaluate", "--checkpoint", str(tmp_path / "missing.pt"), "--data", str(data), "--quiet"]) == 1
     assert "does not exist" in capsys.readouterr().err
-    assert main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "nosuchsplit", "--quiet"]) == 1
+    assert (
+        main(["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "nosuchsplit", "--quiet"])
+        == 1
+    )
 
 
 def test_exported_weights(data, tmp_path):
     config = dataclasses.replace(PRESETS["smoke"], epochs=1, frames_per_epoch=4, camera_noise=False)
     train(data, tmp_path / "run", config, split="test_known", progress=False)
     shipped = tmp_path / "shipped" / "model.pt"
-    assert main(["export", "--checkpoint", str(tmp_path / "run" / "last.pt"), "--out", str(shipped), "--command-line", "python -m caret train"]) == 0
+    assert (
+        main(
+            [
+                "export",
+                "--checkpoint",
+                str(tmp_path / "run" / "last.pt"),
+                "--out",
+                str(shipped),
+                "--command-line",
+                "python -m caret train",
+            ]
+        )
+        == 0
+    )
     meta = json.loads(shipped.with_suffix(".json").read_text())
     assert meta["command"] == "python -m caret train" and meta["epoch"] == 1 and meta["config"]["seed"] == config.seed
     assert shipped.stat().st_size < 0.6 * (tmp_path / "run" / "last.pt").stat().st_size  # no optimizer, bf16
@@ -206,7 +262,9 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     assert _INFERENCE_FIELDS == INFERENCE_FIELDS
     model = dataclasses.replace(PRESETS["smoke"].model, rotation_input="crop", translation_input="crop", segmentation="foreground",
                                 crop=CropRotationConfig(crop_size=32, width=8, hidden=32))  # fmt: skip
-    config = dataclasses.replace(PRESETS["smoke"], model=model, rotation_loss="diameter", epochs=1, frames_per_epoch=4, camera_noise=False)
+    config = dataclasses.replace(
+        PRESETS["smoke"], model=model, rotation_loss="diameter", epochs=1, frames_per_epoch=4, camera_noise=False
+    )
     train(data, tmp_path / "run", config, split="test_known", progress=False)
     checkpoint = tmp_path / "run" / "last.pt"
     assert load_model(checkpoint, torch.device("cpu"))[0].config.heat_naming == 0.0
@@ -222,17 +280,23 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     matched = dataclasses.replace(config, crop_masks="matched")  # its crops are cut at its own candidates
     state["config"] = json.dumps(matched.to_json())
     torch.save(state, tmp_path / "matched.pt")
-    load_checkpoint(tmp_path / "matched.pt", inference_override(matched, "model.heat_naming=2"))  # the naming it does not read
+    load_checkpoint(
+        tmp_path / "matched.pt", inference_override(matched, "model.heat_naming=2")
+    )  # the naming it does not read
     with pytest.raises(CheckpointError, match=r"differs in \['model.foreground_opening'\]"):
         load_checkpoint(tmp_path / "matched.pt", inference_override(matched, "model.foreground_opening=5"))
     load_checkpoint(checkpoint, inference_override(config, "model.foreground_opening=5"))  # true-mask crops only
-    named = dataclasses.replace(config, naming_epochs=1, model=dataclasses.replace(model, crop=dataclasses.replace(model.crop, namer=True)))
+    named = dataclasses.replace(
+        config, naming_epochs=1, model=dataclasses.replace(model, crop=dataclasses.replace(model.crop, namer=True))
+    )
     state["config"] = json.dumps(named.to_json())  # true-mask crops, but naming epochs on its own candidates
     torch.save(state, tmp_path / "named.pt")
     with pytest.raises(CheckpointError, match=r"differs in \['model.foreground_opening'\]"):
         load_checkpoint(tmp_path / "named.pt", inference_override(named, "model.foreground_opening=5"))
     assert load_model(checkpoint, torch.device("cpu"), ["model.foreground_opening=5"])[0].config.foreground_opening == 5
-    load_checkpoint(tmp_path / "matched.pt", inference_override(matched, "model.split_merged=true"))  # it names no objects
+    load_checkpoint(
+        tmp_path / "matched.pt", inference_override(matched, "model.split_merged=true")
+    )  # it names no objects
     with pytest.raises(CheckpointError, match=r"differs in \['model.split_merged'\]"):
         load_checkpoint(tmp_path / "predicted.pt", inference_override(predicted, "model.split_merged=true"))
     assert load_model(checkpoint, torch.device("cpu"), ["model.split_merged=true"])[0].config.split_merged
@@ -251,7 +315,18 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     with pytest.raises(CaretError, match="expected float"):  # a bad value is named first, whatever the model
         inference_override(PRESETS["smoke"], 'model.heat_naming="abc"')
     report = tmp_path / "report.json"
-    args = ["evaluate", "--checkpoint", str(checkpoint), "--data", str(data), "--splits", "test_known", "--quiet", "--out", str(report)]
+    args = [
+        "evaluate",
+        "--checkpoint",
+        str(checkpoint),
+        "--data",
+        str(data),
+        "--splits",
+        "test_known",
+        "--quiet",
+        "--out",
+        str(report),
+    ]
     assert main([*args, "--set", "model.heat_naming=2"]) == 0
     assert json.loads(report.read_text())["config"]["model"]["heat_naming"] == 2.0
     capsys.readouterr()
@@ -276,5 +351,19 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     with pytest.raises(CheckpointError, match="another version of caret"):
         load_model(tmp_path / "future.pt", torch.device("cpu"))
     capsys.readouterr()
-    assert main(["export", "--checkpoint", str(tmp_path / "future.pt"), "--out", str(tmp_path / "f" / "m.pt"), "--no-check", "--set", "model.heat_naming=1"]) == 1
+    assert (
+        main(
+            [
+                "export",
+                "--checkpoint",
+                str(tmp_path / "future.pt"),
+                "--out",
+                str(tmp_path / "f" / "m.pt"),
+                "--no-check",
+                "--set",
+                "model.heat_naming=1",
+            ]
+        )
+        == 1
+    )
     assert "another version of caret" in capsys.readouterr().err

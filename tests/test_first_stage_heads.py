@@ -80,7 +80,9 @@ def test_init_adds_a_new_head_to_a_trained_model_and_first_stage_epochs_leave_th
     log = train(tiny, tmp_path / "headed", staged, progress=False, init=tmp_path / "base" / "last.pt")
     after = load_checkpoint(tmp_path / "headed" / "last.pt")["model"]
     assert {k for k in after if k not in before} == {k for k in after if k.startswith(head + ".")} != set()
-    assert all(torch.equal(v, after[k]) for k, v in before.items() if k.startswith(("crop_branch.", "crop_translation.")))
+    assert all(
+        torch.equal(v, after[k]) for k, v in before.items() if k.startswith(("crop_branch.", "crop_translation."))
+    )
     assert log[-1]["loss_centre" if head == "centre_head" else "loss_offset"] > 0
     if head == "fine_head":  # its last layer, zero at the start, has learned
         assert after["fine_head.refine.4.weight"].abs().sum() > 0

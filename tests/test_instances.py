@@ -4,8 +4,19 @@ import pytest
 import torch
 
 from caret.instances import (
-    OFFSET_UNIT, assign_slots, assignment_score, centre_peaks, centre_targets, centre_votes, centroid_offsets, foreground_mask, group_instances,
-    heatmap_scores, match_to_truth, split_alternatives, split_in_two,
+    OFFSET_UNIT,
+    assign_slots,
+    assignment_score,
+    centre_peaks,
+    centre_targets,
+    centre_votes,
+    centroid_offsets,
+    foreground_mask,
+    group_instances,
+    heatmap_scores,
+    match_to_truth,
+    split_alternatives,
+    split_in_two,
 )
 
 
@@ -35,7 +46,9 @@ def test_offsets_point_at_each_objects_centroid():
 def test_touching_objects_come_apart_from_their_votes():
     labels = touching_blocks()
     offsets, valid = centroid_offsets(labels)
-    noisy = offsets + 0.5 / OFFSET_UNIT * torch.randn(offsets.shape, generator=torch.Generator().manual_seed(0))  # half a pixel
+    noisy = offsets + 0.5 / OFFSET_UNIT * torch.randn(
+        offsets.shape, generator=torch.Generator().manual_seed(0)
+    )  # half a pixel
     masks, found = group_instances(valid, noisy * valid[:, None], count=5, cell=2)
     assert masks.shape == (1, 5, 48, 48) and found.sum() == 3  # three objects, not one per component
     for j in range(3):
@@ -48,7 +61,9 @@ def test_touching_objects_come_apart_from_their_votes():
 def test_centre_targets_peak_at_each_objects_visible_centroid():
     target = centre_targets(touching_blocks(), sigma=2.0)
     assert target.shape == (1, 1, 48, 48) and float(target.max()) == 1.0
-    peaks = (target[0, 0] == 1).nonzero().tolist()  # (v, u): the centroids (9.5, 14.5), (20.5, 14.5), (38.5, 38.5) rounded
+    peaks = (
+        (target[0, 0] == 1).nonzero().tolist()
+    )  # (v, u): the centroids (9.5, 14.5), (20.5, 14.5), (38.5, 38.5) rounded
     assert sorted(peaks) == sorted([[14, 10], [14, 20], [38, 38]])  # round half to even
     assert abs(float(target[0, 0, 14, 12]) - float(torch.exp(torch.tensor(-4.0 / 8.0)))) < 1e-6  # 2 pixels from a peak
     assert float(centre_targets(torch.full((2, 8, 8), -1), 2.0).abs().sum()) == 0.0  # no objects, no centres
@@ -120,10 +135,14 @@ def test_assign_slots_is_one_to_one_and_prefers_the_classifier():
     index, found = assign_slots(logits, torch.tensor([[False, False, False]]), slots=3)
     assert not found.any()
     # a "no object" class last: with more candidates than slots, one that is most likely no object is left out
-    with_none = torch.tensor([[[2.0, 0.0, 5.0], [1.0, 0.0, -5.0], [0.0, 3.0, -5.0]]])  # candidate 0 looks like 0 but is no object
+    with_none = torch.tensor(
+        [[[2.0, 0.0, 5.0], [1.0, 0.0, -5.0], [0.0, 3.0, -5.0]]]
+    )  # candidate 0 looks like 0 but is no object
     index, found = assign_slots(with_none, torch.ones(1, 3, dtype=torch.bool), slots=2)
     assert index.shape == (1, 2) and index.tolist() == [[1, 2]] and found.all()
-    assert assign_slots(with_none[..., :2], torch.ones(1, 3, dtype=torch.bool), slots=2)[0].tolist() == [[0, 2]]  # without it: taken
+    assert assign_slots(with_none[..., :2], torch.ones(1, 3, dtype=torch.bool), slots=2)[0].tolist() == [
+        [0, 2]
+    ]  # without it: taken
 
 
 def test_heatmap_scores_read_each_categorys_heatmap_inside_each_candidate():
@@ -147,13 +166,17 @@ def test_assign_slots_adds_other_cues_to_the_classifier():
     logits = torch.tensor([[[2.0, 1.0], [2.0, 1.5]]])  # both candidates look like category 0, the second a bit like 1
     index, _ = assign_slots(logits, torch.ones(1, 2, dtype=torch.bool), slots=2)
     assert index.tolist() == [[0, 1]]
-    heat = torch.tensor([[[-5.0, 0.0], [0.0, -5.0]]])  # the heatmap says: candidate 0 is category 1, candidate 1 category 0
+    heat = torch.tensor(
+        [[[-5.0, 0.0], [0.0, -5.0]]]
+    )  # the heatmap says: candidate 0 is category 1, candidate 1 category 0
     index, _ = assign_slots(logits, torch.ones(1, 2, dtype=torch.bool), slots=2, extra=heat)
     assert index.tolist() == [[1, 0]]
     # with a "no object" class: the cue adds to the N categories' log-probabilities (softmax over N + 1)
     with_none = torch.tensor([[[2.0, 1.0, 0.0], [2.0, 1.5, 0.0], [0.0, 0.0, 0.0]]])
     assert assign_slots(with_none, torch.ones(1, 3, dtype=torch.bool), slots=2)[0].tolist() == [[0, 1]]
-    index, _ = assign_slots(with_none, torch.ones(1, 3, dtype=torch.bool), slots=2, extra=torch.cat((heat, torch.full((1, 1, 2), -9.0)), 1))
+    index, _ = assign_slots(
+        with_none, torch.ones(1, 3, dtype=torch.bool), slots=2, extra=torch.cat((heat, torch.full((1, 1, 2), -9.0)), 1)
+    )
     assert index.tolist() == [[1, 0]]
 
 
@@ -222,14 +245,18 @@ def test_split_in_two_parts_two_objects_whose_votes_fused():
     pair = candidates[0][(candidates[0] & (labels[0] == 0)).flatten(1).any(1)][0]
     part = split_in_two(centre_votes(shrunk)[0], pair)
     assert (part <= pair).all() and part.any() and (pair & ~part).any()
-    ious = [float((p & (labels[0] == j)).sum() / (p | (labels[0] == j)).sum()) for p in (part, pair & ~part) for j in (0, 1)]
+    ious = [
+        float((p & (labels[0] == j)).sum() / (p | (labels[0] == j)).sum()) for p in (part, pair & ~part) for j in (0, 1)
+    ]
     assert max(ious[0], ious[1]) > 0.95 and max(ious[2], ious[3]) > 0.95  # each part is one object
     exact, _ = centroid_offsets(labels)
     assert not split_in_two(centre_votes(exact)[0], labels[0] == 0).any()  # one object's votes agree: no split
     short = centre_votes(exact * 0.8)[0]  # one object's votes a little short: they spread over 2 pixels
     assert split_in_two(short, labels[0] == 0).any()  # 2-means parts any spread...
     assert not split_in_two(short, labels[0] == 0, min_separation=2.5).any()  # ...into means under 2.5 pixels apart
-    assert torch.equal(split_in_two(centre_votes(shrunk)[0], pair, min_separation=2.5), part)  # two objects' are farther
+    assert torch.equal(
+        split_in_two(centre_votes(shrunk)[0], pair, min_separation=2.5), part
+    )  # two objects' are farther
 
 
 def test_split_alternatives_split_each_candidate_of_an_image_short_of_objects():
@@ -239,11 +266,19 @@ def test_split_alternatives_split_each_candidate_of_an_image_short_of_objects():
     alternatives, ok, image = split_alternatives(candidates, found, votes, torch.tensor([True]), min_part=10)
     assert image.tolist() == [0, 0] and ok.sum(1).tolist() == [3, 3]  # both candidates split, each gives 3 candidates
     for alternative in alternatives:
-        assert torch.equal(alternative.any(0), candidates[0].any(0)) and not (alternative.sum(0) > 1).any()  # the same pixels, parted
-    assert len(split_alternatives(candidates, found, votes, torch.tensor([True]), min_part=70)[2]) == 1  # the square's halves are too small
-    assert len(split_alternatives(candidates, found, votes, torch.tensor([False]), min_part=10)[2]) == 0  # an image not asked for
+        assert (
+            torch.equal(alternative.any(0), candidates[0].any(0)) and not (alternative.sum(0) > 1).any()
+        )  # the same pixels, parted
+    assert (
+        len(split_alternatives(candidates, found, votes, torch.tensor([True]), min_part=70)[2]) == 1
+    )  # the square's halves are too small
+    assert (
+        len(split_alternatives(candidates, found, votes, torch.tensor([False]), min_part=10)[2]) == 0
+    )  # an image not asked for
     full = torch.ones_like(found)
-    assert len(split_alternatives(candidates, full, votes, torch.tensor([True]), min_part=10)[2]) == 0  # no empty row to put a part in
+    assert (
+        len(split_alternatives(candidates, full, votes, torch.tensor([True]), min_part=10)[2]) == 0
+    )  # no empty row to put a part in
 
 
 def test_assignment_score_sums_the_chosen_pairs_log_probabilities():

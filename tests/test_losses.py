@@ -55,7 +55,9 @@ def test_sloss_at_most_ploss_and_equal_gradient_to_brute_force():
 
 def test_scene_loss_uses_sloss_only_for_symmetric():
     points = ring_cylinder().expand(2, -1, -1)
-    T_true = make_transform(torch.eye(3, dtype=torch.float64).expand(2, 3, 3), torch.tensor([0.0, 0, 1], dtype=torch.float64))
+    T_true = make_transform(
+        torch.eye(3, dtype=torch.float64).expand(2, 3, 3), torch.tensor([0.0, 0, 1], dtype=torch.float64)
+    )
     T_pred = T_true.clone()
     T_pred[:, :3, :3] = axis_angle_to_matrix(Z * (2 * math.pi / 36))
     losses = scene_loss(T_pred, T_true, points, symmetric=torch.tensor([True, False]))
@@ -65,11 +67,17 @@ def test_scene_loss_uses_sloss_only_for_symmetric():
 def _category_batch(seed, n_per_category=3, categories=(0, 1), points=64):
     """Instances with scattered authoring frames: each is one canonical shape per category, seen from T_obj_canon."""
     gen = torch.Generator().manual_seed(seed)
-    shapes = {c: torch.randn(points, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.1, 0.05, 0.02]) for c in categories}
+    shapes = {
+        c: torch.randn(points, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.1, 0.05, 0.02])
+        for c in categories
+    }
     cats, obj_points, T_canon_obj = [], [], []
     for c in categories:
         for _ in range(n_per_category):
-            T_obj_canon = make_transform(random_rotations((), generator=gen, dtype=torch.float64), torch.randn(3, generator=gen, dtype=torch.float64) * 0.1)
+            T_obj_canon = make_transform(
+                random_rotations((), generator=gen, dtype=torch.float64),
+                torch.randn(3, generator=gen, dtype=torch.float64) * 0.1,
+            )
             obj_points.append(apply_transform(T_obj_canon, shapes[c]))
             T_canon_obj.append(invert_transform(T_obj_canon))
             cats.append(c)

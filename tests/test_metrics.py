@@ -24,8 +24,12 @@ from tests.helpers import ring_cylinder
 
 def random_pose_pairs(n, seed):
     gen = torch.Generator().manual_seed(seed)
-    T_gt = make_transform(random_rotations(n, generator=gen, dtype=torch.float64), torch.randn(n, 3, generator=gen, dtype=torch.float64))
-    T_est = make_transform(random_rotations(n, generator=gen, dtype=torch.float64), torch.randn(n, 3, generator=gen, dtype=torch.float64))
+    T_gt = make_transform(
+        random_rotations(n, generator=gen, dtype=torch.float64), torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    )
+    T_est = make_transform(
+        random_rotations(n, generator=gen, dtype=torch.float64), torch.randn(n, 3, generator=gen, dtype=torch.float64)
+    )
     return T_est, T_gt
 
 
@@ -55,7 +59,9 @@ def test_adds_matches_brute_force_and_is_at_most_add():
 
 def test_adds_forgives_symmetry_add_does_not():
     points = ring_cylinder()
-    T_gt = make_transform(random_rotations(1, generator=2, dtype=torch.float64)[0], torch.tensor([0.1, -0.2, 0.9], dtype=torch.float64))
+    T_gt = make_transform(
+        random_rotations(1, generator=2, dtype=torch.float64)[0], torch.tensor([0.1, -0.2, 0.9], dtype=torch.float64)
+    )
     about_axis = axis_angle_to_matrix(torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64) * (7 * 2 * math.pi / 36))
     T_est = T_gt.clone()
     T_est[:3, :3] = T_gt[:3, :3] @ about_axis  # rotate the object about its own axis
@@ -115,7 +121,9 @@ def test_accuracy_under_and_curve():
     d = torch.tensor([0.001, 0.005, 0.011, 0.2])
     assert accuracy_under(d, diameters=0.1) == pytest.approx(0.5)
     assert accuracy_under(d, diameters=torch.tensor([0.1, 0.1, 0.2, 0.1])) == pytest.approx(0.75)
-    torch.testing.assert_close(accuracy_curve(d, torch.tensor([0.0, 0.005, 1.0])), torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64))
+    torch.testing.assert_close(
+        accuracy_curve(d, torch.tensor([0.0, 0.005, 1.0])), torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    )
 
 
 def test_rotation_and_translation_errors():
@@ -131,7 +139,11 @@ def test_rotation_and_translation_errors():
 def test_axis_angle_ignores_turns_about_the_axis():
     R_gt = random_rotations(16, generator=4, dtype=torch.float64)
     axis = torch.tensor([0.0, 0.0, 2.0], dtype=torch.float64)  # any length
-    turn = axis_angle_to_matrix(torch.rand(16, 1, dtype=torch.float64) * 6 * torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64))
+    turn = axis_angle_to_matrix(
+        torch.rand(16, 1, dtype=torch.float64) * 6 * torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64)
+    )
     assert torch.allclose(axis_angle_deg(R_gt @ turn, R_gt, axis), torch.zeros(16, dtype=torch.float64), atol=1e-5)
     tilt = axis_angle_to_matrix(torch.tensor([math.radians(37.0), 0.0, 0.0], dtype=torch.float64))
-    assert torch.allclose(axis_angle_deg(R_gt @ tilt, R_gt, axis), torch.full((16,), 37.0, dtype=torch.float64), atol=1e-9)
+    assert torch.allclose(
+        axis_angle_deg(R_gt @ tilt, R_gt, axis), torch.full((16,), 37.0, dtype=torch.float64), atol=1e-9
+    )

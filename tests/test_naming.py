@@ -176,8 +176,10 @@ def test_naming_epochs_train_on_the_candidates_labels(tiny, tmp_path, monkeypatc
     monkeypatch.setattr(CaRET, "candidates", lambda self, out, slots: _fixed_candidates(seen["batch"]))
     naming = replace(base, model=NAMER, epochs=2, naming_epochs=2)
     log = train(tiny, tmp_path / "named", naming, progress=False, init=tmp_path / "base" / "last.pt")
-    every = torch.cat([l.flatten() for l in labels])
-    assert len(labels) == 2 and bool(((every >= 0) & (every < N)).any()) and bool((every == N).any())  # objects and "no object"
+    every = torch.cat([label.flatten() for label in labels])
+    assert (
+        len(labels) == 2 and bool(((every >= 0) & (every < N)).any()) and bool((every == N).any())
+    )  # objects and "no object"
     last, category = labels[-1], seen["batch"]["category"][:, 0].long() - 1  # candidate 0 is each frame's first object
     assert torch.equal(last[:, 0][last[:, 0] >= 0], category[last[:, 0] >= 0]) and bool((last[:, 0] >= 0).any())
     assert all(row["loss_category"] > 0 for row in log)

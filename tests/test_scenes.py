@@ -54,7 +54,9 @@ def test_known_point_projects_onto_its_rendered_mask_and_depth(renderer, point, 
     projection with K, and the depth at its centre is the sphere's front, z - r. With ``offset``, the
     mesh's origin is away from its centre of mass, which pybullet treats differently."""
     cfg, K = renderer.config, renderer.config.intrinsics
-    T_world_cam = look_at(np.array([0.3, -0.4, 1.2]), np.array([0.0, 0.0, 0.6]), roll=0.3)  # points float above the ground
+    T_world_cam = look_at(
+        np.array([0.3, -0.4, 1.2]), np.array([0.0, 0.0, 0.6]), roll=0.3
+    )  # points float above the ground
     T_cam_world = np.linalg.inv(T_world_cam)
     offset = np.array(offset)
     sphere = probe_sphere(radius=0.02, centre=offset)  # centre at ``offset`` in the object frame
@@ -72,8 +74,10 @@ def test_known_point_projects_onto_its_rendered_mask_and_depth(renderer, point, 
     assert centre_depth == pytest.approx(p_cam[2] - 0.02, abs=1e-3)
     np.testing.assert_allclose(frame.objects[0].T_cam_obj[:3, 3], p_cam - offset, atol=1e-6)
     # our own silhouette of the same mesh covers the rendered mask, with at most a one-pixel rim more
-    full = silhouette(np.asarray(sphere.mesh.vertices) - offset + p_cam, np.asarray(sphere.mesh.faces), K, cfg.width, cfg.height)
-    rim = (np.pi * 2 * np.sqrt(mask.sum() / np.pi))  # perimeter of a disc of the mask's area
+    full = silhouette(
+        np.asarray(sphere.mesh.vertices) - offset + p_cam, np.asarray(sphere.mesh.faces), K, cfg.width, cfg.height
+    )
+    rim = np.pi * 2 * np.sqrt(mask.sum() / np.pi)  # perimeter of a disc of the mask's area
     assert (mask & ~full).sum() <= 2 and (full & ~mask).sum() <= rim
     assert frame.objects[0].visib_fract > 0.85
 
@@ -171,10 +175,14 @@ def _floating_sphere(renderer, p_cam, radius=0.03):
     """A fine sphere at a camera-frame point, above the ground, rendered alone."""
     T_world_cam = look_at(np.array([0.3, -0.4, 1.2]), np.array([0.0, 0.0, 0.6]))
     mesh = trimesh.creation.icosphere(subdivisions=4, radius=radius)
-    sphere = Instance("bottle", "probe", mesh, False, None, 2 * radius, np.asarray(mesh.vertices[:64], np.float32), None)
+    sphere = Instance(
+        "bottle", "probe", mesh, False, None, 2 * radius, np.asarray(mesh.vertices[:64], np.float32), None
+    )
     T_world_obj = np.eye(4)
     T_world_obj[:3, 3] = T_world_cam[:3, :3] @ np.asarray(p_cam) + T_world_cam[:3, 3]
-    return renderer.render_posed([sphere], [T_world_obj], np.linalg.inv(T_world_cam), np.random.default_rng(0)).objects[0]
+    return renderer.render_posed([sphere], [T_world_obj], np.linalg.inv(T_world_cam), np.random.default_rng(0)).objects[
+        0
+    ]
 
 
 def test_an_object_alone_in_view_is_wholly_visible(renderer):
@@ -277,13 +285,15 @@ def test_distractors_that_roll_less_let_piles_settle_sooner(tmp_path):
         config = SceneConfig(distractor_rolling_friction=friction)
         with SceneRenderer(config, tmp_path) as renderer:
             real, count = renderer.client.stepSimulation, [0]
-            renderer.client.stepSimulation = lambda: count.__setitem__(0, count[0] + 1) or real()
+            renderer.client.stepSimulation = lambda count=count, real=real: count.__setitem__(0, count[0] + 1) or real()
             for k in range(16):
                 rng = np.random.default_rng([11, k])
                 pile = renderer.build_pile(*choose_scene(rng, pool, distractors, config), rng)
                 for body in pile.all_bodies[len(pile.bodies) :]:  # the distractors
                     info = renderer.client.getDynamicsInfo(body, -1)
-                    assert info[6] == pytest.approx(friction) and info[7] == pytest.approx(friction)  # rolling, spinning
+                    assert info[6] == pytest.approx(friction) and info[7] == pytest.approx(
+                        friction
+                    )  # rolling, spinning
             steps[friction] = count[0]
     assert steps[0.02] < 0.95 * steps[0.005], steps  # 5540 against 6320 steps when written
     with pytest.raises(ValueError, match="distractor_rolling_friction"):
@@ -309,7 +319,9 @@ def _pile_with_a_broken_body(renderer, monkeypatch, broken: str, which: int):
             client.resetBasePositionAndOrientation(target[0], position, [0.0, 0.0, 0.0, 1.0])
 
     def broken_pose(body):
-        return ((math.nan,) * 3, (math.nan,) * 4) if target and body == target[0] and broken == "nan" else get_pose(body)
+        return (
+            ((math.nan,) * 3, (math.nan,) * 4) if target and body == target[0] and broken == "nan" else get_pose(body)
+        )
 
     monkeypatch.setattr(renderer, "_settle", broken_settle)
     monkeypatch.setattr(client, "getBasePositionAndOrientation", broken_pose)

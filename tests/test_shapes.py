@@ -129,11 +129,22 @@ def test_bottle_is_symmetric_about_its_axis():
     T = about_axis(1.0, bottle.symmetry_axis, bottle.symmetry_offset)
     assert adds(T, identity, points) < 0.004 < 0.03 < add(T, identity, points)
     # a turn about another axis, or of the drill about its up axis, is seen by ADD-S
-    tilt = about_axis(1.0, np.cross(bottle.symmetry_axis, [1.0, 0, 0]) / np.linalg.norm(np.cross(bottle.symmetry_axis, [1.0, 0, 0])), bottle.symmetry_offset)
+    tilt = about_axis(
+        1.0,
+        np.cross(bottle.symmetry_axis, [1.0, 0, 0]) / np.linalg.norm(np.cross(bottle.symmetry_axis, [1.0, 0, 0])),
+        bottle.symmetry_offset,
+    )
     assert adds(tilt, identity, points) > 0.01
     drill = S.make_instance("drill", 2)
     up = drill.T_design_obj[:3, :3].T @ [0, 0, 1.0]
-    assert adds(about_axis(1.0, up, drill.T_design_obj[:3, :3].T @ -drill.T_design_obj[:3, 3]), identity, torch.tensor(drill.points)) > 0.01
+    assert (
+        adds(
+            about_axis(1.0, up, drill.T_design_obj[:3, :3].T @ -drill.T_design_obj[:3, 3]),
+            identity,
+            torch.tensor(drill.points),
+        )
+        > 0.01
+    )
 
 
 def test_authoring_origins_follow_their_rule_and_differ():
@@ -195,7 +206,7 @@ def test_diameter_is_exact_and_points_lie_on_the_surface():
     for category in S.CATEGORIES:
         inst = S.make_instance(category, 1, frames="scattered")
         assert math.isclose(inst.diameter, pdist(np.asarray(inst.mesh.vertices)).max(), rel_tol=1e-12)
-        sample = inst.points[:: 8].astype(np.float64)
+        sample = inst.points[::8].astype(np.float64)
         assert _distance_to_mesh(sample, inst.mesh).max() < 1e-5
         assert len(np.unique(inst.points, axis=0)) == len(inst.points)
         # farthest-point samples spread out: no two much closer than a uniform sample would allow
@@ -294,7 +305,11 @@ def test_broken_meshes_are_refused_with_a_message(tmp_path, case, match):
         (tmp_path / "nan.obj").write_text("v 0 0 0\nv nan 0 0\nv 0 0.1 0\nv 0 0 0.1\nf 1 2 3\nf 1 3 4\n")
         _write(tmp_path, [{"file": "nan.obj", "category": "drill"}])
     elif case == "millimetres":
-        _write(tmp_path, [{"file": "big.obj", "category": "drill"}], {"big.obj": trimesh.creation.box(extents=(200.0, 60, 150))})
+        _write(
+            tmp_path,
+            [{"file": "big.obj", "category": "drill"}],
+            {"big.obj": trimesh.creation.box(extents=(200.0, 60, 150))},
+        )
     elif case == "tiny":
         _write(tmp_path, [{"file": "tiny.obj", "category": "drill", "scale": 0.001}], {"tiny.obj": box})
     with pytest.raises(S.MeshError, match=match) as info:

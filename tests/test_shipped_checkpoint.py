@@ -20,7 +20,10 @@ def test_metadata_names_its_origin(metadata):
     assert state["kind"] == "weights" and json.loads(state["metadata"]) == metadata
     assert metadata["command"].startswith("python -m caret train") and len(metadata["code_version"]) >= 40
     config = TrainConfig.from_json(metadata["config"])
-    assert config == TrainConfig.from_json(json.loads(state["config"])) and metadata["epoch"] == state["epoch"] == config.epochs
+    assert (
+        config == TrainConfig.from_json(json.loads(state["config"]))
+        and metadata["epoch"] == state["epoch"] == config.epochs
+    )
     # the cpu preset's crop branch (a 512-anchor head per category) is most of its 24 MiB of bf16 weights, packed to 18
     assert SHIPPED_CHECKPOINT.stat().st_size < 20 * 10**6, "tracked files stay under 20 MB"
 
@@ -28,7 +31,9 @@ def test_metadata_names_its_origin(metadata):
 def test_checkpoint_reaches_its_recorded_figures(metadata, tmp_path):
     recorded = metadata["check"]
     found = check_figures(SHIPPED_CHECKPOINT, tmp_path, seed=recorded["seed"], frames=recorded["frames"])
-    assert found["n"] == recorded["n"], "the check split has other objects: the generator changed; re-export (docs/results.md)"
+    assert found["n"] == recorded["n"], (
+        "the check split has other objects: the generator changed; re-export (docs/results.md)"
+    )
     for key in ("adds_auc", "add_auc"):
         assert abs(found[key] - recorded[key]) <= recorded["tolerance"], (
             f"{key} {found[key]:.2f} vs the recorded {recorded[key]:.2f}: the generator, decoding or model changed; "

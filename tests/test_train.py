@@ -9,14 +9,23 @@ import pytest
 import torch
 
 from caret.dataset import PoseDataset, SplitSpec, generate
+from caret.errors import CaretError
 from caret.geometry import invert_transform, make_transform, translation_of
 from caret.models import CaRET
 from caret.rotations import random_rotations
 from caret.scenes import SceneConfig
 from caret.shapes import build_catalog
-from caret.errors import CaretError
 from caret.train import (
-    PRESETS, CheckpointError, TrainConfig, category_slots, export_weights, load_checkpoint, override, run_logs, train, training_history,
+    PRESETS,
+    CheckpointError,
+    TrainConfig,
+    category_slots,
+    export_weights,
+    load_checkpoint,
+    override,
+    run_logs,
+    train,
+    training_history,
     training_step,
 )
 
@@ -57,15 +66,31 @@ def test_training_step_terms(data):
         torch.manual_seed(0)
         model = CaRET(SMOKE.model)
     result = training_step(model, batch, SMOKE, torch.Generator().manual_seed(0))
-    assert set(result.terms) == {"seg", "offset", "centre", "category", "z", "heat", "scene", "translation", "canonical", "reg", "total"}
+    assert set(result.terms) == {
+        "seg",
+        "offset",
+        "centre",
+        "category",
+        "z",
+        "heat",
+        "scene",
+        "translation",
+        "canonical",
+        "reg",
+        "total",
+    }
     assert result.terms["translation"] == 0  # only the crop branch predicts a translation
-    assert result.terms["offset"] == 0 and result.terms["centre"] == 0 and result.terms["category"] == 0  # only a foreground model has them
+    assert (
+        result.terms["offset"] == 0 and result.terms["centre"] == 0 and result.terms["category"] == 0
+    )  # only a foreground model has them
     assert all(torch.isfinite(torch.tensor(v)) for v in result.terms.values())
     assert result.terms["scene"] > 0 and result.terms["canonical"] > 0
     first = training_step(model, batch, SMOKE, torch.Generator().manual_seed(0), first_stage_only=True)
     assert first.terms["scene"] == 0 and first.terms["canonical"] == 0
     result.loss.backward()
-    assert model.branches[0].head[-1].weight.grad.abs().sum() > 0 and model.canonical.mlp[-1].weight.grad.abs().sum() > 0
+    assert (
+        model.branches[0].head[-1].weight.grad.abs().sum() > 0 and model.canonical.mlp[-1].weight.grad.abs().sum() > 0
+    )
 
 
 def test_short_run_loss_falls(data, tmp_path):
@@ -77,10 +102,14 @@ def test_short_run_loss_falls(data, tmp_path):
     assert [json.loads(line)["epoch"] for line in lines] == [1, 2, 3, 4, 5, 6]
     # the canonical pose of every known instance, after every epoch: rigid, and moving as the module learns
     store = PoseDataset(data, "train", sizes=None).store
-    known = {str(a.obj_id) for i in range(len(store)) for a in store.annotations(i) if store.models[a.obj_id].class_id > 0}
+    known = {
+        str(a.obj_id) for i in range(len(store)) for a in store.annotations(i) if store.models[a.obj_id].class_id > 0
+    }
     assert set(log[0]["canonical_poses"]) == set(log[-1]["canonical_poses"]) == known
     T = torch.tensor([log[-1]["canonical_poses"][k] for k in sorted(known)], dtype=torch.float64)
-    assert torch.allclose(T[:, :3, :3] @ T[:, :3, :3].mT, torch.eye(3, dtype=torch.float64).expand(len(known), 3, 3), atol=1e-4)
+    assert torch.allclose(
+        T[:, :3, :3] @ T[:, :3, :3].mT, torch.eye(3, dtype=torch.float64).expand(len(known), 3, 3), atol=1e-4
+    )
     T0 = torch.tensor([log[0]["canonical_poses"][k] for k in sorted(known)], dtype=torch.float64)
     assert not torch.allclose(T0, T)
 
@@ -92,11 +121,16 @@ def test_resume_continues_exactly(data, tmp_path, schedule):
     straight = train(data, tmp_path / "a", config, progress=False)
     train(data, tmp_path / "b", config, progress=False, stop_after=1)  # interrupted after epoch 1
     resumed = train(data, tmp_path / "b", config, progress=False, resume=True)
-    strip = lambda log: [{k: v for k, v in r.items() if k not in ("seconds", "frames_per_second")} for r in log]
+
+    def strip(log):
+        return [{k: v for k, v in r.items() if k not in ("seconds", "frames_per_second")} for r in log]
+
     assert strip(resumed) == strip(straight)
     a, b = load_checkpoint(tmp_path / "a" / "last.pt"), load_checkpoint(tmp_path / "b" / "last.pt")
     assert all(torch.equal(a["model"][k], b["model"][k]) for k in a["model"])
-    assert [r["lr"] for r in straight] == pytest.approx([SMOKE.lr * 0.5 * (1 + math.cos(math.pi * e / 3)) for e in (0, 1, 2)])
+    assert [r["lr"] for r in straight] == pytest.approx(
+        [SMOKE.lr * 0.5 * (1 + math.cos(math.pi * e / 3)) for e in (0, 1, 2)]
+    )
     if schedule:  # the warm-up and the decay change the weights
         train(data, tmp_path / "plain", dataclasses.replace(SMOKE, epochs=3), progress=False)
         plain = load_checkpoint(tmp_path / "plain" / "last.pt")
@@ -142,8 +176,16 @@ def test_checkpoint_errors(data, tmp_path):
         train(data, tmp_path / "run", config, progress=False)
     with pytest.raises(CheckpointError, match="another configuration.*beta"):
         train(data, tmp_path / "run", dataclasses.replace(config, beta=0.0), progress=False, resume=True)
-    with pytest.raises(CheckpointError, match=r"another configuration \(differs in \['model.hidden'\]"):  # nested fields by name
-        train(data, tmp_path / "run", dataclasses.replace(config, model=dataclasses.replace(config.model, hidden=16)), progress=False, resume=True)
+    with pytest.raises(
+        CheckpointError, match=r"another configuration \(differs in \['model.hidden'\]"
+    ):  # nested fields by name
+        train(
+            data,
+            tmp_path / "run",
+            dataclasses.replace(config, model=dataclasses.replace(config.model, hidden=16)),
+            progress=False,
+            resume=True,
+        )
     path = tmp_path / "run" / "last.pt"
     path.write_bytes(path.read_bytes()[:1000])
     with pytest.raises(CheckpointError, match="not a readable checkpoint"):
@@ -164,16 +206,37 @@ def test_config_round_trip_and_validation():
 def test_override_sets_any_field_nested_ones_too():
     cpu = override(PRESETS["cpu"], 'crop_masks="true"', "true_crop_epochs=0")
     assert cpu.crop_masks == "true" and cpu.true_crop_epochs == 0 and cpu.epochs == PRESETS["cpu"].epochs
-    config = override(cpu, "model.crop.reject=true", 'crop_masks="matched"', "lr=1")  # reject needs matched: one check at the end
-    assert config.crop_masks == "matched" and config.model.crop.reject and config.lr == 1.0 and isinstance(config.lr, float)
-    assert dataclasses.replace(config, crop_masks=cpu.crop_masks, lr=cpu.lr, model=cpu.model) == cpu  # nothing else moved
+    config = override(
+        cpu, "model.crop.reject=true", 'crop_masks="matched"', "lr=1"
+    )  # reject needs matched: one check at the end
+    assert (
+        config.crop_masks == "matched"
+        and config.model.crop.reject
+        and config.lr == 1.0
+        and isinstance(config.lr, float)
+    )
+    assert (
+        dataclasses.replace(config, crop_masks=cpu.crop_masks, lr=cpu.lr, model=cpu.model) == cpu
+    )  # nothing else moved
     assert override(cpu, "freeze_canonical_after=10").freeze_canonical_after == 10  # an int or null field
     assert override(cpu) == cpu
-    for bad, says in [("lr=fast", "double quotes"), ("lr=.001", "e.g. 0.001"), ("camera_noise=True", "write true"), ("lr=NaN", "finite"),
-                      ("speed=1", "no field 'speed'"), ("lr.x=1", "not a group"), ("model={}", "set them one by one"),
-                      ("epochs=2.5", "expected int"), ("camera_noise=null", "expected bool"), ("epochs=true", "expected int"),
-                      ("model.crop.reject=true", "crop_masks='matched'"), ("model.width=0", "positive"), ("beta=-1", ">= 0"),
-                      ("point_noise_deg=500", "0 to 180"), ("lr=0", "> 0")]:
+    for bad, says in [
+        ("lr=fast", "double quotes"),
+        ("lr=.001", "e.g. 0.001"),
+        ("camera_noise=True", "write true"),
+        ("lr=NaN", "finite"),
+        ("speed=1", "no field 'speed'"),
+        ("lr.x=1", "not a group"),
+        ("model={}", "set them one by one"),
+        ("epochs=2.5", "expected int"),
+        ("camera_noise=null", "expected bool"),
+        ("epochs=true", "expected int"),
+        ("model.crop.reject=true", "crop_masks='matched'"),
+        ("model.width=0", "positive"),
+        ("beta=-1", ">= 0"),
+        ("point_noise_deg=500", "0 to 180"),
+        ("lr=0", "> 0"),
+    ]:
         with pytest.raises(CaretError, match=re.escape(says)):
             override(cpu, bad)
 
@@ -188,7 +251,13 @@ def test_a_run_from_another_keeps_the_training_history(data, tmp_path):
     export_weights(tmp_path / "b" / "last.pt", tmp_path / "b.pt")
     third = train(data, tmp_path / "c", dataclasses.replace(SMOKE, epochs=1), progress=False, init=tmp_path / "b.pt")
     history = training_history(load_checkpoint(tmp_path / "c" / "last.pt"))
-    assert [(row["run"], row["epoch"], row["stage"]) for row in history] == [(0, 1, "full"), (0, 2, "full"), (1, 3, "first"), (1, 4, "first"), (2, 5, "full")]
+    assert [(row["run"], row["epoch"], row["stage"]) for row in history] == [
+        (0, 1, "full"),
+        (0, 2, "full"),
+        (1, 3, "first"),
+        (1, 4, "first"),
+        (2, 5, "full"),
+    ]
     assert [row["loss_total"] for row in history] == [row["loss_total"] for row in first + second + third]
     assert training_history(load_checkpoint(tmp_path / "a" / "last.pt")) == [{**row, "run": 0} for row in first]
     assert training_history({"log": json.dumps(first)}) == [{**row, "run": 0} for row in first]  # a file of before
@@ -232,7 +301,9 @@ def _poisoned_rank(rank: int, data: str, out: str, port: int, errors) -> None:
 
     from caret import train as train_module
 
-    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank))
+    os.environ.update(
+        MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank)
+    )
     torch.set_num_threads(1)
     real = train_module.training_step
 
@@ -264,7 +335,9 @@ def test_a_non_finite_loss_on_one_ddp_process_stops_every_process(data, tmp_path
         port = s.getsockname()[1]
     context = mp.get_context("spawn")
     errors = context.Queue()
-    processes = [context.Process(target=_poisoned_rank, args=(r, str(data), str(tmp_path / "run"), port, errors)) for r in (0, 1)]
+    processes = [
+        context.Process(target=_poisoned_rank, args=(r, str(data), str(tmp_path / "run"), port, errors)) for r in (0, 1)
+    ]
     for p in processes:
         p.start()
     for p in processes:
@@ -286,7 +359,10 @@ def test_exported_weights_are_the_checkpoints_in_bfloat16(data, tmp_path):
 
     train(data, tmp_path / "run", SMOKE, progress=False)
     export_weights(tmp_path / "run" / "last.pt", tmp_path / "exported.pt", {"code_version": "test"})
-    original, exported = load_checkpoint(tmp_path / "run" / "last.pt")["model"], load_checkpoint(tmp_path / "exported.pt")["model"]
+    original, exported = (
+        load_checkpoint(tmp_path / "run" / "last.pt")["model"],
+        load_checkpoint(tmp_path / "exported.pt")["model"],
+    )
     assert exported.keys() == original.keys()
     for name, value in original.items():
         expected = value.to(torch.bfloat16) if value.is_floating_point() else value
@@ -311,7 +387,10 @@ def test_exported_logs_are_packed_and_read_back(data, tmp_path):
     assert "log" not in raw and "earlier_logs" not in raw and raw["packed_logs"].dtype == torch.uint8
     exported = load_checkpoint(tmp_path / "exported.pt")
     assert run_logs(exported) == run_logs(original) and len(run_logs(exported)) == 2 and all(run_logs(exported))
-    older = {k: v for k, v in raw.items() if k != "packed_logs"} | {"log": original["log"], "earlier_logs": original["earlier_logs"]}
+    older = {k: v for k, v in raw.items() if k != "packed_logs"} | {
+        "log": original["log"],
+        "earlier_logs": original["earlier_logs"],
+    }
     torch.save(older, tmp_path / "older.pt")
     assert run_logs(load_checkpoint(tmp_path / "older.pt")) == run_logs(original)
     torch.save(raw | {"packed_logs": raw["packed_logs"][:-20]}, tmp_path / "damaged.pt")

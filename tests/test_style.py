@@ -1,0 +1,27 @@
+"""The library, the tests and the notebooks pass the linter and are formatted (ruff, configured in pyproject.toml)."""
+
+import importlib.util
+import subprocess
+import sys
+
+import pytest
+
+from caret.runtime import repo_root
+
+
+def _ruff(*args: str) -> subprocess.CompletedProcess:
+    if importlib.util.find_spec("ruff") is None:
+        pytest.fail("ruff is not installed: pip install -r environment.txt")
+    return subprocess.run(
+        [sys.executable, "-m", "ruff", *args, "--no-cache", "."], cwd=repo_root(), capture_output=True, text=True
+    )
+
+
+def test_lint():
+    result = _ruff("check")
+    assert result.returncode == 0, f"ruff check found problems (`ruff check --fix .` mends most):\n{result.stdout}"
+
+
+def test_format():
+    result = _ruff("format", "--check")
+    assert result.returncode == 0, f"files that `ruff format .` would change:\n{result.stdout}"
