@@ -65,7 +65,7 @@ from tqdm.auto import tqdm
 from caret.augment import rotate_points_noise
 from caret.canonical import frame_disagreement
 from caret.errors import CaretError
-from caret.geometry import make_transform
+from caret.geometry import make_transform, make_transform_np
 from caret.io import write_bytes, write_json
 from caret.losses import canonical_loss, ploss
 from caret.metrics import accuracy_under, add, rotation_error
@@ -273,9 +273,7 @@ def render_frame(renderer: SceneRenderer, instances: list, config: CareDataConfi
         R_cam_design = Rotation.from_rotvec(angle * axis / np.linalg.norm(axis)).as_matrix() @ NOMINAL_VIEW
         R = R_cam_design @ np.asarray(instances[i].T_design_obj)[:3, :3]
     centre = np.asarray(instances[i].points, np.float64).mean(0)
-    T_cam_obj = np.eye(4)
-    T_cam_obj[:3, :3] = R
-    T_cam_obj[:3, 3] = np.array([0.0, 0.0, config.distance]) - R @ centre
+    T_cam_obj = make_transform_np(R, np.array([0.0, 0.0, config.distance]) - R @ centre)
     T_world_cam, T_cam_world = camera_pose()
     frame = renderer.render_posed([instances[i]], [T_world_cam @ T_cam_obj], T_cam_world, rng)
     mask = frame.instance_mask == 0

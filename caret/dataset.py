@@ -41,6 +41,7 @@ import torch
 from tqdm.auto import tqdm
 
 from caret.errors import CaretError
+from caret.geometry import make_transform_np
 from caret.io import read_json, write_bytes, write_json
 from caret.scenes import Frame, SceneConfig, SceneError, SceneRenderer, choose_scene
 from caret.shapes import CATEGORIES, Catalog, Instance, build_catalog, distractor_paths
@@ -922,10 +923,9 @@ def _annotation(gt: dict, info: dict, models: dict) -> FrameAnnotation:
 
 
 def _pose_from_record(record: dict) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(record["cam_R_m2c"], np.float64).reshape(3, 3)
-    T[:3, 3] = np.asarray(record["cam_t_m2c"], np.float64) / 1000.0
-    return T
+    return make_transform_np(
+        np.asarray(record["cam_R_m2c"], np.float64).reshape(3, 3), np.asarray(record["cam_t_m2c"], np.float64) / 1000.0
+    )
 
 
 def broken_frames(root: str | Path, split: str) -> list[int]:

@@ -7,10 +7,14 @@ Conventions (see ``docs/conventions.md``):
 * Points are batched as rows, ``(..., N, 3)``.
 * The camera is OpenCV's: x right, y down, z forward; ``K`` is ``(..., 3, 3)``, pixel centres sit at
   integer coordinates, and ``u = fx * x / z + cx``, ``v = fy * y / z + cy``.
+
+The functions take torch tensors; the ``*_np`` twins at the end do the same on numpy arrays (float64) for the
+renderer, the dataset files and the figures, which work in numpy.
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -119,3 +123,49 @@ def backproject(pixels: Tensor, depth: Tensor, intrinsics: Tensor) -> Tensor:
 def intrinsics_matrix(fx: float, fy: float, cx: float, cy: float, dtype: torch.dtype = torch.float32) -> Tensor:
     """``K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]`` as a ``(3, 3)`` tensor."""
     return torch.tensor([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=dtype)
+
+
+# numpy twins, for the code that works in numpy (scenes, dataset files, figures).
+
+
+def make_transform_np(rotation: np.ndarray | None = None, translation: np.ndarray | None = None) -> np.ndarray:
+    """numpy :func:`make_transform`: ``[[R, t], [0, 1]]`` as float64.
+
+    Args:
+        rotation: ``(..., 3, 3)``; ``None`` for the identity.
+        translation: ``(..., 3)``, broadcast against ``rotation``'s batch dims; ``None`` for zero.
+
+    Returns:
+        ``(..., 4, 4)`` float64.
+    """
+    rotation = np.eye(3) if rotation is None else np.asarray(rotation, dtype=np.float64)
+    translation = np.zeros(3) if translation is None else np.asarray(translation, dtype=np.float64)
+    out = np.zeros((*np.broadcast_shapes(rotation.shape[:-2], translation.shape[:-1]), 4, 4))
+    out[..., :3, :3] = rotation
+    out[..., :3, 3] = translation
+    out[..., 3, 3] = 1.0
+    return out
+
+
+def invert_transform_np(transform: np.ndarray) -> np.ndarray:
+    """numpy :func:`invert_transform`: ``T_b_a`` from rigid ``(..., 4, 4)`` ``T_a_b`` with ``R^T``."""
+    rot_t = np.swapaxes(np.asarray(transform, dtype=np.float64)[..., :3, :3], -1, -2)
+    return make_transform_np(rot_t, -(rot_t @ transform[..., :3, 3, None])[..., 0])
+
+
+def apply_transform_np(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """numpy :func:`apply_transform`: row points ``(..., N, 3)`` from frame b to frame a with ``(4, 4)`` ``T_a_b``.
+
+    Returns float64 ``x @ R^T + t``.
+    """
+    transform = np.asarray(transform, dtype=np.float64)
+    return np.asarray(points, dtype=np.float64) @ transform[:3, :3].T + transform[:3, 3]
+
+
+def project_np(points: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+    """numpy :func:`project` for a zero-skew ``K``: ``(..., 3)`` camera-frame points to ``(..., 2)`` pixels.
+
+    Computed as ``xy / z * (fx, fy) + (cx, cy)``; points with ``z <= 0`` give meaningless pixels (filter first).
+    """
+    points, intrinsics = np.asarray(points), np.asarray(intrinsics)
+    return points[..., :2] / points[..., 2:3] * intrinsics[[0, 1], [0, 1]] + intrinsics[:2, 2]

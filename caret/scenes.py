@@ -36,6 +36,7 @@ import pybullet_utils.bullet_client as bullet_client
 import trimesh
 
 from caret.errors import CaretError
+from caret.geometry import apply_transform_np, make_transform_np, project_np
 from caret.io import write_bytes
 from caret.shapes import CATEGORIES, Instance, MeshError, class_id
 
@@ -242,10 +243,7 @@ def look_at(
     down = np.cross(forward, right)
     c, s = math.cos(roll), math.sin(roll)
     right, down = c * right + s * down, -s * right + c * down
-    T = np.eye(4)
-    T[:3, :3] = np.stack((right, down, forward), axis=1)
-    T[:3, 3] = eye
-    return T
+    return make_transform_np(np.stack((right, down, forward), axis=1), eye)
 
 
 def opengl_view(T_cam_world: np.ndarray) -> list[float]:
@@ -283,10 +281,7 @@ def depth_from_buffer(buffer: np.ndarray, near: float, far: float) -> np.ndarray
 
 def pose_matrix(position: Sequence[float], quat_xyzw: Sequence[float]) -> np.ndarray:
     """(4, 4) float64 transform from a pybullet position and (x, y, z, w) quaternion."""
-    T = np.eye(4)
-    T[:3, :3] = np.asarray(pybullet.getMatrixFromQuaternion(quat_xyzw)).reshape(3, 3)
-    T[:3, 3] = position
-    return T
+    return make_transform_np(np.asarray(pybullet.getMatrixFromQuaternion(quat_xyzw)).reshape(3, 3), position)
 
 
 def _matrix_to_quat_xyzw(R: np.ndarray) -> list[float]:
@@ -345,7 +340,7 @@ def silhouette_pixels(
     facing = (normals * v[:, 0]).sum(-1) < 0
     if facing[keep].any() and (~facing[keep]).any():  # consistently wound: the facing half suffices
         keep &= facing
-    uv = v[keep, :, :2] / v[keep, :, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]  # (F', 3, 2) pixels
+    uv = project_np(v[keep], K)  # (F', 3, 2) pixels
     if image_size is not None:
         size = np.asarray(image_size)
         uv = uv[((uv > -8 * size) & (uv < 9 * size)).all(axis=(1, 2))]  # no fixed-point overflow below
@@ -569,7 +564,7 @@ def _split_into_convex_parts(mesh, name: str) -> _BodyParts:
 
 def height_above_ground(instance: Instance, T_world_obj: np.ndarray) -> float:
     """Height of an instance's lowest posed vertex above the ground plane (world z = 0), metres."""
-    return float((np.asarray(instance.mesh.vertices) @ T_world_obj[:3, :3].T + T_world_obj[:3, 3])[:, 2].min())
+    return float(apply_transform_np(T_world_obj, instance.mesh.vertices)[:, 2].min())
 
 
 def _merge_small_parts(hulls: list, min_volume: float) -> list:
@@ -687,8 +682,7 @@ class SceneRenderer:
             specularColor=[float(rng.uniform(0.0, 0.6))] * 3,
         )
         n_links = len(shapes) - 1
-        T_obj_com = np.eye(4)
-        T_obj_com[:3, 3] = parts.part_centres[0]
+        T_obj_com = make_transform_np(translation=parts.part_centres[0])
         # The base link's frame is the object frame; pybullet puts the base's inertial frame at part 0's
         # centre and reports poses of that inertial frame (corrected in _object_pose).
         body = p.createMultiBody(
@@ -973,7 +967,7 @@ class SceneRenderer:
             instance_mask[visible] = i
             class_mask[visible] = class_id(instance.category)
             T_cam_obj = T_cam_world @ T_world_obj
-            vertices_cam = np.asarray(instance.mesh.vertices) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+            vertices_cam = apply_transform_np(T_cam_obj, instance.mesh.vertices)
             pixels = silhouette_pixels(vertices_cam, np.asarray(instance.mesh.faces), K, (cfg.width, cfg.height))
             mask = pixels_to_mask(pixels, cfg.width, cfg.height)
             ys, xs = np.nonzero(visible & ~mask)  # rendered pixels the projection misses (rasterisers differ at edges)

@@ -52,6 +52,7 @@ from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
 from caret.errors import CaretError
+from caret.geometry import apply_transform_np, make_transform_np
 from caret.rotations import cube_rotations
 
 CATEGORIES: tuple[str, ...] = ("drill", "bottle", "camera", "sprayer")
@@ -150,13 +151,13 @@ class Instance:
         """``points`` mapped into the design frame, ``(P, 3)`` float64 (needs ``T_design_obj``)."""
         if self.T_design_obj is None:
             raise ValueError(f"{self.instance_id} is a loaded mesh: it has no design frame")
-        return _apply(self.T_design_obj, self.points)
+        return apply_transform_np(self.T_design_obj, self.points)
 
     def design_vertices(self) -> np.ndarray:
         """The mesh's vertices in the design frame, ``(V, 3)`` float64 (needs ``T_design_obj``)."""
         if self.T_design_obj is None:
             raise ValueError(f"{self.instance_id} is a loaded mesh: it has no design frame")
-        return _apply(self.T_design_obj, self.mesh.vertices)
+        return apply_transform_np(self.T_design_obj, self.mesh.vertices)
 
 
 def class_id(category: str) -> int:
@@ -167,12 +168,6 @@ def class_id(category: str) -> int:
 
 # ---------------------------------------------------------------------------------------------------------
 # small geometry helpers (design frame, metres)
-
-
-def _apply(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    """Row points ``(N, 3)`` through a ``(4, 4)`` transform, float64."""
-    points = np.asarray(points, dtype=np.float64)
-    return points @ T[:3, :3].T + T[:3, 3]
 
 
 @dataclass
@@ -224,7 +219,7 @@ def _revolve(
 
     def inside(x: np.ndarray) -> np.ndarray:
         out = np.all((x > lo) & (x < hi), axis=1)
-        local = _apply(T_inv, x[out])
+        local = apply_transform_np(T_inv, x[out])
         rz = np.stack([np.hypot(local[:, 0], local[:, 1]), local[:, 2]], axis=1)
         out[out] = path.contains_points(rz)
         return out
@@ -280,9 +275,7 @@ def _section(
 
 def _z_to_x() -> np.ndarray:
     """``(4, 4)`` rotation taking the local z axis to +x (for profiles of revolution along x)."""
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec([0.0, np.pi / 2, 0.0]).as_matrix()
-    return T
+    return make_transform_np(Rotation.from_rotvec([0.0, np.pi / 2, 0.0]).as_matrix())
 
 
 def _translate(T: np.ndarray, offset: Sequence[float]) -> np.ndarray:
@@ -766,7 +759,7 @@ def _design_shape(category: str, index: int, seed: int) -> tuple[trimesh.Trimesh
     T[:3, 3] = scale * shift
     mesh.apply_transform(T)
     params["scale"] = scale
-    return mesh, _apply(T, samples), params
+    return mesh, apply_transform_np(T, samples), params
 
 
 def make_instance(
@@ -803,17 +796,13 @@ def _make_instance(category: str, index: int, seed: int, frames: str, num_points
     origin = ORIGINS[int(rng_origin.integers(len(ORIGINS)))]
     rng_axes = np.random.default_rng(np.random.SeedSequence([int(seed), cat, int(index), 2 + FRAMES.index(frames)]))
     R = _authoring_rotation(frames, rng_axes)
-    T_design_obj = np.eye(4)
-    T_design_obj[:3, :3] = R
-    T_design_obj[:3, 3] = _origin_point(origin, design_mesh)
-    T_obj_design = np.eye(4)
-    T_obj_design[:3, :3] = R.T
-    T_obj_design[:3, 3] = -R.T @ T_design_obj[:3, 3]
+    T_design_obj = make_transform_np(R, _origin_point(origin, design_mesh))
+    T_obj_design = make_transform_np(R.T, -R.T @ T_design_obj[:3, 3])
 
     mesh = design_mesh.copy()
     mesh.apply_transform(T_obj_design)
     candidates = design_samples[: max(_MIN_SAMPLES, _SAMPLES_PER_POINT * int(num_points))]
-    samples = _apply(T_obj_design, candidates)
+    samples = apply_transform_np(T_obj_design, candidates)
     count = min(int(num_points), len(samples))
     points = samples[farthest_point_sampling(samples, count)].astype(np.float32)
     symmetric = category == "bottle"

@@ -14,6 +14,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 import torch
 
+from caret.geometry import apply_transform_np, project_np
 from caret.io import atomic_path
 
 if TYPE_CHECKING:
@@ -110,17 +111,21 @@ CATEGORY_COLOURS = {"drill": "#d9822b", "bottle": "#2b8cd9", "camera": "#555a64"
 _LIGHT = np.array([0.35, -0.5, 0.8]) / np.linalg.norm([0.35, -0.5, 0.8])
 
 
-def _instance_vertices(instance, frame: str) -> np.ndarray:
-    """``(V, 3)`` vertices of an instance's mesh in ``frame`` ("object" or "design")."""
-    vertices = np.asarray(instance.mesh.vertices, dtype=np.float64)
+def _in_frame(instance, points: np.ndarray, frame: str) -> np.ndarray:
+    """``(N, 3)`` object-frame ``points`` of ``instance`` in ``frame`` ("object" or "design"), float64."""
+    points = np.asarray(points, dtype=np.float64)
     if frame == "object":
-        return vertices
+        return points
     if frame == "design":
         if instance.T_design_obj is None:
             raise ValueError(f"{instance.instance_id} has no design frame (a loaded mesh): use frame='object'")
-        T = instance.T_design_obj
-        return vertices @ T[:3, :3].T + T[:3, 3]
+        return apply_transform_np(instance.T_design_obj, points)
     raise ValueError(f"frame must be 'object' or 'design', got {frame!r}")
+
+
+def _instance_vertices(instance, frame: str) -> np.ndarray:
+    """``(V, 3)`` vertices of an instance's mesh in ``frame`` ("object" or "design")."""
+    return _in_frame(instance, instance.mesh.vertices, frame)
 
 
 def _set_equal_3d(ax, points: np.ndarray, pad: float = 0.05) -> None:
@@ -249,14 +254,7 @@ def plot_overlay(
     cmap = plt.get_cmap("tab10")
     every = []
     for k, inst in enumerate(instances):
-        pts = np.asarray(inst.points[:max_points], dtype=np.float64)
-        if frame == "design":
-            T = inst.T_design_obj
-            if T is None:
-                raise ValueError(f"{inst.instance_id} has no design frame (a loaded mesh): use frame='object'")
-            pts = pts @ T[:3, :3].T + T[:3, 3]
-        elif frame != "object":
-            raise ValueError(f"frame must be 'object' or 'design', got {frame!r}")
+        pts = _in_frame(inst, inst.points[:max_points], frame)
         ax.scatter(*pts.T, s=2, color=cmap(k % 10), label=inst.instance_id, depthshade=False)
         every.append(pts)
     _finish_point_axes(ax, every, elev, azim, title)
@@ -383,10 +381,10 @@ def draw_pose_axes(
     import cv2
 
     out = np.ascontiguousarray(rgb).copy()
-    points = np.vstack((np.zeros(3), np.eye(3) * length)) @ T_cam_obj[:3, :3].T + T_cam_obj[:3, 3]
+    points = apply_transform_np(T_cam_obj, np.vstack((np.zeros(3), np.eye(3) * length)))
     if (points[:, 2] <= 1e-3).any():
         return out
-    uv = points[:, :2] / points[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+    uv = project_np(points, K)
     origin = tuple(int(round(c)) for c in uv[0])
     for end, colour in zip(uv[1:], ((255, 0, 0), (0, 200, 0), (0, 80, 255))):
         cv2.line(out, origin, tuple(int(round(c)) for c in end), colour, thickness, cv2.LINE_AA)
@@ -418,14 +416,14 @@ def overlay_predictions(
     H, W = out.shape[:2]
     for k, category in enumerate(categories):
         colour = tuple(int(255 * c) for c in mcolors.to_rgb(CATEGORY_COLOURS.get(category, "white")))
-        cam = np.asarray(points[k], float) @ T_est[k][:3, :3].T + T_est[k][:3, 3]
+        cam = apply_transform_np(T_est[k], points[k])
         cam = cam[cam[:, 2] > 1e-3]
-        uv = np.rint(cam[:, :2] / cam[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]).astype(int)
+        uv = np.rint(project_np(cam, K)).astype(int)
         uv = uv[(uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)]
         out[uv[:, 1], uv[:, 0]] = colour
         out = draw_pose_axes(out, T_est[k], K, length=0.04)
         if T_gt is not None and T_gt[k][2, 3] > 1e-3:
-            u, v = (T_gt[k][:2, 3] / T_gt[k][2, 3]) * K[[0, 1], [0, 1]] + K[:2, 2]
+            u, v = project_np(T_gt[k][:3, 3], K)
             cv2.drawMarker(out, (int(round(u)), int(round(v))), (255, 255, 255), cv2.MARKER_CROSS, 7, 1)
     return out
 
@@ -699,8 +697,7 @@ def plot_rotation_predictions(
             continue
         ax.imshow(images[k])
         for T, colour in ((T_true[k], "tab:green"), (T_pred[k], "tab:red")):
-            x = points[k] @ T[:3, :3].T + T[:3, 3]
-            uv = x[:, :2] / x[:, 2:] * K[[0, 1], [0, 1]] + K[:2, 2]
+            uv = project_np(apply_transform_np(T, points[k]), K)
             ax.scatter(uv[:, 0], uv[:, 1], s=7, color=colour, alpha=0.8, linewidths=0)
         ax.set(xlim=(-0.5, W - 0.5), ylim=(H - 0.5, -0.5))
         if titles is not None:

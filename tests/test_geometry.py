@@ -1,15 +1,20 @@
 """caret.geometry: transforms and the pinhole camera."""
 
+import numpy as np
 import torch
 
 from caret.geometry import (
     apply_transform,
+    apply_transform_np,
     backproject,
     compose,
     intrinsics_matrix,
     invert_transform,
+    invert_transform_np,
     make_transform,
+    make_transform_np,
     project,
+    project_np,
     rotation_of,
     translation_of,
 )
@@ -69,3 +74,18 @@ def test_project_backproject_round_trip_batched():
 def test_principal_point_is_the_optical_axis():
     K = intrinsics_matrix(250.0, 250.0, 100.0, 90.0)
     assert torch.equal(project(torch.tensor([[0.0, 0.0, 2.0]]), K), torch.tensor([[100.0, 90.0]]))
+
+
+def test_numpy_twins_match_the_torch_functions():
+    T = random_poses((2, 3), 4)
+    R, t = rotation_of(T).numpy(), translation_of(T).numpy()
+    assert np.array_equal(make_transform_np(R, t), T.numpy())
+    np.testing.assert_allclose(invert_transform_np(T.numpy()), invert_transform(T).numpy(), rtol=0, atol=1e-15)
+    assert np.array_equal(make_transform_np(), np.eye(4)) and np.array_equal(
+        make_transform_np(translation=t[0, 0])[:3, 3], t[0, 0]
+    )
+    K = intrinsics_matrix(200.0, 180.0, 127.5, 120.0, dtype=torch.float64)
+    x = torch.randn(7, 3, dtype=torch.float64) * 0.1 + torch.tensor([0, 0, 0.8], dtype=torch.float64)
+    cam = apply_transform_np(T[0, 0].numpy(), x.numpy())
+    np.testing.assert_allclose(cam, apply_transform(T[0, 0], x).numpy(), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(project_np(x.numpy(), K.numpy()), project(x, K).numpy(), rtol=0, atol=1e-12)
