@@ -6,23 +6,29 @@ training) add theirs here.
 
 from __future__ import annotations
 
+import cProfile
+import dataclasses
 import gc
+import multiprocessing
+import pstats
+import resource
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
+from caret.dataset import PoseDataset, SplitSpec, cache_dir, generate, write_models
 from caret.geometry import make_transform
 from caret.metrics import add, adds
+from caret.models import CaRET
 from caret.rotations import REPRESENTATIONS, random_rotations
-from caret.runtime import native_bf16
-
-if TYPE_CHECKING:  # caret.shapes imports trimesh: not at the CLI's start
-    from caret.shapes import Catalog
+from caret.runtime import native_bf16, seeded
+from caret.scenes import SceneConfig, SceneRenderer, choose_scene, height_above_ground, texture_file
+from caret.shapes import CATEGORIES, Catalog, build_catalog, distractor_paths
+from caret.train import PRESETS, training_step
 
 
 def _rate(fn: Callable[[], object], items: int, min_seconds: float = 0.5) -> float:
@@ -67,9 +73,6 @@ def bench_rotations(batch: int = 65536, points: int = 500, poses: int = 256, **_
 
 def _bench_dataset(root, frames: int, workers: int, size: int, split: str = "train"):
     """Write ``frames`` frames at ``size`` x ``size`` into split ``split`` of ``root``: (report, seconds for the models)."""
-    from caret.dataset import SplitSpec, generate, write_models
-    from caret.scenes import SceneConfig
-    from caret.shapes import build_catalog
 
     catalog = build_catalog()
     start = time.perf_counter()
@@ -125,12 +128,6 @@ def bench_generate_profile(
     ground textures and ``warmup`` frames) into a temporary dataset, with the share of each phase in
     :data:`_GENERATE_PHASES`, with Python's garbage collector off while they run (as ``timeit``); ``catalog``: the
     shapes (default: :func:`caret.shapes.build_catalog`'s)."""
-    import cProfile
-    import pstats
-
-    from caret.dataset import SplitSpec, cache_dir, generate, write_models
-    from caret.scenes import SceneConfig, texture_file
-    from caret.shapes import build_catalog
 
     catalog = catalog or build_catalog()
     spec = SplitSpec("train", "train", seed=0, scene=SceneConfig(width=size, height=size, focal=280.0 * size / 256))
@@ -172,7 +169,6 @@ def bench_generate_profile(
 
 def bench_load(frames: int = 64, workers: int = 2, size: int = 256, data: str | None = None) -> str:
     """Samples per second read with all training targets, in this process and through a DataLoader."""
-    from caret.dataset import PoseDataset
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(data) if data else Path(tmp)
@@ -205,13 +201,6 @@ TRAIN_MODES = {
 
 def _train_mode(args: tuple) -> dict:
     """In a fresh process: time ``steps`` training steps of a preset in one mode; peak RSS and loss."""
-    import dataclasses
-    import resource
-
-    from caret.dataset import PoseDataset
-    from caret.models import CaRET
-    from caret.runtime import seeded
-    from caret.train import PRESETS, training_step
 
     root, mode, steps, batch_size, preset = args
     options = dict(TRAIN_MODES[mode])
@@ -258,7 +247,6 @@ def bench_train(
     """Training throughput of a preset (the cpu one by default) in fp32 eager and the faster CPU settings, each in a fresh
     process (same initial weights, same batches, no data loading in the timing), and the mean loss of the
     last 5 of ``steps`` steps, to check that a faster mode learns as well."""
-    import multiprocessing
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(data) if data else Path(tmp)
@@ -302,8 +290,6 @@ def bench_rest(frames: int = 100, size: int = 256, **_) -> str:
     then ``frames`` piles of the default scene are dropped (no object may sink below the ground; those on the
     ground touch it, the rest lie on others).
     """
-    from caret.scenes import SceneConfig, SceneRenderer, choose_scene, height_above_ground
-    from caret.shapes import CATEGORIES, build_catalog, distractor_paths
 
     catalog = build_catalog()
     config = SceneConfig(width=size, height=size)

@@ -30,7 +30,7 @@ metres.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -440,7 +440,6 @@ def train_canonical_module(
         and ``reg`` per step; with ``eval_points``, ``eval_step``, ``eval_loss`` (the held-out instances'
         CanonicalLoss under the network) and ``eval_identity`` (theirs under the identity, a constant).
     """
-    from dataclasses import replace
 
     config = replace(config or CaretConfig(point_features=128, hidden=128), rotation=rotation)
     with seeded(seed):

@@ -2,6 +2,10 @@
 
 Each subcommand is one ``_add_*`` function that registers its parser and the function it runs. Later
 subsystems join the same way: ``generate`` (the dataset), ``train`` and ``evaluate``.
+
+The functions that run a subcommand import the modules it needs (the only imports inside functions in
+``caret``): ``python -m caret --help`` or a mistyped flag then answers in about 3 s instead of the 8 s that importing
+the training, evaluation, dataset and benchmark modules takes on the 2-core machine (measured 2026-12-24).
 """
 
 from __future__ import annotations

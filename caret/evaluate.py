@@ -23,20 +23,22 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import matplotlib.pyplot as plt
 import numpy as np
 import torch
 from torch import Tensor
 from tqdm.auto import tqdm
 
-from caret import metrics
-from caret.dataset import PoseDataset
+from caret import metrics, viz
+from caret.dataset import PoseDataset, SplitSpec, generate
 from caret.decode import decode
 from caret.geometry import invert_transform, make_transform, project, translation_of
 from caret.io import write_json
 from caret.models import CaRET, crop_inputs
 from caret.runtime import device as default_device
 from caret.runtime import repo_root
-from caret.shapes import CATEGORIES
+from caret.scenes import SceneConfig
+from caret.shapes import CATEGORIES, build_catalog
 from caret.train import (
     TrainConfig,
     category_slots,
@@ -47,6 +49,7 @@ from caret.train import (
     load_checkpoint,
     slot_masks,
 )
+from caret.viz import overlay_predictions
 
 PIXEL_THRESHOLDS = tuple(range(0, 31))
 """Distance thresholds (px) of the heatmap pixel accuracy curve (Fig. 5.12)."""
@@ -452,9 +455,6 @@ def check_figures(
     Returns:
         ``{"seed", "frames", "n", "add_auc", "adds_auc"}`` (means over the categories, x100).
     """
-    from caret.dataset import SplitSpec, generate
-    from caret.scenes import SceneConfig
-    from caret.shapes import build_catalog
 
     spec = SplitSpec("check", "train", seed=seed, frames_per_scene=1000, scene=SceneConfig())
     generate(Path(workdir), spec, frames, catalog=build_catalog(), workers=workers, progress=False)
@@ -481,7 +481,6 @@ def frame_overlay(store, rows: dict[str, Tensor], frame: int, pose_key: str = "T
     Returns:
         (H, W, 3) uint8.
     """
-    from caret.viz import overlay_predictions
 
     sel = (rows["frame"] == frame).nonzero().flatten()
     names = [CATEGORIES[int(c) - 1] for c in rows["category"][sel]]
@@ -500,9 +499,6 @@ def write_figures(
     Returns:
         The paths written.
     """
-    import matplotlib.pyplot as plt
-
-    from caret import viz
 
     out = Path(out)
     order = sorted(report["splits"], key=lambda s: list(SPLIT_NAMES).index(s) if s in SPLIT_NAMES else len(SPLIT_NAMES))

@@ -15,6 +15,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import matplotlib.pyplot as plt
 import torch
 
 from caret import viz
@@ -129,7 +130,6 @@ def run_quickstart(
 
 def _overlay_figure(data: Path, split: str, dataset: PoseDataset, rows: dict, count: int = 8) -> Path:
     """A mosaic of the first frames with the predictions drawn (:func:`caret.viz.overlay_predictions`)."""
-    import matplotlib.pyplot as plt
 
     images = [frame_overlay(dataset.store, rows, f) for f in range(min(count, len(dataset)))]
     fig, ax = plt.subplots(figsize=(12, 3.2 * -(-len(images) // 4)))

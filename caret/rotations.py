@@ -18,6 +18,7 @@ finite rotation and finite gradients.
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Callable
 from typing import NamedTuple
 
@@ -336,7 +337,6 @@ def cube_rotations(dtype: torch.dtype = torch.float32) -> Tensor:
     Typical uses: an authoring frame that only swaps and flips axes ("y up"), and the starts of an
     alignment search that should not get stuck in a 90- or 180-degree flip.
     """
-    import itertools
 
     mats = []
     for perm in itertools.permutations(range(3)):

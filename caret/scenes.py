@@ -34,6 +34,7 @@ import numpy as np
 import pybullet
 import pybullet_utils.bullet_client as bullet_client
 import trimesh
+from scipy.spatial.transform import Rotation
 
 from caret.errors import CaretError
 from caret.geometry import apply_transform_np, make_transform_np, project_np
@@ -285,7 +286,6 @@ def pose_matrix(position: Sequence[float], quat_xyzw: Sequence[float]) -> np.nda
 
 
 def _matrix_to_quat_xyzw(R: np.ndarray) -> list[float]:
-    from scipy.spatial.transform import Rotation
 
     return Rotation.from_matrix(R).as_quat().tolist()
 

@@ -45,8 +45,10 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pybullet_data
 import torch
 import trimesh
+from matplotlib.path import Path as _MplPath
 from scipy.spatial import ConvexHull
 from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
@@ -211,7 +213,6 @@ def _revolve(
     mesh.apply_transform(T)
     T_inv = np.linalg.inv(T)
     polygon = np.concatenate([profile, [[0.0, profile[-1, 1]], [0.0, profile[0, 1]]]])
-    from matplotlib.path import Path as _MplPath
 
     path = _MplPath(polygon)
 
@@ -953,7 +954,6 @@ def distractor_paths() -> list[Path]:
     Raises:
         FileNotFoundError: if ``pybullet_data`` has none of them.
     """
-    import pybullet_data
 
     root = Path(pybullet_data.getDataPath())
     paths = set((root / "random_urdfs").glob("*/*.urdf"))

@@ -6,13 +6,21 @@ and a command saves it with :func:`save_figure`.
 
 from __future__ import annotations
 
+import html
+import os
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+import cv2
 import matplotlib.colors as mcolors
 import matplotlib.pyplot as plt
 import numpy as np
 import torch
+import trimesh
+from matplotlib.colors import to_hex, to_rgb, to_rgba
+from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+from trimesh.viewer.notebook import scene_to_html
 
 from caret.geometry import apply_transform_np, project_np
 from caret.io import atomic_path
@@ -149,8 +157,6 @@ def draw_mesh(ax, vertices: np.ndarray, faces: np.ndarray, colour: str = "tab:gr
         colour: base colour.
         alpha: opacity.
     """
-    from matplotlib.colors import to_rgb
-    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
 
     triangles = np.asarray(vertices, dtype=np.float64)[np.asarray(faces)]
     normals = np.cross(triangles[:, 1] - triangles[:, 0], triangles[:, 2] - triangles[:, 0])
@@ -263,8 +269,6 @@ def plot_overlay(
 
 def _scene(instances: Sequence, frame: str, spacing: float | None):
     """A ``trimesh.Scene`` with the instances in a row along y, coloured by category, and their transforms."""
-    import trimesh
-    from matplotlib.colors import to_rgba
 
     scene = trimesh.Scene()
     gap = spacing if spacing is not None else 1.2 * max(inst.diameter for inst in instances)
@@ -297,9 +301,6 @@ def mesh_scene_html(
         spacing: distance between neighbours, metres (default: 1.2 times the largest diameter).
         height: pixels.
     """
-    import html
-
-    from trimesh.viewer.notebook import scene_to_html
 
     scene, _ = _scene(instances, frame, spacing)
     page = scene_to_html(scene)
@@ -319,9 +320,8 @@ def show_meshcat(instances: Sequence, *, frame: str = "design", spacing: float |
         spacing: distance between neighbours, metres.
         vis: an existing ``meshcat.Visualizer`` (default: a new one).
     """
-    import meshcat
+    import meshcat  # optional (pip install -e ".[viewer]"): imported only when the viewer is asked for
     import meshcat.geometry as g
-    from matplotlib.colors import to_hex
 
     vis = meshcat.Visualizer() if vis is None else vis
     scene, poses = _scene(instances, frame, spacing)
@@ -353,8 +353,6 @@ def interactive_3d_available() -> bool:
     display) get the static view. Either way nothing waits for a browser: meshcat's ``open()`` and ``wait()``
     are never called.
     """
-    import os
-    import sys
 
     forced = os.environ.get("CARET_MESHCAT", "").strip().lower()
     if forced:
@@ -378,7 +376,6 @@ def draw_pose_axes(
         K: (3, 3) intrinsics.
         length: axis length, metres.
     """
-    import cv2
 
     out = np.ascontiguousarray(rgb).copy()
     points = apply_transform_np(T_cam_obj, np.vstack((np.zeros(3), np.eye(3) * length)))
@@ -410,7 +407,6 @@ def overlay_predictions(
         categories: n category names (for the colours).
         T_gt: optional (n, 4, 4) true poses.
     """
-    import cv2
 
     out = np.ascontiguousarray(rgb).copy()
     H, W = out.shape[:2]
