@@ -630,6 +630,58 @@ class CareTrainConfig:
         return cls(**{**record, "model": CaretConfig(**record["model"])})
 
 
+@dataclass(frozen=True)
+class CarePreset:
+    """One scale of notebook 06's experiments: the images, the datasets and the training run.
+
+    Attributes:
+        size: image side, pixels (the focal length scales with it: 140 px at 128 px, a 49-degree view).
+        frames: ``(train, val, test)`` frames per dataset.
+        n_test: unknown instances in the catalog (its test split; the thesis trains on five drills).
+        train: the training run.
+    """
+
+    size: int
+    frames: tuple[int, int, int]
+    n_test: int
+    train: CareTrainConfig
+
+
+PRESETS: dict[str, CarePreset] = {
+    "smoke": CarePreset(
+        size=32,
+        frames=(16, 8, 8),
+        n_test=2,
+        train=CareTrainConfig(
+            model=CaretConfig(num_categories=1, width=4, point_features=16, hidden=16, branch_channels=4),
+            epochs=1,
+            batch_size=8,
+            lr=3e-4,
+            num_points=64,
+            loss_points=64,
+            canonical_points=32,
+        ),
+    ),
+    # notebook 06's full size (docs/results.md's CaRE figures): 64 px images, 2000 training frames, 15 epochs
+    "cpu": CarePreset(
+        size=64,
+        frames=(2000, 300, 400),
+        n_test=8,
+        train=CareTrainConfig(
+            model=CaretConfig(num_categories=1, width=16, point_features=128, hidden=128, branch_channels=32),
+            epochs=15,
+            batch_size=32,
+            lr=3e-4,
+            num_points=256,
+            loss_points=256,
+            canonical_points=128,
+        ),
+    ),
+}
+"""CaRE's presets, as :data:`caret.train.PRESETS` are CaRET's: ``"smoke"`` (seconds, for the tests and
+``CARET_SMOKE=1``) and ``"cpu"`` (notebook 06 on a laptop); change a field with :func:`dataclasses.replace`."""
+
+
 LOG_KEYS = (
     "ploss", "canonical", "canonical_centred", "val_median_deg", "val_mean_deg", "val_add_accuracy",
     "train_canonical_loss", "train_canonical_loss_centred", "train_disagreement_deg",

@@ -1,5 +1,6 @@
 """caret.care: the CaRE dataset (determinism, poses that match the render, the cache), training and runs."""
 
+import dataclasses
 import math
 import shutil
 
@@ -11,8 +12,6 @@ from caret import care
 from caret.geometry import apply_transform, make_transform, project
 from caret.models import CaRE, CaretConfig
 from caret.runtime import seeded
-
-TINY_MODEL = CaretConfig(num_categories=1, width=4, point_features=16, hidden=16, branch_channels=4)
 
 
 def data_config(**overrides) -> care.CareDataConfig:
@@ -40,8 +39,8 @@ def data(folder):
 
 
 def tiny_train(**overrides) -> care.CareTrainConfig:
-    base = dict(model=TINY_MODEL, epochs=2, batch_size=4, lr=3e-3, num_points=64, loss_points=64, canonical_points=32)
-    return care.CareTrainConfig(**{**base, **overrides})
+    """The smoke preset's run, two epochs of batch 4 at a higher learning rate."""
+    return dataclasses.replace(care.PRESETS["smoke"].train, **{"epochs": 2, "batch_size": 4, "lr": 3e-3, **overrides})
 
 
 def mask_hits(masks: torch.Tensor, T_cam_obj: torch.Tensor, data: care.CareData) -> torch.Tensor:
@@ -195,6 +194,9 @@ def test_configs_are_checked():
         care.CareDataConfig(split="everything")
     record = tiny_train(beta=0.25).to_json()
     assert care.CareTrainConfig.from_json(record) == tiny_train(beta=0.25)
+    for name, preset in care.PRESETS.items():
+        assert care.CareTrainConfig.from_json(preset.train.to_json()) == preset.train, name
+        assert len(preset.frames) == 3 and min(preset.frames) >= 1 and preset.size >= 16, name
 
 
 def test_uniform_rotations_in_the_data(folder):
