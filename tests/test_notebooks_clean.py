@@ -37,3 +37,15 @@ def test_notebook_structure(path):
     assert "caret.SMOKE" in code, "one parameters cell reads caret.SMOKE"
     text = "\n".join("".join(c["source"]) for c in nb["cells"] if c["cell_type"] == "markdown")
     assert "## Summary" in text and "## Exercises" in text
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_an_exercise_has_a_check_cell(path):
+    nb = json.loads(path.read_text())
+    start = next(
+        i for i, c in enumerate(nb["cells"]) if c["cell_type"] == "markdown" and "## Exercises" in "".join(c["source"])
+    )
+    after = ["".join(c["source"]) for c in nb["cells"][start + 1 :] if c["cell_type"] == "code"]
+    assert any("exercises.check_" in code and "return None" in code for code in after), (
+        f"{path.name}: after ## Exercises, a cell with a stub answer (return None) and a caret.exercises check"
+    )

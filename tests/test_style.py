@@ -1,6 +1,7 @@
 """The library, the tests and the notebooks pass the linter and are formatted (ruff, configured in pyproject.toml)."""
 
 import importlib.util
+import re
 import subprocess
 import sys
 
@@ -25,3 +26,15 @@ def test_lint():
 def test_format():
     result = _ruff("format", "--check")
     assert result.returncode == 0, f"files that `ruff format .` would change:\n{result.stdout}"
+
+
+def test_readme_layout_table_names_every_module():
+    rows = [
+        line.split("|")[1]
+        for line in (repo_root() / "README.md").read_text().splitlines()
+        if line.startswith("| `caret.")
+    ]
+    table = {name for first_column in rows for name in re.findall(r"`caret\.(\w+)`", first_column)}
+    modules = {p.stem for p in (repo_root() / "caret").glob("*.py") if p.stem not in ("__init__", "__main__")}
+    assert modules <= table, f"README's layout table leaves out {sorted(modules - table)}"
+    assert table <= modules, f"README's layout table names modules that do not exist: {sorted(table - modules)}"
