@@ -115,7 +115,7 @@ _GENERATE_PHASES = (
     ("  of which convex parts (once per mesh and process: made or read)", "_cached_parts"),
     ("rendering and annotating", "_render"),
     ("  of which silhouettes (px_count_all, mask/)", "silhouette_pixels"),
-    ("encoding JPEG / PNG", "_encode"),
+    ("encoding JPEG / PNG", "encode_image"),
     ("writing the files, the JSON record too (fsync each)", "write_bytes"),
 )
 _COUNTED_ELSEWHERE = {"write_bytes": ("_cached_parts",)}  # callers whose writes belong to their own phase

@@ -30,6 +30,7 @@ from caret.dataset import (
     repair,
     resumed_scene,
     stale_scene_files,
+    writer,
 )
 from caret.io import read_json, write_json
 from caret.scenes import SceneConfig
@@ -416,10 +417,8 @@ def _stall_once(marker: Path, frame: int):
 
 
 def test_a_stalled_worker_is_replaced_and_the_frames_are_the_same(reference, tmp_path, monkeypatch):
-    from caret import dataset
-
     monkeypatch.setattr(
-        dataset, "render_frame_k", _stall_once(tmp_path / "stalled", frame=2)
+        writer, "render_frame_k", _stall_once(tmp_path / "stalled", frame=2)
     )  # forked workers inherit it
     out = tmp_path / "d"
     report = generate(out, SPEC, N, catalog=CATALOG, workers=2, progress=False, frame_timeout=8)
@@ -440,12 +439,10 @@ def test_a_dataset_of_the_old_format_reads_but_takes_no_new_frames(reference, tm
 
 
 def test_frames_that_always_stall_end_with_a_clear_error(tmp_path, monkeypatch):
-    from caret import dataset
-
     def hang(state, k):
         time.sleep(3600)
 
-    monkeypatch.setattr(dataset, "render_frame_k", hang)
+    monkeypatch.setattr(writer, "render_frame_k", hang)
     with pytest.raises(DatasetError, match=r"frames \[0, 1\] stalled 2 fresh pools.*--workers 1"):
         generate(tmp_path, SPEC, 2, catalog=CATALOG, workers=2, progress=False, frame_timeout=2)
     with pytest.raises(ValueError, match="frame_timeout"):

@@ -35,6 +35,8 @@ def test_readme_layout_table_names_every_module():
         if line.startswith("| `caret.")
     ]
     table = {name for first_column in rows for name in re.findall(r"`caret\.(\w+)`", first_column)}
-    modules = {p.stem for p in (repo_root() / "caret").glob("*.py") if p.stem not in ("__init__", "__main__")}
+    caret = repo_root() / "caret"
+    modules = {p.stem for p in caret.glob("*.py") if p.stem not in ("__init__", "__main__")}
+    modules |= {p.parent.name for p in caret.glob("*/__init__.py")}  # packages (caret.dataset)
     assert modules <= table, f"README's layout table leaves out {sorted(modules - table)}"
     assert table <= modules, f"README's layout table names modules that do not exist: {sorted(table - modules)}"
