@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 
 from caret import shapes as S
 from caret.metrics import add, adds
+from caret.shapes import families
 
 
 def _angle_deg(R: np.ndarray) -> float:
@@ -57,8 +58,8 @@ def test_categories_and_class_ids():
 
 def test_same_arguments_same_bytes_and_indices_differ():
     first = S.make_instance("sprayer", 3, seed=5, frames="scattered")
-    S._make_instance.cache_clear()
-    S._design_shape.cache_clear()
+    families._make_instance.cache_clear()
+    families._design_shape.cache_clear()
     again = S.make_instance("sprayer", 3, seed=5, frames="scattered")
     assert first is not again
     assert first.mesh.vertices.tobytes() == again.mesh.vertices.tobytes()
@@ -120,7 +121,7 @@ def test_bottle_is_symmetric_about_its_axis():
         return torch.as_tensor(T)
 
     identity = torch.eye(4, dtype=torch.float64)
-    step = 2 * math.pi / S._SECTIONS  # the mesh is a polygon of revolution: this permutes its vertices
+    step = 2 * math.pi / families._SECTIONS  # the mesh is a polygon of revolution: this permutes its vertices
     T = about_axis(3 * step, bottle.symmetry_axis, bottle.symmetry_offset)
     assert adds(T, identity, vertices) < 1e-9
     assert add(T, identity, vertices) > 0.01

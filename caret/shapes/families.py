@@ -1,79 +1,42 @@
-"""Category mesh families and their instances: drill, bottle, camera, sprayer.
+"""The four parametric families (drill, bottle, camera, sprayer) and the instances made from them.
 
-The thesis trained on DeepCPD meshes, which cannot be downloaded here. Each category is therefore a
-*parametric family*: a generator that draws proportions and part styles from a seed and assembles the
-instance from watertight parts (profiles of revolution, convex lofts, rounded boxes, cylinders) concatenated
-into one mesh (no boolean engine). Instances of a family differ the way real products do (a stubby or a long
-drill, a waisted or a straight bottle, a DSLR or a rangefinder camera), so a held-out instance is new.
-
-Frames (see ``docs/conventions.md``):
-
-* **design frame** (``design``): shared by all instances of a category. z up, the base on ``z = 0``, and
-  the functional direction along ``+x``: the drill's chuck, the camera's lens, the sprayer's nozzle. The
-  bottle's axis of symmetry is the design z axis.
-* **authoring frame** (``obj``): the origin and axes the instance's "creator" chose; the mesh's vertices are
-  expressed in it. Its origin is one of :data:`ORIGINS` (base centre, bounding-box centre, surface
-  centroid, all measured in the design frame), drawn per instance from the seed. Its axes depend on
-  ``frames``:
-
-  - ``"prealigned"``: the design axes up to a small rotation, a uniformly random axis and an angle uniform
-    in ``[0, PREALIGNED_MAX_DEG]`` degrees (as DeepCPD roughly is);
-  - ``"permuted"``: a uniformly random one of the 24 signed axis permutations with det +1 (a creator who
-    picked "y up" or "x forward");
-  - ``"scattered"``: a uniformly random rotation (scipy's ``Rotation.random``): the hardest case, the one
-    that makes the canonical module of thesis 4.1.3 necessary.
-
-  ``Instance.T_design_obj`` maps object-frame points into the design frame, ``x_design = T_design_obj @
-  x_obj``. The network never sees it: CaRET learns its own ``T_canon_obj`` (eq. 4.2).
-
-The shape of an instance depends only on ``(category, index, seed)``; the authoring origin too; ``frames``
-changes only the axes. The same arguments give the same bytes.
-
-Real meshes (DeepCPD, ShapeNet, YCB, ...) load from a folder with a small manifest: :func:`load_mesh_folder`.
+Each family draws proportions and part styles from a seed and returns watertight parts in the design frame;
+:func:`make_instance` joins them, draws the authoring frame and samples the surface points.
 """
 
 from __future__ import annotations
 
 import functools
-import hashlib
-import json
 import math
-import warnings
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import pybullet_data
 import torch
 import trimesh
 from matplotlib.path import Path as _MplPath
-from scipy.spatial import ConvexHull
-from scipy.spatial.distance import pdist
 from scipy.spatial.transform import Rotation
 
-from caret.errors import CaretError
 from caret.geometry import apply_transform_np, make_transform_np
 from caret.rotations import cube_rotations
-
-CATEGORIES: tuple[str, ...] = ("drill", "bottle", "camera", "sprayer")
-"""The four categories, in class-id order: ``class_id = CATEGORIES.index(name) + 1`` (0 is background)."""
-
-FRAMES: tuple[str, ...] = ("prealigned", "permuted", "scattered")
-"""How the authoring axes are drawn (see the module docstring)."""
-
-ORIGINS: tuple[str, ...] = ("base", "bbox", "centroid")
-"""Authoring origins: the centre of the bounding box's bottom face, the bounding-box centre, the
-area-weighted surface centroid (all in the design frame)."""
-
-SPLITS: tuple[str, ...] = ("train", "val", "test")
+from caret.shapes.core import (
+    CATEGORIES,
+    FRAMES,
+    MAX_FACES,
+    MIN_SURFACE_SAMPLES,
+    ORIGINS,
+    SAMPLES_PER_POINT,
+    Instance,
+    check_category,
+    check_frames,
+    diameter_of,
+    farthest_point_sampling,
+    readonly_array,
+)
 
 PREALIGNED_MAX_DEG = 10.0
 """Largest rotation between the design axes and a ``"prealigned"`` authoring frame, degrees."""
-
-MAX_FACES = 5000
-"""Face budget per instance: scenes render fast only with small meshes."""
 
 SIZE_RANGES: dict[str, tuple[int, float, float]] = {
     "drill": (0, 0.18, 0.30),  # length along x (back of the motor to the chuck or bit)
@@ -83,90 +46,8 @@ SIZE_RANGES: dict[str, tuple[int, float, float]] = {
 }
 """Real-world size of each family: ``category -> (design axis, min, max)`` in metres."""
 
-DIAMETER_RANGE = (0.01, 2.0)
-"""Diameters (metres) that :func:`load_mesh_folder` accepts; outside it the mesh's unit is likely wrong."""
-
 _SECTIONS = 40  # segments around a profile of revolution (a multiple of 4: symmetric bounding boxes)
-_SAMPLES_PER_POINT = 8  # surface samples per farthest-point sample
-_MIN_SAMPLES = 4096
 _DESIGN_SAMPLES = 12000  # surface samples per family instance, before burying and farthest-point sampling
-
-
-class MeshError(CaretError, ValueError):
-    """A mesh (or its manifest entry) that cannot be used; the message names the file, the problem and a fix."""
-
-
-@dataclass(frozen=True, eq=False)
-class Instance:
-    """One object instance: its mesh in its authoring frame, and what is known about it.
-
-    Instances are memoised and shared (:func:`make_instance`): treat ``mesh`` and the arrays as read-only
-    and ``mesh.copy()`` before changing anything. Equality and hashing are by identity.
-
-    Attributes:
-        category: one of :data:`CATEGORIES`.
-        instance_id: unique name, ``"drill_007"``, or ``"real_<file stem>"`` for a loaded mesh.
-        mesh: ``trimesh.Trimesh``, vertices in the object (authoring) frame, metres.
-        symmetric: ``True`` for a continuous symmetry about ``symmetry_axis`` (the bottle).
-        symmetry_axis: ``(3,)`` unit axis in the object frame, or ``None``. The axis passes through
-            ``symmetry_offset``, which is the design frame's origin (the base centre).
-        diameter: largest distance between two vertices, metres (exact, over the convex hull).
-        points: ``(P, 3)`` float32 surface points in the object frame, farthest-point sampled (from the
-            outer surface: points buried inside another part of the instance are left out).
-        T_design_obj: ``(4, 4)`` float64, object frame -> the category's design frame; ``None`` for a loaded
-            mesh.
-        symmetry_offset: ``(3,)`` a point of the symmetry axis in the object frame, metres, or ``None``
-            (BOP's ``symmetries_continuous`` ``offset``, in metres here).
-        index: the family index (``None`` for a loaded mesh).
-        seed: the family seed (``None`` for a loaded mesh).
-        origin: which of :data:`ORIGINS` the authoring origin is (``None`` for a loaded mesh).
-        frames: which of :data:`FRAMES` drew the authoring axes (``None`` for a loaded mesh).
-        params: the family parameters that built the shape (lengths in metres, angles in radians, style
-            names), or ``{"source": path}`` for a loaded mesh.
-    """
-
-    category: str
-    instance_id: str
-    mesh: trimesh.Trimesh
-    symmetric: bool
-    symmetry_axis: np.ndarray | None
-    diameter: float
-    points: np.ndarray
-    T_design_obj: np.ndarray | None
-    symmetry_offset: np.ndarray | None = None
-    index: int | None = None
-    seed: int | None = None
-    origin: str | None = None
-    frames: str | None = None
-    params: Mapping[str, Any] = field(default_factory=dict)
-
-    @property
-    def class_id(self) -> int:
-        """``CATEGORIES.index(category) + 1`` (0 is the background)."""
-        return class_id(self.category)
-
-    @property
-    def num_faces(self) -> int:
-        return int(len(self.mesh.faces))
-
-    def design_points(self) -> np.ndarray:
-        """``points`` mapped into the design frame, ``(P, 3)`` float64 (needs ``T_design_obj``)."""
-        if self.T_design_obj is None:
-            raise ValueError(f"{self.instance_id} is a loaded mesh: it has no design frame")
-        return apply_transform_np(self.T_design_obj, self.points)
-
-    def design_vertices(self) -> np.ndarray:
-        """The mesh's vertices in the design frame, ``(V, 3)`` float64 (needs ``T_design_obj``)."""
-        if self.T_design_obj is None:
-            raise ValueError(f"{self.instance_id} is a loaded mesh: it has no design frame")
-        return apply_transform_np(self.T_design_obj, self.mesh.vertices)
-
-
-def class_id(category: str) -> int:
-    """The class id of a category: its index in :data:`CATEGORIES` plus one (0 is the background)."""
-    _check_category(category)
-    return CATEGORIES.index(category) + 1
-
 
 # ---------------------------------------------------------------------------------------------------------
 # small geometry helpers (design frame, metres)
@@ -648,37 +529,6 @@ _FAMILIES: dict[str, Callable[[np.random.Generator], tuple[list[_Part], dict[str
 }
 
 
-# ---------------------------------------------------------------------------------------------------------
-# sampling, frames, diameters
-
-
-def farthest_point_sampling(points: np.ndarray, count: int, start: int = 0) -> np.ndarray:
-    """Indices of ``count`` points chosen greedily, each the farthest from those already chosen.
-
-    Args:
-        points: ``(N, 3)``.
-        count: how many to choose (``<= N``).
-        start: the first index.
-
-    Returns:
-        ``(count,)`` int64 indices into ``points``.
-    """
-    points = np.asarray(points, dtype=np.float64)
-    n = len(points)
-    if not 0 < count <= n:
-        raise ValueError(f"cannot choose {count} of {n} points")
-    x, y, z = (np.ascontiguousarray(points[:, k]) for k in range(3))
-    chosen = np.empty(count, dtype=np.int64)
-    chosen[0] = start
-    dist = np.full(n, np.inf)
-    for k in range(count):
-        if k:
-            chosen[k] = int(np.argmax(dist))
-        i = chosen[k]
-        np.minimum(dist, (x - x[i]) ** 2 + (y - y[i]) ** 2 + (z - z[i]) ** 2, out=dist)
-    return chosen
-
-
 def _outer_samples(parts: Sequence[_Part], mesh: trimesh.Trimesh, count: int, rng: np.random.Generator) -> np.ndarray:
     """``(M, 3)`` area-uniform surface samples of ``mesh`` (the concatenated parts) not buried in another part."""
     samples, face = trimesh.sample.sample_surface(mesh, count, seed=rng)
@@ -690,18 +540,6 @@ def _outer_samples(parts: Sequence[_Part], mesh: trimesh.Trimesh, count: int, rn
             others = owner != j
             keep[others] &= ~part.inside(samples[others])
     return samples[keep]
-
-
-def diameter_of(vertices: np.ndarray) -> float:
-    """Largest distance between two of ``(V, 3)`` vertices, exact (over the vertices of their convex hull)."""
-    vertices = np.asarray(vertices, dtype=np.float64)
-    try:
-        hull_points = vertices[ConvexHull(vertices).vertices]
-    except Exception:  # flat or degenerate: fall back to all vertices
-        hull_points = vertices
-    if len(hull_points) > 20000:  # pdist would not fit; vertices of a sane mesh's hull never get here
-        hull_points = hull_points[farthest_point_sampling(hull_points, 20000)]
-    return float(pdist(hull_points).max()) if len(hull_points) > 1 else 0.0
 
 
 def _authoring_rotation(frames: str, rng: np.random.Generator) -> np.ndarray:
@@ -724,21 +562,6 @@ def _origin_point(name: str, mesh: trimesh.Trimesh) -> np.ndarray:
     if name == "bbox":
         return centre
     return np.asarray(mesh.centroid, dtype=np.float64)
-
-
-def _check_category(category: str) -> None:
-    if category not in CATEGORIES:
-        raise ValueError(f"unknown category {category!r}; choose one of {CATEGORIES}")
-
-
-def _check_frames(frames: str) -> None:
-    if frames not in FRAMES:
-        raise ValueError(f"unknown frames {frames!r}; choose one of {FRAMES}")
-
-
-def _readonly(array: np.ndarray) -> np.ndarray:
-    array.setflags(write=False)
-    return array
 
 
 @functools.lru_cache(maxsize=1024)
@@ -779,8 +602,8 @@ def make_instance(
     Returns:
         An :class:`Instance` (shared between callers: do not modify it).
     """
-    _check_category(category)
-    _check_frames(frames)
+    check_category(category)
+    check_frames(frames)
     if int(index) < 0:
         raise ValueError(f"index must be >= 0, got {index}")
     if int(num_points) < 1:
@@ -802,7 +625,7 @@ def _make_instance(category: str, index: int, seed: int, frames: str, num_points
 
     mesh = design_mesh.copy()
     mesh.apply_transform(T_obj_design)
-    candidates = design_samples[: max(_MIN_SAMPLES, _SAMPLES_PER_POINT * int(num_points))]
+    candidates = design_samples[: max(MIN_SURFACE_SAMPLES, SAMPLES_PER_POINT * int(num_points))]
     samples = apply_transform_np(T_obj_design, candidates)
     count = min(int(num_points), len(samples))
     points = samples[farthest_point_sampling(samples, count)].astype(np.float32)
@@ -812,334 +635,14 @@ def _make_instance(category: str, index: int, seed: int, frames: str, num_points
         instance_id=f"{category}_{int(index):03d}",
         mesh=mesh,
         symmetric=symmetric,
-        symmetry_axis=_readonly(R.T @ np.array([0.0, 0.0, 1.0])) if symmetric else None,
+        symmetry_axis=readonly_array(R.T @ np.array([0.0, 0.0, 1.0])) if symmetric else None,
         diameter=diameter_of(mesh.vertices),
-        points=_readonly(points),
-        T_design_obj=_readonly(T_design_obj),
-        symmetry_offset=_readonly(T_obj_design[:3, 3].copy()) if symmetric else None,
+        points=readonly_array(points),
+        T_design_obj=readonly_array(T_design_obj),
+        symmetry_offset=readonly_array(T_obj_design[:3, 3].copy()) if symmetric else None,
         index=int(index),
         seed=int(seed),
         origin=origin,
         frames=frames,
         params=dict(params),
     )
-
-
-# ---------------------------------------------------------------------------------------------------------
-# catalog: a fixed split of instances
-
-
-@dataclass(frozen=True)
-class Catalog:
-    """A fixed split of each family's instances into train / val / test.
-
-    Per category, instance indices ``[0, n_test)`` are the test set, the next ``n_val`` the validation set,
-    the next ``n_train`` the training set. Test first: growing ``n_train`` never changes the held-out
-    instances, so results with more training shapes stay comparable. The shapes themselves come from
-    ``seed``; every split has all four categories.
-
-    With ``meshes`` (a folder with a ``manifest.json``, :func:`load_mesh_folder`) the instances are the user's
-    meshes instead, each in the split its manifest entry names (``"split"``, default ``"train"``);
-    ``meshes_sha1`` fingerprints the manifest and the files (:func:`mesh_folder_sha1`), so a dataset records
-    which meshes it was made of. ``n_train``, ``n_val``, ``n_test`` and ``frames`` are then unused.
-    """
-
-    seed: int = 0
-    n_train: int = 16
-    n_val: int = 4
-    n_test: int = 4
-    frames: str = "prealigned"
-    num_points: int = 1024
-    meshes: str = ""
-    meshes_sha1: str = ""
-
-    def indices(self, split: str) -> range:
-        """The family indices of ``split`` (the same for every category)."""
-        if split == "test":
-            return range(0, self.n_test)
-        if split == "val":
-            return range(self.n_test, self.n_test + self.n_val)
-        if split == "train":
-            return range(self.n_test + self.n_val, self.n_test + self.n_val + self.n_train)
-        raise ValueError(f"unknown split {split!r}; choose one of {SPLITS}")
-
-    def instances(self, split: str, category: str | None = None) -> list[Instance]:
-        """The instances of ``split``, of one category or (``None``) of all, category by category."""
-        categories = CATEGORIES if category is None else (category,)
-        for c in categories:
-            _check_category(c)
-        if self.meshes:
-            if split not in SPLITS:
-                raise ValueError(f"unknown split {split!r}; choose one of {SPLITS}")
-            loaded = _mesh_catalog(self.meshes, self.meshes_sha1, self.num_points, self.seed)
-            return [instance for c in categories for instance, s in loaded if instance.category == c and s == split]
-        return [
-            make_instance(c, i, seed=self.seed, frames=self.frames, num_points=self.num_points)
-            for c in categories
-            for i in self.indices(split)
-        ]
-
-    def split_of(self, instance_id: str) -> str:
-        """Which split an instance id (``"drill_007"``) belongs to."""
-        if self.meshes:
-            for instance, split in _mesh_catalog(self.meshes, self.meshes_sha1, self.num_points, self.seed):
-                if instance.instance_id == instance_id:
-                    return split
-            raise ValueError(f"{instance_id} is not among the meshes of {self.meshes}")
-        category, _, number = instance_id.rpartition("_")
-        _check_category(category)
-        index = int(number)
-        for split in SPLITS:
-            if index in self.indices(split):
-                return split
-        raise ValueError(f"{instance_id} is in none of this catalog's splits")
-
-
-def build_catalog(
-    *,
-    seed: int = 0,
-    n_train: int = 16,
-    n_val: int = 4,
-    n_test: int = 4,
-    frames: str = "prealigned",
-    num_points: int = 1024,
-    meshes: str | Path | None = None,
-) -> Catalog:
-    """A :class:`Catalog` (checked arguments; instances are built lazily and memoised).
-
-    ``meshes``: a folder of the user's meshes with a ``manifest.json`` instead of the parametric families; it is
-    loaded once here, so that a broken manifest or mesh is reported before anything is written.
-    """
-    _check_frames(frames)
-    for name, n in (("n_train", n_train), ("n_val", n_val), ("n_test", n_test)):
-        if int(n) < 0:
-            raise ValueError(f"{name} must be >= 0, got {n}")
-    folder, sha1 = "", ""
-    if meshes is not None:
-        folder = str(Path(meshes).resolve())
-        sha1 = mesh_folder_sha1(folder)
-        _mesh_catalog(folder, sha1, int(num_points), int(seed))
-    return Catalog(int(seed), int(n_train), int(n_val), int(n_test), frames, int(num_points), folder, sha1)
-
-
-@functools.lru_cache(maxsize=64)
-def split_instances(
-    split: str,
-    *,
-    seed: int = 0,
-    n_train: int = 16,
-    n_val: int = 4,
-    n_test: int = 4,
-    frames: str = "prealigned",
-    num_points: int = 1024,
-) -> tuple[Instance, ...]:
-    """All four categories' instances of one split of :func:`build_catalog`'s catalog (memoised)."""
-    catalog = build_catalog(
-        seed=seed, n_train=n_train, n_val=n_val, n_test=n_test, frames=frames, num_points=num_points
-    )
-    return tuple(catalog.instances(split))
-
-
-# ---------------------------------------------------------------------------------------------------------
-# distractors and real meshes
-
-
-_DISTRACTOR_EXTRAS = ("duck_vhacd.urdf", "teddy_vhacd.urdf", "objects/mug.urdf", "lego/lego.urdf", "jenga/jenga.urdf")
-
-
-def distractor_paths() -> list[Path]:
-    """URDFs of distractor objects from ``pybullet_data``: ``random_urdfs/*/*.urdf`` plus a duck, a teddy,
-    a mug, a lego brick and a jenga block (those present), sorted; each checked to exist.
-
-    Raises:
-        FileNotFoundError: if ``pybullet_data`` has none of them.
-    """
-
-    root = Path(pybullet_data.getDataPath())
-    paths = set((root / "random_urdfs").glob("*/*.urdf"))
-    paths.update(root / extra for extra in _DISTRACTOR_EXTRAS if (root / extra).is_file())
-    paths = sorted(p for p in paths if p.is_file())
-    if not paths:
-        raise FileNotFoundError(f"no distractor URDFs under {root}; reinstall pybullet (pip install pybullet==3.2.7)")
-    return paths
-
-
-MANIFEST = "manifest.json"
-"""The manifest's file name inside a mesh folder."""
-
-
-def _manifest_entries(folder: Path) -> list[dict[str, Any]]:
-    if not folder.is_dir():
-        raise MeshError(f"{folder}: no such folder; pass the folder that holds the meshes and {MANIFEST}")
-    path = folder / MANIFEST
-    if not path.is_file():
-        raise MeshError(
-            f"{path}: missing manifest; write a JSON list such as "
-            '[{"file": "drill_a.obj", "category": "drill", "symmetric": false, "scale": 0.001}]'
-        )
-    try:
-        entries = json.loads(path.read_text())
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
-        raise MeshError(f"{path}: not valid JSON ({err}); fix the manifest") from err
-    if not isinstance(entries, list) or not all(isinstance(e, dict) for e in entries):
-        raise MeshError(f"{path}: the manifest must be a JSON list of objects, one per mesh")
-    for k, entry in enumerate(entries):
-        for key in ("file", "category"):
-            if key not in entry:
-                raise MeshError(f"{path}: entry {k} has no {key!r}; every entry needs 'file' and 'category'")
-    return entries
-
-
-def _load_one(folder: Path, entry: Mapping[str, Any], max_faces: int) -> trimesh.Trimesh:
-    path = folder / str(entry["file"])
-    category = entry["category"]
-    if category not in CATEGORIES:
-        raise MeshError(f"{path}: unknown category {category!r} in {MANIFEST}; use one of {CATEGORIES}")
-    if not path.is_file():
-        raise MeshError(f"{path}: file not found; fix 'file' in {MANIFEST} (relative to {folder})")
-    try:
-        mesh = trimesh.load(path, force="mesh", process=False)
-    except Exception as err:  # trimesh raises many kinds for corrupt files
-        raise MeshError(
-            f"{path}: unreadable mesh ({type(err).__name__}: {err}); re-export it as OBJ, PLY, STL or GLB"
-        ) from err
-    if not isinstance(mesh, trimesh.Trimesh):
-        raise MeshError(f"{path}: unreadable mesh (trimesh found no triangles); re-export it as OBJ, PLY, STL or GLB")
-    if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
-        raise MeshError(f"{path}: empty mesh (no faces); check the export")
-    vertices = np.asarray(mesh.vertices, dtype=np.float64)
-    if not np.isfinite(vertices).all():
-        bad = int((~np.isfinite(vertices)).any(axis=1).sum())
-        raise MeshError(f"{path}: {bad} vertices are NaN or infinite; repair the mesh (e.g. in Blender or MeshLab)")
-    scale = entry.get("scale", 1.0)
-    if not isinstance(scale, (int, float)) or not math.isfinite(scale) or scale <= 0:
-        raise MeshError(f"{path}: 'scale' must be a positive number (metres per file unit), got {scale!r}")
-    mesh = trimesh.Trimesh(vertices * float(scale), np.asarray(mesh.faces), process=True)
-    if len(mesh.faces) == 0:
-        raise MeshError(f"{path}: empty mesh (all faces degenerate); check the export")
-    diameter = diameter_of(mesh.vertices)
-    lo, hi = DIAMETER_RANGE
-    if not lo <= diameter <= hi:
-        hint = ""
-        for unit, factor in (("millimetres", 0.001), ("centimetres", 0.01), ("inches", 0.0254)):
-            if lo <= diameter * factor <= hi:
-                hint = f' (if the file is in {unit}, "scale": {factor})'
-                break
-        raise MeshError(
-            f"{path}: absurd size, diameter {diameter:.4g} m after scale {scale} (expected {lo}-{hi} m); "
-            f'set "scale" in {MANIFEST} to convert the file\'s unit to metres{hint}'
-        )
-    if len(mesh.faces) > max_faces:
-        try:
-            mesh = mesh.simplify_quadric_decimation(face_count=max_faces)
-        except (ImportError, ModuleNotFoundError) as err:
-            warnings.warn(
-                f"{path}: {len(mesh.faces)} faces exceed {max_faces} and cannot be simplified ({err}); kept as is, "
-                "scenes will render slowly (pip install fast-simplification, or decimate it in MeshLab)",
-                stacklevel=3,
-            )
-    return mesh
-
-
-def load_mesh_folder(
-    folder: str | Path, *, num_points: int = 1024, max_faces: int = MAX_FACES, seed: int = 0
-) -> list[Instance]:
-    """Real meshes (OBJ / PLY / STL / GLB) listed in ``folder/manifest.json``, as instances.
-
-    The manifest is a JSON list with one object per mesh::
-
-        [{"file": "bottle_a.ply", "category": "bottle", "symmetric": true,
-          "symmetry_axis": [0, 0, 1], "scale": 0.001, "split": "train"}]
-
-    ``file`` is relative to ``folder``; ``symmetric`` defaults to ``False``; ``symmetry_axis`` (object frame)
-    defaults to z for a symmetric mesh and passes through the object origin; ``scale`` (metres per file unit)
-    defaults to 1; ``split`` (``train`` / ``val`` / ``test``, default ``train``) is read by
-    :func:`build_catalog` (``meshes=``), which makes datasets of them. The object frame is the file's own;
-    ``T_design_obj`` is ``None``.
-
-    Args:
-        folder: the folder.
-        num_points: ``P``, farthest-point surface samples per instance.
-        max_faces: meshes with more faces are simplified (needs ``fast_simplification``; otherwise a warning).
-        seed: seed of the surface sampling.
-
-    Returns:
-        The instances, in manifest order, ids ``"real_<file stem>"`` (made unique with a suffix).
-
-    Raises:
-        MeshError: for a missing folder, manifest or file, invalid JSON, an unknown category, an unreadable
-            or empty mesh, NaN / infinite vertices, or an absurd size (diameter outside
-            :data:`DIAMETER_RANGE`): the message names the file and what to do.
-    """
-    folder = Path(folder)
-    out: list[Instance] = []
-    seen: set[str] = set()
-    for k, entry in enumerate(_manifest_entries(folder)):
-        mesh = _load_one(folder, entry, max_faces)
-        stem = Path(str(entry["file"])).stem
-        instance_id, n = f"real_{stem}", 1
-        while instance_id in seen:
-            n += 1
-            instance_id = f"real_{stem}_{n}"
-        seen.add(instance_id)
-        symmetric = bool(entry.get("symmetric", False))
-        axis = None
-        if symmetric:
-            axis = np.asarray(entry.get("symmetry_axis", [0.0, 0.0, 1.0]), dtype=np.float64)
-            if axis.shape != (3,) or not np.isfinite(axis).all() or np.linalg.norm(axis) < 1e-9:
-                raise MeshError(
-                    f"{folder / str(entry['file'])}: 'symmetry_axis' must be a non-zero [x, y, z], got {entry['symmetry_axis']!r}"
-                )
-            axis = _readonly(axis / np.linalg.norm(axis))
-        rng = np.random.default_rng(np.random.SeedSequence([int(seed), k]))
-        samples = np.asarray(
-            trimesh.sample.sample_surface(mesh, max(_MIN_SAMPLES, _SAMPLES_PER_POINT * num_points), seed=rng)[0]
-        )
-        points = samples[farthest_point_sampling(samples, min(num_points, len(samples)))].astype(np.float32)
-        out.append(
-            Instance(
-                category=str(entry["category"]),
-                instance_id=instance_id,
-                mesh=mesh,
-                symmetric=symmetric,
-                symmetry_axis=axis,
-                diameter=diameter_of(mesh.vertices),
-                points=_readonly(points),
-                T_design_obj=None,
-                symmetry_offset=_readonly(np.zeros(3)) if symmetric else None,
-                params={"source": str(folder / str(entry["file"])), "scale": float(entry.get("scale", 1.0))},
-            )
-        )
-    return out
-
-
-def mesh_folder_sha1(folder: str | Path) -> str:
-    """SHA-1 of a mesh folder's manifest and of every file it lists (in manifest order)."""
-    folder = Path(folder)
-    entries = _manifest_entries(folder)  # a MeshError for a missing or broken manifest
-    digest = hashlib.sha1((folder / MANIFEST).read_bytes())
-    for entry in entries:
-        path = folder / str(entry["file"])
-        digest.update(path.read_bytes() if path.is_file() else b"missing")
-    return digest.hexdigest()
-
-
-@functools.lru_cache(maxsize=8)
-def _mesh_catalog(folder: str, sha1: str, num_points: int, seed: int) -> tuple[tuple[Instance, str], ...]:
-    """The instances of a mesh folder with the split each manifest entry names (memoised per fingerprint).
-
-    Raises:
-        MeshError: as :func:`load_mesh_folder`; an entry's ``"split"`` that is not one of :data:`SPLITS`; or
-            files that changed since the catalog was made (``sha1``).
-    """
-    if sha1 and mesh_folder_sha1(folder) != sha1:
-        raise MeshError(f"{folder}: the meshes or their manifest changed since this dataset was made; "
-                        "generate a new dataset from them (or restore the files)")  # fmt: skip
-    entries = _manifest_entries(Path(folder))
-    splits = [str(entry.get("split", "train")) for entry in entries]
-    for entry, split in zip(entries, splits):
-        if split not in SPLITS:
-            raise MeshError(
-                f"{Path(folder) / MANIFEST}: {entry['file']}: 'split' must be one of {SPLITS}, got {split!r}"
-            )
-    return tuple(zip(load_mesh_folder(folder, num_points=num_points, seed=seed), splits))
