@@ -240,7 +240,7 @@ def test_crop_translation_is_decoded_and_fits_a_tiny_set(tiny):
 
 def test_training_crops_from_the_predicted_segmentation(tiny, monkeypatch):
     """crop_masks='predicted' cuts the training crops where the network's own segmentation puts the objects."""
-    import caret.train as train_module
+    import caret.train.objective as train_module
 
     with pytest.raises(ValueError, match="crop_masks"):
         TrainConfig(crop_masks="guessed")

@@ -156,7 +156,7 @@ def test_init_refuses_another_architecture_and_resume(tiny, tmp_path):
 def test_naming_epochs_train_on_the_candidates_labels(tiny, tmp_path, monkeypatch):
     """Inside train(): the naming epochs label each candidate by the object it stands for (here fixed candidates:
     each frame's first object and a square of background), and those labels reach the namer's loss."""
-    import caret.train as training
+    import caret.train.objective as training
 
     base = replace(PRESETS["smoke"], model=MODEL, rotation_loss="diameter", epochs=1, frames_per_epoch=2, batch_size=2)
     train(tiny, tmp_path / "base", base, progress=False)

@@ -138,8 +138,8 @@ def test_resume_continues_exactly(data, tmp_path, schedule):
 
 
 def test_a_non_finite_loss_stops_the_run_and_keeps_the_checkpoint(data, tmp_path, monkeypatch):
-    from caret import train as train_module
     from caret.train import TrainingError
+    from caret.train import loop as train_module
 
     config = dataclasses.replace(SMOKE, epochs=2)
     train(data, tmp_path / "run", config, progress=False, stop_after=1)
@@ -299,7 +299,7 @@ def _poisoned_rank(rank: int, data: str, out: str, port: int, errors) -> None:
     """One process of a 2-process gloo run whose rank 1 meets a NaN loss at its first step."""
     import os
 
-    from caret import train as train_module
+    from caret.train import loop as train_module
 
     os.environ.update(
         MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE="2", LOCAL_RANK=str(rank)
@@ -367,7 +367,7 @@ def test_exported_weights_are_the_checkpoints_in_bfloat16(data, tmp_path):
     for name, value in original.items():
         expected = value.to(torch.bfloat16) if value.is_floating_point() else value
         assert exported[name].dtype == expected.dtype and torch.equal(exported[name], expected), name
-    from caret.train import _pack_bf16, _unpack_bf16
+    from caret.train.checkpoints import _pack_bf16, _unpack_bf16
 
     weights = {k: v.to(torch.bfloat16) for k, v in original.items() if v.is_floating_point()}
     older = _pack_bf16(weights, codec="zlib")

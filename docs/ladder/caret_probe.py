@@ -21,7 +21,7 @@ from caret.ladder import load_objects
 from caret.models import CaRET
 from caret.runtime import autocast
 from caret.shapes import CATEGORIES
-from caret.train import PRESETS, _epoch_indices, training_step
+from caret.train import PRESETS, epoch_indices, training_step
 
 p = argparse.ArgumentParser()
 p.add_argument("--data", default="/tmp/d/caret")
@@ -74,7 +74,7 @@ log, step, crops_seen, last_eval, scene = [], 0, 0, -math.inf, []
 start = time.perf_counter()
 epoch = 0
 while True:
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch)),
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, epoch_indices(len(dataset), config, epoch)),
                                          batch_size=config.batch_size, num_workers=1)
     for batch in loader:
         elapsed = time.perf_counter() - start

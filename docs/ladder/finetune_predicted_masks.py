@@ -18,7 +18,7 @@ import torch
 from caret.dataset import PoseDataset
 from caret.evaluate import load_model
 from caret.models import CaRET
-from caret.train import PRESETS, _epoch_indices, run_logs, save_checkpoint, training_step
+from caret.train import PRESETS, epoch_indices, run_logs, save_checkpoint, training_step
 
 p = argparse.ArgumentParser()
 p.add_argument("--checkpoint", required=True, help="the cpu run's last.pt")
@@ -49,7 +49,7 @@ dataset = PoseDataset(args.data, "train", sizes=None)
 generator = torch.Generator().manual_seed(1)
 log, step, start, epoch = [], 0, time.perf_counter(), 1000  # epochs the cpu run never drew
 while time.perf_counter() - start < args.seconds:
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch)), batch_size=config.batch_size, num_workers=1)
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, epoch_indices(len(dataset), config, epoch)), batch_size=config.batch_size, num_workers=1)
     sums = {}
     for batch in loader:
         if time.perf_counter() - start >= args.seconds:

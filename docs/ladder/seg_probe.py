@@ -22,7 +22,7 @@ from caret.decode import category_masks
 from caret.models import CaRET
 from caret.runtime import autocast
 from caret.shapes import CATEGORIES
-from caret.train import PRESETS, _epoch_indices, category_slots
+from caret.train import PRESETS, epoch_indices, category_slots
 
 p = argparse.ArgumentParser()
 p.add_argument("--data", default="/tmp/d/caret")
@@ -96,7 +96,7 @@ log, step, frames_seen, last_eval, losses = [], 0, 0, -math.inf, []
 start = time.perf_counter()
 epoch = 0
 while True:
-    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, _epoch_indices(len(dataset), config, epoch)),
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(dataset, epoch_indices(len(dataset), config, epoch)),
                                          batch_size=config.batch_size, num_workers=1)
     for batch in loader:
         elapsed = time.perf_counter() - start
