@@ -233,7 +233,7 @@ def test_settled_objects_rest_on_the_ground(renderer):
 def test_convex_parts_come_from_the_cache_with_the_same_physics(tmp_path):
     """The convex parts are written once per mesh under the renderer's cache folder and read back exactly: a pile
     settles to the same poses whether they were computed, read, or recomputed after the file was truncated."""
-    import caret.scenes as scenes
+    import caret.scenes.bodies as scenes
     from caret.shapes import build_catalog
 
     instance = build_catalog(n_train=1, n_val=1, n_test=1).instances("train", "drill")[0]
