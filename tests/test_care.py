@@ -88,7 +88,7 @@ def test_cache_reloads_and_refuses_damaged_or_foreign_files(tmp_path, monkeypatc
     config = data_config(count=3)
     built = care.build_care_dataset(config, tmp_path)
     assert built.path == tmp_path / config.file_name() and built.path.is_file()
-    monkeypatch.setattr(care, "_render_arrays", lambda *a, **k: pytest.fail("rendered again instead of loading"))
+    monkeypatch.setattr(care.data, "_render_arrays", lambda *a, **k: pytest.fail("rendered again instead of loading"))
     loaded = care.build_care_dataset(config, tmp_path)
     for name in ("images", "masks", "R_cam_obj", "t_cam_obj", "instance", "points", "centres", "T_design_obj"):
         assert torch.equal(getattr(loaded, name), getattr(built, name)), name
