@@ -93,10 +93,11 @@ def test_generate_offers_the_physics_settings_the_scenes_take():
 
 
 def test_generate_profile_finds_where_a_frames_time_goes(monkeypatch):
-    from caret import bench, scenes
+    from caret import bench
+    from caret.scenes import bodies
     from caret.shapes import build_catalog
 
-    monkeypatch.setattr(scenes, "_BODY_PARTS", {})  # as in a fresh process: earlier tests split these meshes already
+    monkeypatch.setattr(bodies, "_BODY_PARTS", {})  # as in a fresh process: earlier tests split these meshes already
 
     report = bench.bench_generate_profile(
         frames=2, size=64, warmup=1, catalog=build_catalog(n_train=2, n_val=1, n_test=1)

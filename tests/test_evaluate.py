@@ -254,12 +254,12 @@ def test_inference_settings_change_how_a_trained_network_is_read(data, tmp_path,
     """``evaluate --set`` and ``export --set`` take the fields that do not change the weights (heat_naming,
     foreground_opening, split_merged, refine_masks where the network has a mask head), and
     refuse the others; a checkpoint of another caret version is a clear error."""
-    from caret.cli import _INFERENCE_FIELDS
+    from caret.cli.common import INFERENCE_FIELDS as CLI_INFERENCE_FIELDS
     from caret.crop_rotation import CropRotationConfig
     from caret.evaluate import load_model
     from caret.train import INFERENCE_FIELDS, inference_override, load_checkpoint
 
-    assert _INFERENCE_FIELDS == INFERENCE_FIELDS
+    assert CLI_INFERENCE_FIELDS == INFERENCE_FIELDS
     model = dataclasses.replace(PRESETS["smoke"].model, rotation_input="crop", translation_input="crop", segmentation="foreground",
                                 crop=CropRotationConfig(crop_size=32, width=8, hidden=32))  # fmt: skip
     config = dataclasses.replace(
