@@ -1,0 +1,48 @@
+"""caret.measured: a results file round-trips, rejects what is not a flat dict of numbers, and compares runs."""
+
+import json
+
+import pytest
+
+from caret import measured
+
+
+def test_a_results_file_round_trips(tmp_path):
+    path = tmp_path / "results" / "run.json"
+    measured.save_measured(path, {"a/median_deg": 19.54, "n": 3}, command="make it", settings={"epochs": 15})
+    record = measured.load_measured(path)
+    assert record["figures"] == {"a/median_deg": 19.54, "n": 3.0}
+    assert record["settings"] == {"epochs": 15.0}
+    assert record["command"] == "make it" and "cores" in record["machine"]
+    assert not list(path.parent.glob("*.tmp*")), "the write leaves no temporary file"
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), "12", True, [1.0], None])
+def test_a_figure_must_be_a_finite_number(tmp_path, value):
+    path = tmp_path / "run.json"
+    with pytest.raises(ValueError, match="'x'"):
+        measured.save_measured(path, {"x": value}, command="c", settings={})
+    assert not path.exists(), "nothing is written when a figure is wrong"
+
+
+def test_a_truncated_or_foreign_file_says_what_to_do(tmp_path):
+    path = tmp_path / "run.json"
+    measured.save_measured(path, {"x": 1.0}, command="c", settings={})
+    path.write_text(path.read_text()[:20])
+    with pytest.raises(ValueError, match="regenerate"):
+        measured.load_measured(path)
+    path.write_text(json.dumps({"splits": {}}))
+    with pytest.raises(ValueError, match="no format, command, settings, figures"):
+        measured.load_measured(path)
+    path.write_text(json.dumps([1, 2]))
+    with pytest.raises(ValueError, match="not a JSON object"):
+        measured.load_measured(path)
+    path.write_text(json.dumps({"format": 99, "command": "c", "settings": {}, "figures": {}}))
+    with pytest.raises(ValueError, match="format 99"):
+        measured.load_measured(path)
+
+
+def test_compare_sets_both_runs_side_by_side():
+    table = measured.compare_measured({"a": 1.23456, "new": 2.0}, {"a": 1.2, "old": 5.0}).splitlines()
+    rows = {line.split()[0]: line.split()[1:] for line in table[1:]}
+    assert rows == {"a": ["1.2", "1.23"], "old": ["5", "-"], "new": ["-", "2"]}
