@@ -134,3 +134,37 @@ def compare_measured(figures: Mapping[str, float], committed: Mapping[str, float
     lines = [f"{'figure':<{width}}  {'committed':>10}  {'this run':>10}"]
     lines += [f"{name:<{width}}  {show(committed, name):>10}  {show(figures, name):>10}" for name in names]
     return "\n".join(lines)
+
+
+def notebook_command(notebook: str) -> str:
+    """The command that runs ``notebooks/<notebook>`` at full size and writes its results file."""
+    return (
+        "CARET_SMOKE=0 jupyter nbconvert --to notebook --execute --ExecutePreprocessor.timeout=1800 "
+        f"notebooks/{notebook}, with WRITE_RESULTS = True in the parameters cell"
+    )
+
+
+def notebook_results(
+    notebook: str, figures: Mapping[str, float], *, settings: Mapping[str, float], write: bool, note: str = ""
+) -> str:
+    """A notebook's results file: written from this run's figures when ``write``, then compared with this run.
+
+    The file is ``docs/results/notebookNN.json`` for ``notebook`` ``"NN_title.ipynb"``, the file its markdown cites.
+
+    Args:
+        notebook: the notebook's file name, e.g. ``"06_care_rotation_only.ipynb"``.
+        figures: ``{name: number}`` this run's figures.
+        settings: ``{name: number}`` the settings the prose quotes.
+        write: write the file (a full-size run with ``WRITE_RESULTS = True``); never in smoke mode, whose
+            numbers mean nothing.
+        note: free text for the file (e.g. the seed).
+
+    Returns:
+        The text to print: the committed file's command, date and machine, and :func:`compare_measured`'s table.
+    """
+    path = results_dir() / f"notebook{notebook.split('_', 1)[0]}.json"
+    if write:
+        save_measured(path, figures, command=notebook_command(notebook), settings=settings, note=note)
+    committed = load_measured(path)
+    header = f"{path.name}: {committed['command']}\n({committed['date']}, {committed.get('machine', '?')}; {committed['note']})"
+    return header + "\n" + compare_measured(figures, committed["figures"])

@@ -46,3 +46,14 @@ def test_compare_sets_both_runs_side_by_side():
     table = measured.compare_measured({"a": 1.23456, "new": 2.0}, {"a": 1.2, "old": 5.0}).splitlines()
     rows = {line.split()[0]: line.split()[1:] for line in table[1:]}
     assert rows == {"a": ["1.2", "1.23"], "old": ["5", "-"], "new": ["-", "2"]}
+
+
+def test_a_notebook_writes_its_results_file_then_reads_it(tmp_path, monkeypatch):
+    monkeypatch.setattr(measured, "results_dir", lambda: tmp_path)
+    with pytest.raises(FileNotFoundError):  # no file yet and not asked to write one
+        measured.notebook_results("09_new.ipynb", {"a": 1.0}, settings={}, write=False)
+    text = measured.notebook_results("09_new.ipynb", {"a": 1.0}, settings={"epochs": 3}, write=True, note="seed 0")
+    record = measured.load_measured(tmp_path / "notebook09.json")
+    assert record["command"] == measured.notebook_command("09_new.ipynb") and "notebooks/09_new.ipynb" in text
+    rerun = measured.notebook_results("09_new.ipynb", {"a": 2.0}, settings={}, write=False).splitlines()
+    assert rerun[-1].split() == ["a", "1", "2"] and "seed 0" in rerun[1]
