@@ -131,6 +131,14 @@ def test_notebook_06_quotes_its_results_file():
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
+def test_full_size_results_cite_their_file(path):
+    """A notebook's report of its full-size run ("**What we got at full size**") cites the results file it quotes."""
+    for text in _markdown(path):
+        if "What we got at full size" in text:
+            assert _CITED.search(text), f"{path.name}: its full-size results cite no docs/results/*.json"
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
 def test_quoted_figures_are_in_the_files_they_cite(path):
     for text in _markdown(path):
         cited = _CITED.findall(text)
