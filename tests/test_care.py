@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from caret import care
+from caret.crop_rotation import CropRotationConfig
 from caret.geometry import apply_transform, make_transform, project
 from caret.models import CaRE, CaretConfig
 from caret.runtime import seeded
@@ -204,3 +205,35 @@ def test_uniform_rotations_in_the_data(folder):
     many = care.build_care_dataset(data_config(count=48, size=16, focal=17.5), folder)
     assert float(many.R_cam_obj.double().mean(0).abs().max()) < 0.3
     assert np.unique(many.instance.numpy()).size == 2
+
+
+def test_the_crop_branch_reads_the_image_and_learns_through_its_anchors(data):
+    """CaRE with CaRET's crop branch (``rotation_input="crop"``): the whole image is the crop, the anchors' scores
+    and residuals come out beside the best hypothesis, and a short run lowers the PLoss of the chain; at beta 0 the
+    canonical module's rotation still learns, through the point distance of ``R_hypothesis @ R_canon_obj``."""
+    crop = CropRotationConfig(crop_size=48, width=4, hidden=16, bins=64)
+    model_config = dataclasses.replace(care.PRESETS["smoke"].train.model, rotation_input="crop", crop=crop)
+    with seeded(0):
+        net = CaRE(model_config)
+    index = torch.arange(4)
+    out = net(data.image_batch(index), data.points[data.instance[index]])
+    assert out["R_hypotheses"].shape == (4, 64, 3, 3) and out["score"].shape == (4, 64)
+    best = out["R_hypotheses"][torch.arange(4), out["score"].argmax(-1)]
+    torch.testing.assert_close(out["R_cam_canon"], best)
+    torch.testing.assert_close(out["R_cam_obj"], out["R_cam_canon"] @ out["T_canon_obj"][..., :3, :3])
+    with pytest.raises(ValueError, match="crop_size"):
+        net(torch.zeros(1, 3, 32, 32), data.points[:1])
+
+    # overfitting one batch (the same point subsets every step): the anchors' loss falls, the chain's PLoss vanishes
+    config = tiny_train(model=model_config, beta=0.0)
+    first = net.canonical.mlp[-1].weight[:6].detach().clone()
+    optimizer = torch.optim.Adam(net.parameters(), lr=3e-3)
+    history = []
+    for _ in range(40):
+        loss, terms = care.care_step(net, data, index, config, torch.Generator().manual_seed(0))
+        optimizer.zero_grad()
+        loss.backward()
+        optimizer.step()
+        history.append((float(loss.detach()), terms["ploss"]))
+    assert history[-1][0] < 0.9 * history[0][0] and history[-1][1] < 0.05 * history[0][1]
+    assert not torch.equal(net.canonical.mlp[-1].weight[:6], first)  # beta 0: learned through the point distance

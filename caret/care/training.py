@@ -10,17 +10,19 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch import Tensor
 from tqdm.auto import tqdm
 
 from caret.augment import rotate_points_noise
 from caret.canonical import frame_disagreement
 from caret.care.data import CareData
+from caret.crop_rotation import CropRotationConfig, point_distance
 from caret.geometry import make_transform
 from caret.losses import canonical_loss, ploss
 from caret.metrics import accuracy_under, add, rotation_error
 from caret.models import CaRE, CaretConfig
-from caret.rotations import axis_angle_to_matrix
+from caret.rotations import axis_angle_to_matrix, geodesic_angle
 from caret.runtime import autocast, check_precision, epoch_generator, seeded
 from caret.runtime import device as default_device
 
@@ -182,7 +184,8 @@ class CareTrainConfig:
 
     Attributes:
         model: the network (``num_categories`` must be 1; ``rotation`` "quat" / "6d" / "9d";
-            ``canonical=False``: no canonical module, ``R_canon_obj = I``).
+            ``canonical=False``: no canonical module, ``R_canon_obj = I``; ``rotation_input="crop"``: CaRET's crop
+            branch reads the image, :class:`caret.models.CaRE`, trained by its anchors' loss where it has anchors).
         epochs: passes over the training frames (each frame once per epoch, in a seeded order).
         batch_size: frames per step.
         lr: Adam's learning rate; with ``cosine`` annealed to 0 over all epochs (``CosineAnnealingLR``, per step).
@@ -254,13 +257,22 @@ class CarePreset:
         size: image side, pixels (the focal length scales with it: 140 px at 128 px, a 49-degree view).
         frames: ``(train, val, test)`` frames per dataset.
         n_test: unknown instances in the catalog (its test split; the thesis trains on five drills).
-        train: the training run.
+        train: the training run (the thesis's rotation branch).
+        crop: the sizes of CaRET's crop branch at this scale, for :meth:`with_crop_branch` (``crop_size`` the
+            image side).
     """
 
     size: int
     frames: tuple[int, int, int]
     n_test: int
     train: CareTrainConfig
+    crop: CropRotationConfig = CropRotationConfig()
+
+    def with_crop_branch(self, **changes) -> CareTrainConfig:
+        """The preset's run with CaRET's crop branch (anchors and residuals) instead of the thesis's rotation
+        branch: ``model.rotation_input="crop"``, ``model.crop=self.crop``; ``changes`` replace run fields."""
+        model = dataclasses.replace(self.train.model, rotation_input="crop", crop=self.crop)
+        return dataclasses.replace(self.train, model=model, **changes)
 
 
 PRESETS: dict[str, CarePreset] = {
@@ -277,6 +289,7 @@ PRESETS: dict[str, CarePreset] = {
             loss_points=64,
             canonical_points=32,
         ),
+        crop=CropRotationConfig(crop_size=32, width=4, hidden=16, bins=64),
     ),
     # notebook 06's full size (docs/results.md's CaRE figures): 64 px images, 2000 training frames, 15 epochs
     "cpu": CarePreset(
@@ -292,6 +305,7 @@ PRESETS: dict[str, CarePreset] = {
             loss_points=256,
             canonical_points=128,
         ),
+        crop=CropRotationConfig(crop_size=64, width=16, hidden=128, bins=512),  # 512 anchors, as CaRET's cpu preset
     ),
 }
 """CaRE's presets, as :data:`caret.train.PRESETS` are CaRET's: ``"smoke"`` (seconds, for the tests and
@@ -392,10 +406,40 @@ def _epoch_evaluation(
     return row
 
 
+def _anchor_loss(model: CaRE, out: dict[str, Tensor], R_true: Tensor, points: Tensor, diameter: Tensor) -> Tensor:
+    """The crop branch's anchor loss, as CaRET's (:func:`caret.crop_rotation.bin_loss`), through the canonical frame.
+
+    The branch predicts ``R_cam_canon``; its target is ``R_cam_obj @ (R_canon_obj)^T`` with the canonical module's
+    current ``R_canon_obj`` (detached: the scores follow the canonical frame, they do not move it). The point distance
+    of the hypothesis whose anchor is nearest that target is taken on the whole chain, ``R_hypothesis @ R_canon_obj``
+    against ``R_cam_obj`` on the centred object points, so the canonical module learns through it as through the PLoss.
+
+    Args:
+        model: a CaRE with ``rotation_input == "crop"`` and anchors (``model.crop.bins > 0``).
+        out: its outputs (``R_hypotheses`` (B, K, 3, 3), ``score`` (B, K), ``T_canon_obj`` (B, 4, 4)).
+        R_true: (B, 3, 3) ``R_cam_obj``. points: (B, P, 3) centred object points. diameter: (B,) metres.
+
+    Returns:
+        ``()`` cross-entropy plus the point distance in diameters (the ``cpu`` preset's ``rotation_loss="diameter"``).
+    """
+    branch = model.crop_branch
+    R_canon_obj = out["T_canon_obj"][..., :3, :3].float()
+    target = R_true @ R_canon_obj.detach().transpose(-1, -2)  # (B, 3, 3) R_cam_canon
+    B, K = out["score"].shape
+    angle = torch.rad2deg(geodesic_angle(branch.anchors.expand(B, K, 3, 3), target[:, None])).float()  # (B, K)
+    soft = torch.softmax(-(angle**2) / (2 * branch.bin_sigma_deg**2), -1)
+    nearest = out["R_hypotheses"][torch.arange(B, device=angle.device), angle.argmin(-1)].float()  # (B, 3, 3)
+    no_symmetry = torch.zeros(B, dtype=torch.bool, device=angle.device)
+    distance = point_distance(nearest @ R_canon_obj, R_true, points, diameter, no_symmetry)
+    return F.cross_entropy(out["score"].float(), soft) + distance.mean()
+
+
 def care_step(
     model: CaRE, data: CareData, index: Tensor, config: CareTrainConfig, generator: torch.Generator
 ) -> tuple[Tensor, dict[str, float]]:
-    """The loss of one batch: ``PLoss + beta * CanonicalLoss`` (see the module docstring).
+    """The loss of one batch: ``PLoss + beta * CanonicalLoss`` (eq. 4.20 without the translation terms); with a
+    crop branch that has anchors, its anchors' loss (:func:`_anchor_loss`) in place of the PLoss, which is then
+    only measured.
 
     Args:
         model: the network (on its device, in train mode).
@@ -434,7 +478,11 @@ def care_step(
         out = model(images, net_points.to(device))
     R_pred = out["R_cam_obj"].float()
     T_canon = out["T_canon_obj"].float()
-    p_loss = ploss(R_pred, R_true.to(device), loss_points.to(device)).mean()
+    R_true = R_true.to(device)
+    p_loss = ploss(R_pred, R_true, loss_points.to(device)).mean()
+    anchors = model.crop_branch is not None and model.crop_branch.config.bins > 0
+    if anchors:
+        rotation_term = _anchor_loss(model, out, R_true, loss_points.to(device), data.diameters[inst].to(device))
     first = _first_of_each(inst)
     if len(first) > 1:
         categories = torch.zeros(len(first), dtype=torch.long, device=device)
@@ -446,7 +494,11 @@ def care_step(
             )
     else:
         c_loss, c_centred = T_canon.sum() * 0, torch.zeros(())
-    loss = p_loss + config.beta * c_loss if config.beta > 0 else p_loss
+    if anchors:  # the anchors' cross-entropy and point distance replace the PLoss, which stays measured
+        p_loss = p_loss.detach()
+    else:
+        rotation_term = p_loss
+    loss = rotation_term + config.beta * c_loss if config.beta > 0 else rotation_term
     return loss, {
         "ploss": float(p_loss.detach()),
         "canonical": float(c_loss.detach()),
