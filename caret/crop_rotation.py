@@ -342,23 +342,37 @@ def anchor_rotations(count: int, candidates: int = 8192, seed: int = 0) -> Tenso
     return pool[chosen].reshape(count, 3, 3).float()
 
 
+def anchor_labels(
+    anchors: Tensor, R_true: Tensor, symmetric: Tensor, axis: Tensor, sigma_deg: float
+) -> tuple[Tensor, Tensor]:
+    """The anchors' training targets: soft labels ``exp(-angle^2 / 2 sigma^2)`` of each anchor's angle to the truth
+    (bottle: of its symmetry axis), normalised over the anchors, and the anchor nearest the truth.
+
+    Args:
+        anchors: (K, 3, 3). R_true: (B, 3, 3). symmetric: (B,) bool. axis: (B, 3) object-frame symmetry axes.
+        sigma_deg: soft-label width, degrees (> 0).
+
+    Returns:
+        ``(labels (B, K) float32 summing to 1, nearest (B,) anchor index)``.
+    """
+    B, K = R_true.shape[0], anchors.shape[0]
+    angle = rotation_errors_deg(anchors.expand(B, K, 3, 3).flatten(0, 1), R_true.repeat_interleave(K, 0),
+                                symmetric.repeat_interleave(K), axis.repeat_interleave(K, 0)).reshape(B, K).float()  # fmt: skip
+    return torch.softmax(-(angle**2) / (2 * sigma_deg**2), -1), angle.argmin(-1)
+
+
 def bin_loss(out: dict[str, Tensor], anchors: Tensor, R_true: Tensor, points: Tensor, diameter: Tensor, symmetric: Tensor,
              axis: Tensor, sigma_deg: float) -> Tensor:  # fmt: skip
-    """Anchors and residuals: cross-entropy of the scores against soft labels ``exp(-angle^2 / 2 sigma^2)`` of
-    each anchor's angle to the truth (bottle: of its symmetry axis), plus the point distance of the nearest
-    anchor's hypothesis (mean over B).
+    """Anchors and residuals: cross-entropy of the scores against :func:`anchor_labels`, plus the point distance of
+    the nearest anchor's hypothesis (mean over B).
 
     Args:
         out: the net's ``R`` (B, K, 3, 3) and ``score`` (B, K). anchors: (K, 3, 3). R_true: (B, 3, 3).
         points: (B, P, 3). diameter, symmetric: (B,). axis: (B, 3) object-frame symmetry axes.
         sigma_deg: soft-label width, degrees (> 0).
     """
-    B, K = out["score"].shape
-    angle = rotation_errors_deg(anchors.expand(B, K, 3, 3).flatten(0, 1), R_true.repeat_interleave(K, 0),
-                                symmetric.repeat_interleave(K), axis.repeat_interleave(K, 0)).reshape(B, K).float()  # fmt: skip
-    target = torch.softmax(-(angle**2) / (2 * sigma_deg**2), -1)
-    nearest = angle.argmin(-1)
-    R_near = out["R"][torch.arange(B, device=nearest.device), nearest]
+    target, nearest = anchor_labels(anchors, R_true, symmetric, axis, sigma_deg)
+    R_near = out["R"][torch.arange(R_true.shape[0], device=nearest.device), nearest]
     return F.cross_entropy(out["score"], target) + point_distance(R_near, R_true, points, diameter, symmetric).mean()
 
 

@@ -17,12 +17,12 @@ from tqdm.auto import tqdm
 from caret.augment import rotate_points_noise
 from caret.canonical import frame_disagreement
 from caret.care.data import CareData
-from caret.crop_rotation import CropRotationConfig, point_distance
+from caret.crop_rotation import CropRotationConfig, anchor_labels, point_distance
 from caret.geometry import make_transform
 from caret.losses import canonical_loss, ploss
 from caret.metrics import accuracy_under, add, rotation_error
 from caret.models import CaRE, CaretConfig
-from caret.rotations import axis_angle_to_matrix, geodesic_angle
+from caret.rotations import axis_angle_to_matrix
 from caret.runtime import autocast, check_precision, epoch_generator, seeded
 from caret.runtime import device as default_device
 
@@ -422,16 +422,14 @@ def _anchor_loss(model: CaRE, out: dict[str, Tensor], R_true: Tensor, points: Te
     Returns:
         ``()`` cross-entropy plus the point distance in diameters (the ``cpu`` preset's ``rotation_loss="diameter"``).
     """
-    branch = model.crop_branch
+    branch, B = model.crop_branch, R_true.shape[0]
     R_canon_obj = out["T_canon_obj"][..., :3, :3].float()
     target = R_true @ R_canon_obj.detach().transpose(-1, -2)  # (B, 3, 3) R_cam_canon
-    B, K = out["score"].shape
-    angle = torch.rad2deg(geodesic_angle(branch.anchors.expand(B, K, 3, 3), target[:, None])).float()  # (B, K)
-    soft = torch.softmax(-(angle**2) / (2 * branch.bin_sigma_deg**2), -1)
-    nearest = out["R_hypotheses"][torch.arange(B, device=angle.device), angle.argmin(-1)].float()  # (B, 3, 3)
-    no_symmetry = torch.zeros(B, dtype=torch.bool, device=angle.device)
-    distance = point_distance(nearest @ R_canon_obj, R_true, points, diameter, no_symmetry)
-    return F.cross_entropy(out["score"].float(), soft) + distance.mean()
+    no_symmetry = torch.zeros(B, dtype=torch.bool, device=R_true.device)  # CaRE's drills
+    labels, nearest = anchor_labels(branch.anchors, target, no_symmetry, target.new_zeros(B, 3), branch.bin_sigma_deg)
+    R_near = out["R_hypotheses"][torch.arange(B, device=nearest.device), nearest].float()  # (B, 3, 3)
+    distance = point_distance(R_near @ R_canon_obj, R_true, points, diameter, no_symmetry)
+    return F.cross_entropy(out["score"].float(), labels) + distance.mean()
 
 
 def care_step(
