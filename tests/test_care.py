@@ -174,7 +174,7 @@ def test_run_or_load_trains_once_then_loads(data, tmp_path):
     assert second.status == "loaded" and second.log == first.log
     for (k, a), b in zip(first.model.state_dict().items(), second.model.state_dict().values()):
         assert torch.equal(a, b), k
-    torch.testing.assert_close(care.predict(second.model, data), care.predict(first.model, data))
+    torch.testing.assert_close(care.predict_rotations(second.model, data), care.predict_rotations(first.model, data))
     # training is deterministic: retraining gives the same log and weights
     again = care.run_or_load("tiny", config, data, data, root=tmp_path, retrain=True)
     assert again.status == "trained"

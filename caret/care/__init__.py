@@ -19,8 +19,10 @@ This package holds every piece of that, so that notebook 06 only calls it (:mod:
   CanonicalLoss, validation rotation error and ADD accuracy, canonical agreement of the training instances),
   seeded and deterministic on the CPU, optionally with the thesis's point noise, in-plane image rotations
   (:func:`rotate_images`) and bf16 autocast; :func:`run_or_load` caches a run (log + state dict) in a folder.
-* evaluation: :func:`predict`, :func:`rotation_metrics` (rotation error, ADD < 0.1 d),
-  :func:`canonical_transforms` and :func:`canonical_agreement` (do the instances agree in the canonical frame?).
+* evaluation: :func:`predict_rotations`, :func:`evaluate_rotations`, :func:`rotation_metrics` (rotation error,
+  ADD < 0.1 d), :func:`canonical_transforms` and :func:`canonical_agreement` (do the instances agree in the
+  canonical frame?). They are named apart from :func:`caret.evaluate.predict` and :func:`caret.evaluate.evaluate`,
+  which read CaRET's full poses from a dataset's frames.
 
 **The fixed position.** Every frame puts the object's *centre* ``c`` (the mean of its surface points, in its
 authoring frame) at the same camera-frame point ``p = (0, 0, distance)``, and turns the object about it:
@@ -70,10 +72,10 @@ from caret.care.training import (
     canonical_transforms,
     care_step,
     centred_canonical_loss,
-    evaluate,
+    evaluate_rotations,
     log_curve,
     pivot_poses,
-    predict,
+    predict_rotations,
     rotate_images,
     rotation_about_optical_axis,
     rotation_metrics,
@@ -99,12 +101,12 @@ __all__ = [
     "canonical_transforms",
     "care_step",
     "centred_canonical_loss",
-    "evaluate",
+    "evaluate_rotations",
     "frame_generator",
     "load_care_dataset",
     "log_curve",
     "pivot_poses",
-    "predict",
+    "predict_rotations",
     "render_frame",
     "rotate_images",
     "rotation_about_optical_axis",

@@ -334,7 +334,7 @@ def _first_of_each(instance: Tensor) -> Tensor:
     return torch.tensor(sorted(seen.values()), dtype=torch.long)
 
 
-def predict(
+def predict_rotations(
     model: CaRE, data: CareData, batch_size: int = 128, precision: str = "fp32", num_points: int = 256
 ) -> Tensor:
     """The model's ``R_cam_obj`` for every frame of ``data`` (eval mode, no gradient, no point noise).
@@ -364,7 +364,7 @@ def predict(
     return torch.cat(out)
 
 
-def evaluate(
+def evaluate_rotations(
     model: CaRE,
     data: CareData,
     batch_size: int = 128,
@@ -376,7 +376,7 @@ def evaluate(
     instances; ``R_pred`` holds the predictions and ``T_canon_obj`` the instances' canonical transforms.
 
     Use it with the catalog's *test* split (unknown instances) for thesis Fig. 5.4."""
-    R_pred = predict(model, data, batch_size, precision, num_points)
+    R_pred = predict_rotations(model, data, batch_size, precision, num_points)
     T = canonical_transforms(model, data.points[:, : min(num_points, data.points.shape[1])])
     return {
         **rotation_metrics(R_pred, data, fraction),
@@ -392,7 +392,7 @@ def _epoch_evaluation(
     row: dict[str, float] = {}
     if val_data is not None:
         m = rotation_metrics(
-            predict(model, val_data, config.eval_batch_size, config.precision, config.num_points), val_data
+            predict_rotations(model, val_data, config.eval_batch_size, config.precision, config.num_points), val_data
         )
         row.update(val_median_deg=m["median_deg"], val_mean_deg=m["mean_deg"], val_add_accuracy=m["add_accuracy"])
     T = canonical_transforms(model, train_data.points[:, : min(config.num_points, train_data.points.shape[1])])

@@ -1,12 +1,13 @@
 """Research probe of docs/training.md (rows C): CaRE with CaRET's crop branch on notebook 06's data.
 
-The notebook's datasets (seed 0, the ``cpu`` preset of :data:`caret.care.PRESETS`, rendered into
+The notebook's datasets (``--frames scattered``: section 5's) (seed 0, the ``cpu`` preset of :data:`caret.care.PRESETS`, rendered into
 ``caret.data_dir()/care`` by the notebook or by this script), one CaRE run of 15 epochs on one core, and its
 validation log; on the 90-degree cap (``--views cap``) also the unknown test drills.
 
     python docs/ladder/care_crop_probe.py --views so3 --out runs/care_crop_so3.json            # anchors, all of SO(3)
     python docs/ladder/care_crop_probe.py --views so3 --bins 0 --out runs/care_crop_so3_6d.json  # the same, 6D regression
     python docs/ladder/care_crop_probe.py --views cap --out runs/care_crop_cap.json             # anchors, the 90-degree cap
+    python docs/ladder/care_crop_probe.py --views cap --frames scattered --beta 0 --out runs/care_crop_cap_scattered_b0.json
 """
 
 import argparse
@@ -27,6 +28,7 @@ p = argparse.ArgumentParser()
 p.add_argument("--views", choices=("cap", "so3"), default="so3", help="the 90-degree cap, or all of SO(3) (with in-plane turns)")
 p.add_argument("--bins", type=int, default=None, help="anchors of the crop branch (default: the preset's, 512; 0: 6D regression)")
 p.add_argument("--beta", type=float, default=0.5)
+p.add_argument("--frames", choices=("prealigned", "scattered"), default="prealigned", help="the drills' authoring frames")
 p.add_argument("--out", required=True)
 args = p.parse_args()
 torch.set_num_threads(1)
@@ -36,7 +38,7 @@ catalog = dict(catalog_seed=0, n_train=5, n_val=2, n_test=preset.n_test)
 
 
 def data(split, count, seed):
-    views = {"max_angle_deg": None if args.views == "so3" else 90.0}
+    views = {"max_angle_deg": None if args.views == "so3" else 90.0, "frames": args.frames}
     config = care.CareDataConfig(split=split, count=count, seed=seed, size=preset.size, focal=140.0 * preset.size / 128,
                                  **catalog, **views)  # fmt: skip
     return care.build_care_dataset(config, caret.data_dir() / "care")
@@ -52,7 +54,7 @@ result = {"args": vars(args), "seconds": time.perf_counter() - began, "parameter
 for row in log:
     print(f"epoch {row['epoch']:2d}: val median {row['val_median_deg']:6.1f} deg, ADD<0.1d {100 * row['val_add_accuracy']:5.1f}%")
 if args.views == "cap":
-    e = care.evaluate(model, data("test", n_test, 2))
+    e = care.evaluate_rotations(model, data("test", n_test, 2))
     result |= {"test_median_deg": e["median_deg"], "test_add_pct": 100 * e["add_accuracy"]}
     print(f"unknown drills: median {e['median_deg']:.1f} deg, ADD<0.1d {100 * e['add_accuracy']:.1f}%")
 Path(args.out).parent.mkdir(parents=True, exist_ok=True)
