@@ -8,6 +8,7 @@ validation log; on the 90-degree cap (``--views cap``) also the unknown test dri
     python docs/ladder/care_crop_probe.py --views so3 --bins 0 --out runs/care_crop_so3_6d.json  # the same, 6D regression
     python docs/ladder/care_crop_probe.py --views cap --out runs/care_crop_cap.json             # anchors, the 90-degree cap
     python docs/ladder/care_crop_probe.py --views cap --frames scattered --beta 0 --out runs/care_crop_cap_scattered_b0.json
+    python docs/ladder/care_crop_probe.py --views cap --frames scattered --no-signature --out runs/care_crop_cap_scattered_nosig.json
 """
 
 import argparse
@@ -28,6 +29,7 @@ p = argparse.ArgumentParser()
 p.add_argument("--views", choices=("cap", "so3"), default="so3", help="the 90-degree cap, or all of SO(3) (with in-plane turns)")
 p.add_argument("--bins", type=int, default=None, help="anchors of the crop branch (default: the preset's, 512; 0: 6D regression)")
 p.add_argument("--beta", type=float, default=0.5)
+p.add_argument("--no-signature", action="store_true", help="the branch's head without the point signature (crop_signature=False)")
 p.add_argument("--frames", choices=("prealigned", "scattered"), default="prealigned", help="the drills' authoring frames")
 p.add_argument("--out", required=True)
 args = p.parse_args()
@@ -47,7 +49,8 @@ def data(split, count, seed):
 train, val = data("train", n_train, 0), data("train", n_val, 1)
 crop = preset.crop if args.bins is None else dataclasses.replace(preset.crop, bins=args.bins)
 config = dataclasses.replace(preset.with_crop_branch(beta=args.beta, inplane_deg=180.0 if args.views == "so3" else 0.0),
-                             model=dataclasses.replace(preset.with_crop_branch().model, crop=crop))  # fmt: skip
+                             model=dataclasses.replace(preset.with_crop_branch().model, crop=crop,
+                                                       crop_signature=not args.no_signature))  # fmt: skip
 began = time.perf_counter()
 model, log = care.train_care(config, train, val)
 result = {"args": vars(args), "seconds": time.perf_counter() - began, "parameters": parameter_count(model), "log": log}
