@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import datetime
 import math
+import numbers
 import os
 import platform
 from collections.abc import Mapping
@@ -51,7 +52,7 @@ def _check_figures(figures: Mapping[str, Any], what: str) -> dict[str, float]:
     """``figures`` as ``{str: float}``, or a ValueError that names the entry that is not a finite number."""
     checked = {}
     for name, value in figures.items():
-        if not isinstance(name, str) or isinstance(value, bool) or not isinstance(value, (int, float)):
+        if not isinstance(name, str) or isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ValueError(f"{what}: {name!r} = {value!r} is not a number (figures are a flat dict of numbers)")
         if not math.isfinite(value):
             raise ValueError(f"{what}: {name!r} = {value!r} is not finite")
@@ -163,8 +164,11 @@ def notebook_results(
         The text to print: the committed file's command, date and machine, and :func:`compare_measured`'s table.
     """
     path = results_dir() / f"notebook{notebook.split('_', 1)[0]}.json"
+    figures = _check_figures(figures, f"{notebook}'s figures")  # in every run, so smoke mode finds a bad one
+    settings = _check_figures(settings, f"{notebook}'s settings")
     if write:
         save_measured(path, figures, command=notebook_command(notebook), settings=settings, note=note)
     committed = load_measured(path)
-    header = f"{path.name}: {committed['command']}\n({committed['date']}, {committed.get('machine', '?')}; {committed['note']})"
+    about = ", ".join(str(committed.get(key, "?")) for key in ("date", "machine", "note"))
+    header = f"{path.name}: {committed['command']}\n({about})"
     return header + "\n" + compare_measured(figures, committed["figures"])

@@ -223,6 +223,8 @@ def test_the_crop_branch_reads_the_image_and_learns_through_its_anchors(data):
     torch.testing.assert_close(out["R_cam_obj"], out["R_cam_canon"] @ out["T_canon_obj"][..., :3, :3])
     with pytest.raises(ValueError, match="crop_size"):
         net(torch.zeros(1, 3, 32, 32), data.points[:1])
+    with pytest.raises(ValueError, match="hypotheses"):  # hypotheses without anchors: nothing would train their scores
+        CaRE(dataclasses.replace(model_config, crop=dataclasses.replace(crop, bins=0, hypotheses=4)))
 
     # overfitting one batch (the same point subsets every step): the anchors' loss falls, the chain's PLoss vanishes
     config = tiny_train(model=model_config, beta=0.0)

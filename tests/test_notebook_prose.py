@@ -27,7 +27,7 @@ from caret.runtime import repo_root
 NOTEBOOKS = sorted((repo_root() / "notebooks").glob("*.ipynb"))
 
 PRESET_OF = {
-    "06_care_rotation_only.ipynb": (care.PRESETS["cpu"].train, {n: p.train for n, p in care.PRESETS.items()}),
+    "06_care_rotation_only.ipynb": (care.PRESETS["cpu"], care.PRESETS),
     "07_training_caret.ipynb": (train.PRESETS["cpu"], train.PRESETS),
     "08_evaluation.ipynb": (train.PRESETS["cpu"], train.PRESETS),
 }
@@ -36,7 +36,8 @@ PRESET_OF = {
 _CODE_OR_MATH = re.compile(r"\$\$.*?\$\$|\$[^$]*\$|`[^`]*`", re.S)
 _QUOTED = re.compile(r"(?<![\w.\-])(\d+(?:\.\d+)?)(?![\w]|\.\d)(\s*(?:%|°|cm|mm|px|degrees|minutes|s\b))?")
 _REFERENCE = re.compile(
-    r"(?:Figs?\.|eq\.|Eq\.|Tables?|sections?|chapter|thesis(?:'s|:)?|notebook|rows?)\s*[\d.\-, and]*$"
+    r"\b(?:Figs?\.|eq\.|Eq\.|Tables?|sections?|chapter|thesis(?:'s|:)?|notebook|rows?)"
+    r"\s*(?:[\d.]+\s*(?:,|and|-|to)?\s*)*$"
 )  # a reference, or a number of the thesis's own ("the thesis's 85%", "thesis: 85.0")
 _CITED = re.compile(r"`((?:docs/results|data/checkpoints)/[\w./-]+\.json)`")
 _CLAIM = re.compile(r"`([A-Za-z_][\w.]*)` = ([^\s,;:)]+)( in every preset)?")
@@ -111,9 +112,9 @@ def _equal(value, claimed) -> bool:
 def test_quoted_numbers_are_measurements_only():
     text = (
         "After 15 epochs the median is 20.3° (Fig. 5.1, eq. 4.20) with 67% correct (the thesis's 85%), `x = 2.5` and "
-        "$0.75$; 1.5 minutes."
+        "$0.75$; 1.5 minutes. As in Fig. 5.1, and 12.2°; arrows 12.5 cm."
     )
-    assert quoted_numbers(text) == ["20.3", "67", "1.5"]
+    assert quoted_numbers(text) == ["20.3", "67", "1.5", "12.2", "12.5"]
 
 
 def test_a_number_matches_a_figure_at_its_precision():
@@ -122,12 +123,20 @@ def test_a_number_matches_a_figure_at_its_precision():
     assert not _matches("19.6", figures) and not _matches("0.74", {"b": 0.7349})
 
 
-def test_notebook_06_quotes_its_results_file():
-    cited = [
-        text for text in _markdown(repo_root() / "notebooks/06_care_rotation_only.ipynb") if "notebook06.json" in text
-    ]
-    assert cited, "notebook 06's summary of the full-size run cites docs/results/notebook06.json"
-    assert sum(len(quoted_numbers(text)) for text in cited) >= 20
+@pytest.mark.parametrize(
+    "notebook, cited, least",
+    [
+        ("01_rotation_representations.ipynb", "notebook01.json", 5),
+        ("05_translation_from_heatmaps.ipynb", "notebook05.json", 15),
+        ("06_care_rotation_only.ipynb", "notebook06.json", 40),
+        ("07_training_caret.ipynb", "caret_cpu.evaluation.json", 4),
+    ],
+)
+def test_notebooks_quote_their_results_files(notebook, cited, least):
+    """The check is not vacuous: these notebooks' summaries cite their files and quote many numbers from them."""
+    sections = [text for text in _markdown(repo_root() / "notebooks" / notebook) if cited in text]
+    assert sections, f"{notebook} cites {cited}"
+    assert sum(len(quoted_numbers(text)) for text in sections) >= least
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

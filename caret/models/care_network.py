@@ -78,7 +78,20 @@ class CaRE(nn.Module):
 
 def care_crop_config(config: CaretConfig) -> CropRotationConfig:
     """The crop branch of a CaRE with ``rotation_input == "crop"``: ``config.crop`` for one category, reading the
-    RGB image alone (no mask channel, no classifier) and, with ``config.crop_signature``, the point signature."""
+    RGB image alone (no mask channel, no classifier) and, with ``config.crop_signature``, the point signature.
+
+    The image is the crop, so the crop-making settings (``context``, ``jitter``, ``inplane_deg``, ``allocentric``) do
+    not apply; CaRE's own in-plane augmentation is ``CareTrainConfig.inplane_deg``.
+
+    Raises:
+        ValueError: several hypotheses without anchors (``bins=0, hypotheses > 1``): CaRE trains one regressed
+            rotation or the anchors' scores, not the hypotheses' winner-takes-all.
+    """
+    if not config.crop.bins and config.crop.hypotheses > 1:
+        raise ValueError(
+            f"CaRE's crop branch takes bins > 0 (anchors) or hypotheses=1 (one 6D rotation), "
+            f"not {config.crop.hypotheses} hypotheses without anchors"
+        )
     return replace(
         config.crop,
         num_categories=1,
