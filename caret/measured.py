@@ -48,13 +48,13 @@ def describe_machine() -> str:
     )
 
 
-def _check_figures(figures: Mapping[str, Any], what: str) -> dict[str, float]:
-    """``figures`` as ``{str: float}``, or a ValueError that names the entry that is not a finite number."""
+def _check_figures(figures: Mapping[str, Any], what: str, finite: bool = True) -> dict[str, float]:
+    """``figures`` as ``{str: float}``, or a ValueError that names the entry that is not a (``finite``) number."""
     checked = {}
     for name, value in figures.items():
         if not isinstance(name, str) or isinstance(value, bool) or not isinstance(value, numbers.Real):
             raise ValueError(f"{what}: {name!r} = {value!r} is not a number (figures are a flat dict of numbers)")
-        if not math.isfinite(value):
+        if finite and not math.isfinite(value):
             raise ValueError(f"{what}: {name!r} = {value!r} is not finite")
         checked[name] = float(value)
     return checked
@@ -164,8 +164,9 @@ def notebook_results(
         The text to print: the committed file's command, date and machine, and :func:`compare_measured`'s table.
     """
     path = results_dir() / f"notebook{notebook.split('_', 1)[0]}.json"
-    figures = _check_figures(figures, f"{notebook}'s figures")  # in every run, so smoke mode finds a bad one
-    settings = _check_figures(settings, f"{notebook}'s settings")
+    # numbers in every run, so that smoke mode finds a wrong one; finite when written (a tiny run may measure NaN)
+    figures = _check_figures(figures, f"{notebook}'s figures", finite=write)
+    settings = _check_figures(settings, f"{notebook}'s settings", finite=write)
     if write:
         save_measured(path, figures, command=notebook_command(notebook), settings=settings, note=note)
     committed = load_measured(path)

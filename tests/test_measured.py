@@ -61,5 +61,5 @@ def test_a_notebook_writes_its_results_file_then_reads_it(tmp_path, monkeypatch)
     assert rerun[-1].split() == ["a", "1", "2"] and "seed 0" in rerun[1]
     with pytest.raises(ValueError, match="'x'"):  # a bad figure is found in every run, not only when writing
         measured.notebook_results("09_new.ipynb", {"x": torch.tensor(1.0)}, settings={}, write=False)
-    numpy_figures = {"a": np.float32(1.5), "b": np.int64(3)}
+    numpy_figures = {"a": np.float32(1.5), "b": np.int64(3), "c": float("nan")}  # NaN: a tiny run's, not written
     assert "1.5" in measured.notebook_results("09_new.ipynb", numpy_figures, settings={}, write=False)
