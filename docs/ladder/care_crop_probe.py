@@ -1,8 +1,8 @@
 """Research probe of docs/training.md (rows C): CaRE with CaRET's crop branch on notebook 06's data.
 
 The notebook's datasets (``--frames scattered``: section 5's) (seed 0, the ``cpu`` preset of :data:`caret.care.PRESETS`, rendered into
-``caret.data_dir()/care`` by the notebook or by this script), one CaRE run of 15 epochs on one core, and its
-validation log; on the 90-degree cap (``--views cap``) also the unknown test drills.
+``caret.data_dir()/care`` by the notebook or by this script), one CaRE run of 15 epochs on one core, its
+validation log and its figures on the unknown test drills in the same views.
 
     python docs/ladder/care_crop_probe.py --views so3 --out runs/care_crop_so3.json            # anchors, all of SO(3)
     python docs/ladder/care_crop_probe.py --views so3 --bins 0 --out runs/care_crop_so3_6d.json  # the same, 6D regression
@@ -56,10 +56,9 @@ model, log = care.train_care(config, train, val)
 result = {"args": vars(args), "seconds": time.perf_counter() - began, "parameters": parameter_count(model), "log": log}
 for row in log:
     print(f"epoch {row['epoch']:2d}: val median {row['val_median_deg']:6.1f} deg, ADD<0.1d {100 * row['val_add_accuracy']:5.1f}%")
-if args.views == "cap":
-    e = care.evaluate_rotations(model, data("test", n_test, 2))
-    result |= {"test_median_deg": e["median_deg"], "test_add_pct": 100 * e["add_accuracy"]}
-    print(f"unknown drills: median {e['median_deg']:.1f} deg, ADD<0.1d {100 * e['add_accuracy']:.1f}%")
+e = care.evaluate_rotations(model, data("test", n_test, 2))
+result |= {"test_median_deg": e["median_deg"], "test_add_pct": 100 * e["add_accuracy"]}
+print(f"unknown drills: median {e['median_deg']:.1f} deg, ADD<0.1d {100 * e['add_accuracy']:.1f}%")
 Path(args.out).parent.mkdir(parents=True, exist_ok=True)
 Path(args.out).write_text(json.dumps(result, indent=1, default=float))
 print(f"{result['seconds']:.0f} s of training, {result['parameters']} parameters -> {args.out}")
