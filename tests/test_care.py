@@ -133,6 +133,11 @@ def test_rotation_metrics_known_values(data):
     R = (flip @ data.R_cam_obj).double()
     expected = ((x @ R.mT) - (x @ data.R_cam_obj.double().mT)).norm(dim=-1).mean(-1)
     torch.testing.assert_close(flipped["add"], expected)
+    # per instance: the exact estimate is right on every drill; a mix is right on exactly the drills left exact
+    assert exact["add_accuracy_per_instance"].tolist() == [1.0] * len(data.instance_ids)
+    mixed = torch.where((data.instance == 0)[:, None, None], data.R_cam_obj, flip @ data.R_cam_obj)
+    per = care.rotation_metrics(mixed, data)["add_accuracy_per_instance"].tolist()
+    assert per == [1.0] + [0.0] * (len(data.instance_ids) - 1)
 
 
 def test_canonical_agreement_is_zero_in_the_design_frame(data):

@@ -95,19 +95,25 @@ def rotation_metrics(R_pred: Tensor, data: CareData, fraction: float = 0.1) -> d
 
     Returns:
         ``errors_deg`` (N,) geodesic errors in degrees, ``add`` (N,) ADD in metres, ``median_deg``,
-        ``mean_deg``, ``add_accuracy`` (fraction of correct poses), ``n``.
+        ``mean_deg``, ``add_accuracy`` (fraction of correct poses), ``add_accuracy_per_instance`` (I,) the same
+        for each of ``data.instance_ids`` (float64), ``n``.
     """
     R_pred = R_pred.detach().double().cpu()
     errors = torch.rad2deg(rotation_error(R_pred, data.R_cam_obj.double()))
     inst = data.instance
     T_est = pivot_poses(R_pred, data.centres[inst].double(), data.position.double())
     distances = add(T_est, data.T_cam_obj.double(), data.points[inst])
+    per_instance = [
+        accuracy_under(distances[inst == i], data.diameters[i].double(), fraction)
+        for i in range(len(data.instance_ids))
+    ]
     return {
         "errors_deg": errors,
         "add": distances,
         "median_deg": float(errors.median()),
         "mean_deg": float(errors.mean()),
         "add_accuracy": accuracy_under(distances, data.diameters[inst].double(), fraction),
+        "add_accuracy_per_instance": torch.tensor(per_instance, dtype=torch.float64),
         "n": len(data),
     }
 
@@ -478,9 +484,11 @@ def care_step(
     T_canon = out["T_canon_obj"].float()
     R_true = R_true.to(device)
     p_loss = ploss(R_pred, R_true, loss_points.to(device)).mean()
-    anchors = model.crop_branch is not None and model.crop_branch.config.bins > 0
-    if anchors:
+    if model.crop_branch is not None and model.crop_branch.config.bins > 0:  # the anchors' loss; PLoss only measured
         rotation_term = _anchor_loss(model, out, R_true, loss_points.to(device), data.diameters[inst].to(device))
+        p_loss = p_loss.detach()
+    else:
+        rotation_term = p_loss
     first = _first_of_each(inst)
     if len(first) > 1:
         categories = torch.zeros(len(first), dtype=torch.long, device=device)
@@ -492,10 +500,6 @@ def care_step(
             )
     else:
         c_loss, c_centred = T_canon.sum() * 0, torch.zeros(())
-    if anchors:  # the anchors' cross-entropy and point distance replace the PLoss, which stays measured
-        p_loss = p_loss.detach()
-    else:
-        rotation_term = p_loss
     loss = rotation_term + config.beta * c_loss if config.beta > 0 else rotation_term
     return loss, {
         "ploss": float(p_loss.detach()),

@@ -82,6 +82,20 @@ def in_dataset_files(path: Path, data: Path) -> bool:
     return any(_inside(path, part) for part in parts)
 
 
+def check_run_folder(out: Path, data: Path, *, holds: str) -> None:
+    """Refuse a training run's ``--out`` that is a file, the dataset's folder, or among its frames or models.
+
+    Raises:
+        CaretError: with what to do; ``holds`` names the files the run will write.
+    """
+    if out.exists() and not out.is_dir():
+        raise CaretError(f"--out {out} is a file: give a run folder (it will hold {holds})")
+    if in_dataset_files(out, data):
+        raise CaretError(
+            f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)"
+        )
+
+
 def output_file(path: str | Path, *, inputs: tuple = (), kind: str, is_kind=None) -> Path:
     """An output file that may be written: not a folder, not one of ``inputs``, and, when it exists, a file of
     the same ``kind`` (``is_kind(path) -> bool``), which is then replaced atomically.

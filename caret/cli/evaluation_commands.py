@@ -4,7 +4,9 @@ check figures) and ``bench``."""
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import tempfile
 from pathlib import Path
 
 from caret.cli.common import (
@@ -117,8 +119,6 @@ CHECK_TOLERANCE = 2.0
 
 
 def _export(args: argparse.Namespace) -> int:
-    import datetime
-
     from caret.io import write_json
     from caret.train import config_of, export_weights, inference_override, load_checkpoint
 
@@ -143,8 +143,6 @@ def _export(args: argparse.Namespace) -> int:
     metadata.update(epoch=state["epoch"], config=config.to_json() if config else json.loads(state["config"]))
     path = export_weights(args.checkpoint, args.out, metadata, config)
     if not args.no_check:
-        import tempfile
-
         from caret.evaluate import check_figures
 
         print("export: rendering the check split (16 new frames) and evaluating the exported weights on it", flush=True)

@@ -4,13 +4,14 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 from pathlib import Path
 
 from caret.cli.common import (
     POSITIVE,
     SEED,
-    in_dataset_files,
+    check_run_folder,
     json_with,
     number,
     output_file,
@@ -20,8 +21,6 @@ from caret.runtime import PRECISIONS, SMOKE, data_dir, runs_dir
 
 
 def _train(args: argparse.Namespace) -> int:
-    import dataclasses
-
     from caret.train import PRESETS, override, train
 
     preset = args.preset or ("smoke" if SMOKE else "cpu")
@@ -44,12 +43,7 @@ def _train(args: argparse.Namespace) -> int:
     config = override(config, *args.set)
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out) if args.out else runs_dir() / f"train_{preset}"
-    if out.exists() and not out.is_dir():
-        raise CaretError(f"--out {out} is a file: give a run folder (it will hold last.pt, log.jsonl and config.json)")
-    if in_dataset_files(out, data):
-        raise CaretError(
-            f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)"
-        )
+    check_run_folder(out, data, holds="last.pt, log.jsonl and config.json")
     log = train(
         data,
         out,
@@ -128,12 +122,7 @@ def _train_branches(args: argparse.Namespace) -> int:
                                   unmasked=args.unmasked, mask_head=args.mask_head)  # fmt: skip
     data = Path(args.data) if args.data else data_dir() / "caret"
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise CaretError(f"--out {out} is a file: give a run folder (it will hold last.pt and log.json)")
-    if in_dataset_files(out, data):
-        raise CaretError(
-            f"--out {out} is the dataset's folder or lies among its frames or models ({data}): put runs outside them (e.g. runs/)"
-        )
+    check_run_folder(out, data, holds="last.pt and log.json")
     eval_split = None if args.eval_split == "none" else args.eval_split
     train_branches(args.init, data, out, config, split=args.split, eval_split=eval_split, resume=args.resume, progress=not args.quiet,
                    stop_after=args.stop_after)  # fmt: skip

@@ -71,7 +71,7 @@ class CaRE(nn.Module):
         return {
             "T_canon_obj": T_canon_obj,
             "R_cam_canon": R_cam_canon,
-            "R_cam_obj": R_cam_canon @ T_canon_obj[..., :3, :3].to(R_cam_canon.dtype),
+            "R_cam_obj": R_cam_canon @ T_canon_obj[..., :3, :3],
             **extra,
         }
 
